@@ -1,0 +1,69 @@
+"""The policy contract the episode loop talks to.
+
+The loop knows nothing about models. A policy declares which cameras it needs and at what
+size; the environment layer renders exactly those (oriented as the policy preset says) and
+hands them over as ``{camera_name: HxWx3 uint8}``. Each env slot is reset at the start of
+an episode with a seed derived from the episode key; ``act`` receives the observations of
+all slots that need an action this step and returns one 7-D action per slot.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections import deque
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+Frames = Mapping[str, np.ndarray]
+
+ACTION_DIM = 7
+
+
+class Policy(abc.ABC):
+    """One policy configuration, serving a batch of env slots."""
+
+    #: robosuite camera names the policy consumes, e.g. ("agentview",).
+    cameras: tuple[str, ...] = ("agentview",)
+    #: square render size in pixels.
+    image_size: int = 256
+
+    @abc.abstractmethod
+    def reset(self, slot: int, seed: int) -> None:
+        """Start a new episode in ``slot``; everything stochastic is seeded from ``seed``."""
+
+    @abc.abstractmethod
+    def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        """Return a float64 array ``[len(slots), 7]``: the next env action for each slot."""
+
+    def close(self) -> None:
+        """Release resources (GPU memory, threads)."""
+
+
+class ChunkingPolicy(Policy):
+    """A policy that predicts action chunks and executes them open-loop, one per step.
+
+    Per-slot queues: the model is queried only for slots whose queue is empty, in one batch.
+    """
+
+    def __init__(self) -> None:
+        self._queues: dict[int, deque[np.ndarray]] = {}
+
+    @abc.abstractmethod
+    def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        """Return ``[len(slots), T, 7]`` action chunks for the given slots."""
+
+    def reset(self, slot: int, seed: int) -> None:
+        self._queues[slot] = deque()
+        self.reset_slot(slot, seed)
+
+    def reset_slot(self, slot: int, seed: int) -> None:
+        """Per-slot state besides the queue (e.g. the noise generator)."""
+
+    def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        need = [i for i, s in enumerate(slots) if not self._queues.get(s)]
+        if need:
+            chunks = self.predict_chunks([slots[i] for i in need], [frames[i] for i in need], [instructions[i] for i in need])
+            for i, chunk in zip(need, chunks):
+                self._queues.setdefault(slots[i], deque()).extend(np.asarray(chunk, dtype=np.float64))
+        return np.stack([self._queues[s].popleft() for s in slots])
