@@ -1,7 +1,7 @@
 """Suite protocols (suites/*.toml) and policy presets (policies/*.toml).
 
-Both are data shipped inside the package (``libero_ivra.presets.suites`` and
-``libero_ivra.presets.policies``) and found by name; a path to a TOML file works too.
+Both are data shipped inside the package (``libero_ivra/presets/``, linked from the repository
+top as ``suites/`` and ``policies/``) and found by name; a path to a TOML file works too.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ class PolicyPreset:
 
 
 def _package_files(kind: str) -> dict[str, Any]:
-    root = resources.files(f"libero_ivra.presets.{kind}")
+    root = resources.files("libero_ivra.presets").joinpath(kind)
     return {p.name.removesuffix(".toml"): p for p in root.iterdir() if p.name.endswith(".toml")}
 
 
@@ -97,7 +97,9 @@ def _resolve(name_or_path: str, kind: str, what: str) -> tuple[str, dict[str, An
 
 
 def _natural(name: str) -> tuple:
-    return (name[0].isdigit(), name)
+    order = ("spatial", "object", "goal", "long", "90")
+    base = name.split("_")[0]
+    return (order.index(base) if base in order else len(order), name)
 
 
 def suite_names() -> list[str]:
