@@ -1,0 +1,96 @@
+"""Per-task and per-suite success tables from the store (terminal and JSON)."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from libero_ivra.spec import RunSpec
+from libero_ivra.stats import wilson_interval
+from libero_ivra.store import EpisodeRow, Store
+
+
+def _summarise(rows: list[EpisodeRow]) -> dict[str, Any]:
+    n = len(rows)
+    s = sum(r.success for r in rows)
+    low, high = wilson_interval(s, n)
+    return {
+        "episodes": n,
+        "successes": s,
+        "success_rate": s / n if n else None,
+        "ci95": [low, high],
+        "errors": sum(r.error is not None for r in rows),
+        "mean_steps": sum(r.steps for r in rows) / n if n else None,
+    }
+
+
+def run_summary(store: Store, run: str) -> dict[str, Any]:
+    rows = store.episodes(run)
+    by_suite: dict[str, list[EpisodeRow]] = defaultdict(list)
+    by_task: dict[tuple[str, int], list[EpisodeRow]] = defaultdict(list)
+    for r in rows:
+        by_suite[r.suite].append(r)
+        by_task[(r.suite, r.task_id)].append(r)
+    meta = store.get_run(run)
+    return {
+        "run": run,
+        "spec": meta.spec,
+        "spec_hash": meta.spec_hash,
+        "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
+        "tasks": [{"suite": s, "task_id": t, **_summarise(rs)} for (s, t), rs in sorted(by_task.items())],
+    }
+
+
+def results_summary(store: Store) -> list[dict[str, Any]]:
+    return [run_summary(store, run) for run in store.run_names()]
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
+def _task_table(summary: dict[str, Any], instructions: dict[int, str] | None = None) -> Table:
+    spec = summary["spec"]
+    ivra = spec["policy"]["ivra"]
+    title = f"{summary['run']}  ({spec['policy']['model']}, IVRA {'on' if ivra.get('enabled') else 'off'})"
+    table = Table(title=title)
+    for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
+                         ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
+        table.add_column(col, justify=justify)
+    if instructions:
+        table.add_column("instruction")
+    for t in summary["tasks"]:
+        lo, hi = t["ci95"]
+        row = [t["suite"], str(t["task_id"]), f"{t['successes']}/{t['episodes']}", _pct(t["success_rate"]),
+               f"{100 * lo:.1f}-{100 * hi:.1f}", str(t["errors"]), f"{t['mean_steps']:.1f}"]
+        if instructions:
+            row.append(instructions.get(t["task_id"], ""))
+        table.add_row(*row)
+    for suite, s in summary["suites"].items():
+        lo, hi = s["ci95"]
+        table.add_row(f"[bold]{suite}[/]", "all", f"{s['successes']}/{s['episodes']}", _pct(s["success_rate"]),
+                      f"{100 * lo:.1f}-{100 * hi:.1f}", str(s["errors"]), f"{s['mean_steps']:.1f}",
+                      *([""] if instructions else []), end_section=True)
+    return table
+
+
+def print_results(console: Console, summaries: list[dict[str, Any]]) -> None:
+    if not summaries:
+        console.print("the store holds no runs")
+    for summary in summaries:
+        console.print(_task_table(summary))
+
+
+def print_run_table(console: Console, store_path: Path, run: str, spec: RunSpec) -> None:
+    """The per-task table of one run, restricted to the tasks the spec asked for."""
+    if not run or not store_path.exists():
+        return
+    with Store.open(store_path) as store:
+        summary = run_summary(store, run)
+    wanted = set(spec.tasks)
+    summary["tasks"] = [t for t in summary["tasks"] if t["task_id"] in wanted]
+    console.print(_task_table(summary))

@@ -1,0 +1,99 @@
+"""Env slots: where episodes run. The scheduler talks to a pool; the pool never sees the policy.
+
+A pool has ``n_slots`` env slots. ``start`` puts episodes into slots (reset, fixed initial
+state, settle phase) and ``step`` advances the given slots by one action each. Both take and
+return dicts keyed by slot so that a pool of worker processes can serve them in parallel.
+"""
+
+from __future__ import annotations
+
+import traceback
+from dataclasses import dataclass
+
+import numpy as np
+
+from libero_ivra.protocol import Protocol
+from libero_ivra.sim.libero_env import Frames, LiberoTaskEnv, frame_digest
+from libero_ivra.spec import EpisodeKey
+
+
+@dataclass
+class StartResult:
+    frames: Frames | None
+    instruction: str
+    first_frame_hash: str | None
+    error: str | None = None
+
+
+@dataclass
+class StepResult:
+    frames: Frames | None
+    done: bool
+    error: str | None = None
+
+
+def describe(exc: BaseException) -> str:
+    """One line naming the exception and where it was raised."""
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+class EnvSlot:
+    """One env slot: keeps the current task's env and reuses it across that task's trials."""
+
+    def __init__(self, protocol: Protocol) -> None:
+        self.protocol = protocol
+        self._task: tuple[str, int] | None = None
+        self._env: LiberoTaskEnv | None = None
+
+    def _env_for(self, key: EpisodeKey) -> LiberoTaskEnv:
+        if self._env is None or self._task != (key.suite, key.task_id):
+            self.close()
+            self._env = LiberoTaskEnv(key.suite, key.task_id, self.protocol)
+            self._task = (key.suite, key.task_id)
+        return self._env
+
+    def start(self, key: EpisodeKey) -> StartResult:
+        try:
+            env = self._env_for(key)
+            frames = env.start(key.trial)
+            first = frame_digest(frames)
+            # Settle phase: the protocol's wait action; ``done`` is not checked (run_libero_eval.py).
+            for _ in range(self.protocol.wait_steps):
+                frames, _ = env.step(np.asarray(self.protocol.wait_action))
+            return StartResult(frames, env.instruction, first)
+        except Exception as e:  # noqa: BLE001 - stored with the episode, the run goes on
+            self.close()
+            return StartResult(None, "", None, describe(e))
+
+    def step(self, action: np.ndarray) -> StepResult:
+        try:
+            frames, done = self._env.step(action)
+            return StepResult(frames, done)
+        except Exception as e:  # noqa: BLE001
+            self.close()
+            return StepResult(None, False, describe(e))
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+        self._env, self._task = None, None
+
+
+class LocalPool:
+    """All slots in this process, stepped one after another."""
+
+    def __init__(self, protocol: Protocol, n_slots: int = 1) -> None:
+        self.n_slots = n_slots
+        self._slots = [EnvSlot(protocol) for _ in range(n_slots)]
+
+    def start(self, assignments: dict[int, EpisodeKey]) -> dict[int, StartResult]:
+        return {s: self._slots[s].start(k) for s, k in assignments.items()}
+
+    def step(self, actions: dict[int, np.ndarray]) -> dict[int, StepResult]:
+        return {s: self._slots[s].step(a) for s, a in actions.items()}
+
+    def close(self) -> None:
+        for slot in self._slots:
+            slot.close()

@@ -1,0 +1,56 @@
+"""Headless rendering set-up: EGL for MuJoCo and robosuite, chosen before either is imported.
+
+NVIDIA machines render through the NVIDIA EGL driver; CPU-only machines through Mesa's EGL
+(llvmpipe). robosuite 1.4 picks the EGL device from ``MUJOCO_EGL_DEVICE_ID`` or, when that is
+unset, from ``CUDA_VISIBLE_DEVICES`` (used as an index into the EGL device list), and asserts
+that ``MUJOCO_EGL_DEVICE_ID`` occurs in ``CUDA_VISIBLE_DEVICES`` when the latter is set. We
+always set ``MUJOCO_EGL_DEVICE_ID`` explicitly, so the CUDA list never doubles as an EGL index.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from libero_ivra.errors import UserError
+
+EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
+
+
+def configure_headless(egl_device: int | None = None) -> None:
+    """Select EGL rendering for this process. Must run before MuJoCo or robosuite is imported.
+
+    ``egl_device`` is an index into the EGL device list (not a CUDA ordinal). Without one we keep
+    an explicit ``MUJOCO_EGL_DEVICE_ID``, else use the first entry of ``CUDA_VISIBLE_DEVICES``
+    (so robosuite's containment assertion holds), else device 0.
+    """
+    if "robosuite" in sys.modules or "mujoco" in sys.modules:
+        if os.environ.get("MUJOCO_GL") != "egl":
+            raise RuntimeError("configure_headless() must run before mujoco or robosuite is imported")
+        return
+    os.environ["MUJOCO_GL"] = "egl"
+    os.environ["PYOPENGL_PLATFORM"] = "egl"
+    if egl_device is not None:
+        os.environ["MUJOCO_EGL_DEVICE_ID"] = str(egl_device)
+        # A simulator-only process needs no CUDA devices; an unrelated CUDA list would trip
+        # robosuite's MUJOCO_EGL_DEVICE_ID-in-CUDA_VISIBLE_DEVICES assertion.
+        os.environ.pop("CUDA_VISIBLE_DEVICES", None)
+    elif "MUJOCO_EGL_DEVICE_ID" not in os.environ:
+        visible = os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",")[0].strip()
+        os.environ["MUJOCO_EGL_DEVICE_ID"] = visible if visible.isdigit() else "0"
+
+
+def check_egl() -> None:
+    """Create and free a tiny EGL context; raise a one-line UserError when EGL cannot start."""
+    configure_headless()
+    try:
+        import mujoco
+
+        ctx = mujoco.GLContext(8, 8)
+        ctx.make_current()
+        ctx.free()
+    except Exception as e:  # noqa: BLE001 - any EGL failure means the same fix
+        raise UserError(
+            f"headless EGL rendering could not start ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+            f"install the Debian packages {EGL_PACKAGES} (NVIDIA machines also need the driver's EGL library)"
+        ) from None
