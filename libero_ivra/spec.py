@@ -161,11 +161,12 @@ def build_spec(
         ivra_cfg = replace(preset.ivra, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as e:
         raise UserError(str(e)) from None
-    plumbing = preset.kind in ("zero", "random")
+    checkpoint = resolve_checkpoint(checkpoint)
+    plumbing = preset.kind in ("zero", "random")  # they load nothing, so their runs ignore it
     return RunSpec(
         suite=suite_p,
         preset=preset,
-        checkpoint=None if plumbing else resolve_checkpoint(checkpoint),
+        checkpoint=None if plumbing else checkpoint,
         ivra=ivra_cfg,
         tasks=tasks if tasks is not None else tuple(range(suite_p.n_tasks)),
         trials=trials if trials is not None else suite_p.trials,

@@ -9,7 +9,9 @@ goal check).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import os
 from dataclasses import dataclass
 
@@ -35,7 +37,9 @@ def _benchmark(benchmark: str):
     configure_headless()
     from libero.libero import benchmark as libero_benchmark
 
-    return libero_benchmark.get_benchmark_dict()[benchmark]()
+    # The benchmark constructor prints its task order to stdout; keep stdout for our output (--json).
+    with contextlib.redirect_stdout(io.StringIO()):
+        return libero_benchmark.get_benchmark_dict()[benchmark]()
 
 
 def task_infos(benchmark: str) -> list[TaskInfo]:

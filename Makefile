@@ -1,0 +1,60 @@
+# libero-ivra: set-up, tests, runs and benchmarks. Every target creates .venv when missing.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+# make libero SUITE=goal MODEL=openvla IVRA=1 [TRIALS= TASKS= MAX_STEPS= OUT= DEVICE= WORKERS= CHECKPOINT=]
+SUITE ?= goal
+MODEL ?= openvla
+IVRA ?= 0
+OUT ?= runs
+TRUE_VALUES := 1 yes true on
+RUN_ARGS = --suite $(SUITE) --model $(MODEL) --out $(OUT) \
+	$(if $(filter $(TRUE_VALUES),$(IVRA)),--ivra,--no-ivra) \
+	$(if $(TRIALS),--trials $(TRIALS)) $(if $(TASKS),--tasks $(TASKS)) \
+	$(if $(MAX_STEPS),--max-steps $(MAX_STEPS)) $(if $(DEVICE),--device $(DEVICE)) \
+	$(if $(WORKERS),--workers $(WORKERS)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+
+.PHONY: venv test libero bench demo nightly chromium clean
+
+venv: $(STAMP)
+
+# torch and torchvision are pinned together (torchvision must match torch's build).
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet torch==2.14.1 torchvision==0.29.1
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $@
+
+# The HTML report test renders the page in headless Chromium (Debian's package).
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+		echo "installing Debian's chromium for the HTML report test"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+
+test: $(STAMP) chromium
+	$(BIN)/python -m pytest -q
+
+libero: $(STAMP)
+	$(BIN)/libero-ivra run $(RUN_ARGS)
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_ivra.py
+	$(BIN)/python benchmarks/bench_runner.py
+
+# Plumbing demo: a tiny random OpenVLA checkpoint on one goal task, IVRA off and on.
+DEMO_CKPT := build/tiny-openvla
+demo: $(STAMP)
+	$(BIN)/libero-ivra make-tiny openvla $(DEMO_CKPT)
+	$(BIN)/libero-ivra run --suite goal --model openvla --checkpoint $(DEMO_CKPT) --tasks 0 --trials 2 --max-steps 15 --out build/demo --no-ivra
+	$(BIN)/libero-ivra run --suite goal --model openvla --checkpoint $(DEMO_CKPT) --tasks 0 --trials 2 --max-steps 15 --out build/demo --ivra
+
+nightly: $(STAMP)
+	$(BIN)/libero-ivra nightly --config nightly.toml
+
+# Removes the environment and build outputs; results under runs/ are kept.
+clean:
+	rm -rf $(VENV) build .pytest_cache .hypothesis
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,83 @@
+"""Bad input: one line on stderr, exit code 2, nothing written or corrupted."""
+
+import sqlite3
+
+import pytest
+
+from libero_ivra.cli import main
+
+
+def _run_cli(capsys, *args):
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+    captured = capsys.readouterr()
+    return exc.value.code, captured.err.strip()
+
+
+BASE = ["run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1", "--max-steps", "2"]
+
+
+def _replace(args, flag, value):
+    args = list(args)
+    args[args.index(flag) + 1] = value
+    return args
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (_replace(BASE, "--suite", "nope"), "unknown suite 'nope'"),
+        (_replace(BASE, "--model", "nope"), "unknown model 'nope'"),
+        (_replace(BASE, "--tasks", "10"), "task id 10 is out of range"),
+        (_replace(BASE, "--tasks", "x"), "--tasks must be a comma-separated list of integers"),
+        (_replace(BASE, "--trials", "51"), "trials must be between 1 and 50"),
+        (_replace(BASE, "--max-steps", "0"), "max steps must be positive"),
+        (_replace(BASE, "--max-steps", "-3"), "max steps must be positive"),
+        (BASE + ["--checkpoint", "./no/such/checkpoint"], "checkpoint path not found"),
+        (_replace(BASE, "--model", "openvla") + ["--checkpoint", "/no/such/dir"], "checkpoint path not found"),
+        (BASE + ["--workers", "0"], "workers must be at least 1"),
+        (BASE + ["--bogus"], "No such option: --bogus"),
+    ],
+)
+def test_bad_run_input(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    code, err = _run_cli(capsys, *args, "--out", str(out))
+    assert code == 2
+    assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1
+    assert not (out / "results.sqlite").exists()
+
+
+def test_unwritable_output_folder(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code, err = _run_cli(capsys, *BASE, "--out", str(blocker / "sub"))
+    assert code == 2 and "cannot create output folder" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("content", [b"garbage" * 50, None])
+def test_corrupt_or_foreign_store_is_refused_and_untouched(tmp_path, capsys, content):
+    out = tmp_path / "out"
+    out.mkdir()
+    store = out / "results.sqlite"
+    if content is None:  # a valid SQLite file that belongs to something else
+        conn = sqlite3.connect(store)
+        conn.execute("CREATE TABLE episodes (x)")
+        conn.commit()
+        conn.close()
+    else:
+        store.write_bytes(content)
+    before = store.read_bytes()
+    for args in (BASE + ["--out", str(out)], ["results", str(out)]):
+        code, err = _run_cli(capsys, *args)
+        assert code == 2 and "not a libero-ivra results store" in err and len(err.splitlines()) == 1
+    assert store.read_bytes() == before
+    assert sorted(p.name for p in out.iterdir()) == ["results.sqlite"]
+
+
+def test_models_without_implementation_say_so(tmp_path, capsys, monkeypatch):
+    import libero_ivra.policies.flower as flower
+
+    monkeypatch.delattr(flower, "build_policy", raising=False)
+    code, err = _run_cli(capsys, *_replace(BASE, "--model", "flower"), "--out", str(tmp_path / "o"))
+    assert code == 2 and "model 'flower' is not implemented yet" in err
+    assert not (tmp_path / "o" / "results.sqlite").exists()

@@ -1,0 +1,68 @@
+"""Suite protocols and policy presets: the reference values, found by name or path."""
+
+import pytest
+
+from libero_ivra.errors import UserError
+from libero_ivra.protocol import load_policy_preset, load_suite, policy_names, suite_names
+
+
+def test_five_standard_suites_with_reference_limits():
+    suites = {name: load_suite(name) for name in ["spatial", "object", "goal", "long", "90"]}
+    assert {n: (s.benchmark, s.n_tasks, s.max_steps, s.trials) for n, s in suites.items()} == {
+        "spatial": ("libero_spatial", 10, 220, 50),
+        "object": ("libero_object", 10, 280, 50),
+        "goal": ("libero_goal", 10, 300, 50),
+        "long": ("libero_10", 10, 520, 50),
+        "90": ("libero_90", 90, 400, 50),
+    }
+    assert suite_names()[:5] == ["spatial", "object", "goal", "long", "90"]
+
+
+def test_openvla_preset_matches_run_libero_eval():
+    p = load_policy_preset("openvla")
+    assert (p.protocol.image_size, p.protocol.cameras, p.protocol.rotate_180) == (256, ("agentview",), True)
+    assert p.protocol.wait_steps == 10 and p.protocol.wait_action == (0, 0, 0, 0, 0, 0, -1)
+    assert p.protocol.max_steps is None and p.protocol.env_seed == 0
+    assert p.checkpoint_for(load_suite("goal")) == "openvla/openvla-7b-finetuned-libero-goal"
+    assert p.checkpoint_for(load_suite("long")) == "openvla/openvla-7b-finetuned-libero-10"
+    assert p.checkpoint_for(load_suite("90")) is None  # no released OpenVLA checkpoint for libero_90
+    assert (p.ivra.layers, p.ivra.position, p.ivra.lam, p.ivra.clip_negative) == ((20,), "P0", 0.3, True)
+
+
+def test_flower_preset_matches_flower_eval_libero():
+    p = load_policy_preset("flower")
+    assert p.protocol.image_size == 224
+    assert p.protocol.cameras == ("agentview", "robot0_eye_in_hand")
+    assert not p.protocol.rotate_180
+    assert p.protocol.wait_steps == 5 and p.protocol.wait_action == (0,) * 7
+    assert p.protocol.max_steps == 520
+    assert p.checkpoint_for(load_suite("90")) == "mbreuss/flower_libero_90"
+    assert (p.ivra.position, p.ivra.lam, p.ivra.clip_negative) == ("output", 0.2, False)
+
+
+def test_presets_found_by_name_and_by_path(tmp_path):
+    assert {"openvla", "flower", "zero", "random"} <= set(policy_names())
+    custom = tmp_path / "mine.toml"
+    custom.write_text(
+        'kind = "zero"\n[protocol]\nimage_size = 128\ncameras = ["agentview"]\nrotate_180 = false\n'
+        "wait_steps = 0\nwait_action = [0, 0, 0, 0, 0, 0, 0]\n"
+    )
+    p = load_policy_preset(str(custom))
+    assert (p.name, p.kind, p.protocol.image_size) == ("mine", "zero", 128)
+
+
+@pytest.mark.parametrize(
+    "loader, name, message",
+    [(load_suite, "nope", "unknown suite 'nope'"), (load_policy_preset, "nope", "unknown model 'nope'"),
+     (load_suite, "/no/such.toml", "suite file not found")],
+)
+def test_unknown_names_are_user_errors(loader, name, message):
+    with pytest.raises(UserError, match=message):
+        loader(name)
+
+
+def test_invalid_preset_is_a_user_error(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('kind = "zero"\n[protocol]\nimage_size = 128\n')
+    with pytest.raises(UserError, match="lacks the field 'cameras'"):
+        load_policy_preset(str(bad))

@@ -1,0 +1,53 @@
+"""A run killed with SIGKILL resumes without losing or duplicating an episode."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+from libero_ivra.store import Store
+
+ARGS = ["run", "--suite", "goal", "--model", "random", "--tasks", "0", "--trials", "3", "--max-steps", "2"]
+
+
+def _count(path):
+    if not path.exists():
+        return 0
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)
+        try:
+            return conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
+        finally:
+            conn.close()
+    except sqlite3.OperationalError:
+        return 0
+
+
+def _cli(out):
+    return [sys.executable, "-c", "from libero_ivra.cli import main; main()", *ARGS, "--out", str(out)]
+
+
+def test_sigkill_then_resume(tmp_path):
+    store_path = tmp_path / "results.sqlite"
+    proc = subprocess.Popen(_cli(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 240
+    while _count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = _count(store_path)
+    assert 1 <= killed_at < 3, f"expected the kill mid-run, found {killed_at} episodes"
+    with Store.open(store_path) as store:
+        (run,) = store.run_names()
+        before = {r.key: r for r in store.episodes(run)}
+
+    done = subprocess.run(_cli(tmp_path), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert f"{killed_at} of 3 episodes already stored" in done.stdout
+    with Store.open(store_path) as store:
+        assert store.run_names() == [run]
+        rows = store.episodes(run)
+    assert sorted(r.trial for r in rows) == [0, 1, 2]
+    assert all(before[r.key] == r for r in rows if r.key in before)  # committed episodes are untouched

@@ -1,0 +1,65 @@
+"""Run specs: validation, hashing (what identifies a run and a pair), per-episode seeds."""
+
+import pytest
+
+from libero_ivra.errors import UserError
+from libero_ivra.spec import EpisodeKey, build_spec, resolve_checkpoint
+
+
+def test_episode_seed_depends_on_the_key_only():
+    a, b = EpisodeKey("libero_goal", 0, 0), EpisodeKey("libero_goal", 0, 1)
+    assert a.seed() == EpisodeKey("libero_goal", 0, 0).seed()
+    assert a.seed() != b.seed() and a.seed() != EpisodeKey("libero_spatial", 0, 0).seed()
+    assert 0 <= a.seed() < 2**31
+
+
+def test_selection_does_not_change_the_run_identity():
+    small = build_spec(suite="goal", model="random", tasks=(0,), trials=2)
+    large = build_spec(suite="goal", model="random", trials=50)
+    assert small.spec_hash == large.spec_hash
+    assert [k.trial for k in small.episode_keys()] == [0, 1]
+    assert len(large.episode_keys()) == 500
+
+
+def test_ivra_changes_policy_hash_but_not_protocol_hash():
+    off = build_spec(suite="goal", model="random", tasks=(0,), trials=1)
+    on = build_spec(suite="goal", model="random", tasks=(0,), trials=1, ivra=True)
+    tuned = build_spec(suite="goal", model="random", tasks=(0,), trials=1, ivra=True, ivra_lambda=0.5)
+    assert off.protocol_hash == on.protocol_hash == tuned.protocol_hash
+    assert len({off.policy_hash, on.policy_hash, tuned.policy_hash}) == 3
+    assert on.label == "goal-random-ivra"
+    # Disabled IVRA settings are irrelevant to the outcome, so they do not split runs.
+    assert build_spec(suite="goal", model="random", ivra_lambda=0.9).spec_hash == off.spec_hash
+
+
+def test_step_limit_comes_from_suite_or_preset_override():
+    assert build_spec(suite="goal", model="openvla").max_steps == 300
+    assert build_spec(suite="spatial", model="openvla").max_steps == 220
+    assert build_spec(suite="spatial", model="flower").max_steps == 520
+    assert build_spec(suite="goal", model="zero", max_steps=7).max_steps == 7
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"tasks": (10,)}, "task id 10 is out of range"),
+        ({"trials": 51}, "trials must be between 1 and 50"),
+        ({"trials": 0}, "trials must be between 1 and 50"),
+        ({"max_steps": 0}, "max steps must be positive"),
+        ({"ivra_lambda": 1.5}, "lambda must lie in"),
+        ({"ivra_position": "P9"}, "position must be one of"),
+        ({"ivra_layers": (3, 5)}, "consecutive"),
+    ],
+)
+def test_bad_specs_are_user_errors(kwargs, message):
+    with pytest.raises(UserError, match=message):
+        build_spec(suite="goal", model="zero", **kwargs)
+
+
+def test_checkpoint_resolution(tmp_path):
+    assert resolve_checkpoint("openvla/openvla-7b-finetuned-libero-goal") == "openvla/openvla-7b-finetuned-libero-goal"
+    assert resolve_checkpoint(str(tmp_path)) == str(tmp_path.resolve())
+    assert resolve_checkpoint(None) is None
+    for missing in ["./nothing", str(tmp_path / "missing"), "a/b/c", "~/nothing-here"]:
+        with pytest.raises(UserError, match="checkpoint path not found"):
+            resolve_checkpoint(missing)
