@@ -1,0 +1,213 @@
+"""Explicit key map from FLOWER's released state-dict names to this package's module tree.
+
+Released names are ``FLOWERVLA.state_dict()`` names (flower.md 2.1, fixture README "State-dict
+names"): Florence-2 remote-code naming under ``vlm.`` and FLOWER's head at the top level. Two
+older spellings occur and are normalised first, as FLOWER's own ``_load_pretrained_weights``
+does: ``vlm.language_encoder.*`` for ``vlm.language_model.model.encoder.*`` and
+``mlp.c_fc1/c_fc2/c_proj`` for ``mlp.fc1/fc2/proj``; an ``agent.`` prefix is stripped.
+
+DaViT renames follow transformers' ``convert_florence2_original_pytorch_to_hf.py``
+(``convs.i.proj`` -> ``convs.i.conv``, ``conv1.fn.dw`` -> ``conv1``, ``window_attn.norm`` ->
+``norm1``, ``*.fn.qkv`` -> ``*.qkv``, ``ffn.norm`` -> ``norm2``, ``ffn.fn.net.fc1`` -> ``ffn.fc1``);
+``image_projection`` is a plain ``[in, out]`` matrix used as ``x @ W`` and is transposed into
+the projector's Linear. The same table, read backwards, writes tiny checkpoints in the released
+naming (tiny.py).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+
+import torch
+
+NAMINGS = ("released", "legacy")
+
+_V = "vlm.vision_tower.blocks.{s}.{b}"
+_P = "vlm.multi_modal_projector"
+
+
+def _davit_rules() -> list[tuple[str, str]]:
+    rules = [
+        ("vlm.vision_tower.convs.{i}.proj.{p}", "vlm.vision_tower.convs.{i}.conv.{p}"),
+        ("vlm.vision_tower.convs.{i}.norm.{p}", "vlm.vision_tower.convs.{i}.norm.{p}"),
+    ]
+    for block, attn in (("spatial_block", "window_attn"), ("channel_block", "channel_attn")):
+        r, n = f"{_V}.{block}", f"{_V}.{block}"
+        rules += [
+            (f"{r}.conv1.fn.dw.{{p}}", f"{n}.conv1.{{p}}"),
+            (f"{r}.{attn}.norm.{{p}}", f"{n}.norm1.{{p}}"),
+            (f"{r}.{attn}.fn.{{lin}}.{{p}}", f"{n}.{attn}.{{lin}}.{{p}}"),
+            (f"{r}.conv2.fn.dw.{{p}}", f"{n}.conv2.{{p}}"),
+            (f"{r}.ffn.norm.{{p}}", f"{n}.norm2.{{p}}"),
+            (f"{r}.ffn.fn.net.{{fc}}.{{p}}", f"{n}.ffn.{{fc}}.{{p}}"),
+        ]
+    return rules
+
+
+#: (released template, native template); ``{x}`` matches one dotted component, ``{rest}`` the tail.
+RULES: list[tuple[str, str]] = [
+    *_davit_rules(),
+    ("vlm.image_projection", f"{_P}.image_projection.weight"),
+    ("vlm.image_proj_norm.{p}", f"{_P}.image_proj_norm.{{p}}"),
+    ("vlm.image_pos_embed.{table}.weight", f"{_P}.image_position_embed.{{table}}.weight"),
+    ("vlm.visual_temporal_embed.pos_idx_to_embed", f"{_P}.visual_temporal_embed.pos_idx_to_embed"),
+    ("vlm.language_model.model.shared.weight", "vlm.encoder.embed_tokens.weight"),
+    ("vlm.language_model.model.encoder.{rest}", "vlm.encoder.{rest}"),
+    ("dit.{i}.{rest}", "head.blocks.{i}.{rest}"),
+    ("cond_norm.weight", "head.cond_norm.weight"),
+    ("cond_linear.weight", "head.cond_linear.weight"),
+    ("t_embedder.mlp.{j}.{p}", "head.t_embedder.mlp.{j}.{p}"),
+    ("frequency_embedder.mlp.{j}.{p}", "head.frequency_embedder.mlp.{j}.{p}"),
+    ("adaln.eef_delta.modCX.1.weight", "head.global_adaln.linear.weight"),
+    ("action_encoders.eef_delta.{fc}.{p}", "head.action_encoder.{fc}.{p}"),
+    ("action_decoders.eef_delta.{p}", "head.action_decoder.{p}"),
+]
+
+#: Released tensors that must be transposed into the native layout (and back).
+TRANSPOSED = {"vlm.image_projection"}
+
+#: Released keys stored twice: the alias is dropped when its canonical key is present.
+ALIASES = {"vlm.language_model.model.encoder.embed_tokens.weight": "vlm.language_model.model.shared.weight"}
+
+#: Released keys that the LIBERO forward never reads (flower.md 2.1, fixture README): the LM
+#: bias kept after ``lm_head`` is deleted, the other two action types (LIBERO is ``eef_delta``),
+#: the unused action-space embedder, and a ``prompt_embeds`` that the released model would not
+#: restore either (it is a plain attribute; see ``FLOWER.flow_embedding``).
+IGNORED = [
+    r"vlm\.language_model\.final_logits_bias",
+    r"vlm\.language_model\.(model\.decoder|lm_head)\..+",
+    r"vlm\.vision_tower\.(norms|head)\..+",
+    r"(adaln|action_encoders|action_decoders|proprio_encoders)\.(joint_single|bimanual_nav)(\..+)?",
+    r"action_space_embedder\..+",
+    r"prompt_embeds",
+]
+_IGNORED = re.compile("|".join(f"(?:{p})" for p in IGNORED))
+
+#: Older spellings -> current released spelling (FLOWER ``_load_pretrained_weights``).
+LEGACY_SPELLINGS = [
+    ("vlm.language_encoder.", "vlm.language_model.model.encoder."),
+    (".mlp.c_fc1.", ".mlp.fc1."),
+    (".mlp.c_fc2.", ".mlp.fc2."),
+    (".mlp.c_proj.", ".mlp.proj."),
+]
+
+
+def _pattern(template: str) -> re.Pattern[str]:
+    out, pos = [], 0
+    for m in re.finditer(r"\{(\w+)\}", template):
+        out.append(re.escape(template[pos : m.start()]))
+        out.append(f"(?P<{m.group(1)}>.+)" if m.group(1) == "rest" else f"(?P<{m.group(1)}>[^.]+)")
+        pos = m.end()
+    out.append(re.escape(template[pos:]))
+    return re.compile("".join(out) + r"\Z")
+
+
+_FORWARD = [(_pattern(r), n) for r, n in RULES]
+_BACKWARD = [(_pattern(n), r) for r, n in RULES]
+
+
+def _apply(rules: list[tuple[re.Pattern[str], str]], key: str) -> str | None:
+    for pattern, target in rules:
+        m = pattern.match(key)
+        if m:
+            return target.format(**m.groupdict())
+    return None
+
+
+def normalise_released(key: str) -> str:
+    """Strip ``agent.`` and rewrite the legacy spellings to the current released naming."""
+    key = key.removeprefix("agent.")
+    for old, new in LEGACY_SPELLINGS:
+        key = key.replace(old, new)
+    return key
+
+
+def native_name(released: str) -> str | None:
+    """The native name of a (normalised) released key, or None when no rule applies."""
+    return _apply(_FORWARD, released)
+
+
+def released_name(native: str, naming: str = "released") -> str:
+    """The released name of a native key, in the ``released`` or ``legacy`` spelling."""
+    if naming not in NAMINGS:
+        raise ValueError(f"naming must be one of {NAMINGS}, got {naming!r}")
+    name = _apply(_BACKWARD, native)
+    if name is None:
+        raise KeyError(f"no released name for {native!r}")
+    return released_legacy(name) if naming == "legacy" else name
+
+
+def is_ignored(released: str) -> bool:
+    return _IGNORED.fullmatch(released) is not None
+
+
+@dataclass
+class Remapped:
+    """Result of mapping a released state dict: native tensors and what did not map."""
+
+    tensors: dict[str, torch.Tensor] = field(default_factory=dict)
+    ignored: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    aliases_differing: list[str] = field(default_factory=list)
+
+
+def remap(state_dict: Mapping[str, torch.Tensor]) -> Remapped:
+    """Map released keys (either spelling) to native names; transpose where the layouts differ."""
+    normalised = {normalise_released(k): v for k, v in state_dict.items()}
+    out = Remapped()
+    for key, value in normalised.items():
+        canonical = ALIASES.get(key)
+        if canonical is not None and canonical in normalised:
+            if not torch.equal(value, normalised[canonical]):
+                out.aliases_differing.append(key)
+            continue
+        if is_ignored(key):
+            out.ignored.append(key)
+            continue
+        target = native_name(key)
+        if target is None:
+            out.unexpected.append(key)
+            continue
+        out.tensors[target] = value.t().contiguous() if key in TRANSPOSED else value
+    return out
+
+
+def to_released(
+    native: Mapping[str, torch.Tensor], naming: str = "released", *, keep: Callable[[str], bool] | None = None
+) -> dict[str, torch.Tensor]:
+    """Write native tensors under released names (the inverse of ``remap``)."""
+    out: dict[str, torch.Tensor] = {}
+    for key, value in native.items():
+        if keep is not None and not keep(key):
+            continue
+        name = released_name(key, naming)
+        base = normalise_released(name)
+        aliases = [alias for alias, canonical in ALIASES.items() if canonical == base]
+        if aliases and naming == "legacy":
+            # The legacy spelling stores the encoder's copy of a shared tensor only.
+            out[released_legacy(aliases[0])] = value
+            continue
+        out[name] = value.t().contiguous() if base in TRANSPOSED else value
+        for alias in aliases:
+            out[alias] = value
+    return out
+
+
+def released_legacy(released: str) -> str:
+    """A current released name in the legacy spelling."""
+    for old, new in LEGACY_SPELLINGS:
+        released = released.replace(new, old)
+    return released
+
+
+def native_shapes(released: Iterable[tuple[str, tuple[int, ...]]]) -> dict[str, tuple[int, ...]]:
+    """Native-named shapes from released (key, shape) pairs, for sizing the model before loading."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    for key, shape in released:
+        key = normalise_released(key)
+        target = native_name(key)
+        if target is not None and not is_ignored(key):
+            shapes[target] = tuple(reversed(shape)) if key in TRANSPOSED else tuple(shape)
+    return shapes

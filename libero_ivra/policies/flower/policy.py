@@ -1,0 +1,122 @@
+"""FLOWER as a LIBERO policy: batched chunk prediction with per-slot seeded noise.
+
+LIBERO protocol (flower.md 3): both cameras at 224 without rotation; each 10-action chunk is
+executed open-loop and the model re-plans every 10 steps per slot (``ChunkingPolicy`` keeps the
+per-slot queues); actions go to the env unchanged, clamped to [-1, 1] by the sampler.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tokenizers import Tokenizer
+
+from libero_ivra.errors import UserError
+from libero_ivra.ivra import IVRAConfig
+from libero_ivra.policies.base import ChunkingPolicy, Frames
+from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
+from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
+from libero_ivra.policies.flower.modeling import FLOWER
+from libero_ivra.protocol import PolicyPreset, Protocol, SuiteProtocol
+
+
+def policy_prompt(instruction: str) -> str:
+    """The text FLOWER encodes for a LIBERO instruction (flower.md 1.2)."""
+    return PROMPT_TEMPLATE.format(instruction=instruction)
+
+
+class FLOWERPolicy(ChunkingPolicy):
+    """Serves a batch of env slots with one FLOWER model.
+
+    All slots that need a chunk share one vision pass, one encoder pass and one batched
+    sampling loop. The initial noise of each chunk comes from the slot's own CPU
+    ``torch.Generator``, seeded from the episode seed at ``reset``, so a slot's actions do not
+    depend on what else is in the batch and paired runs (IVRA off and on) share their noise.
+    """
+
+    def __init__(
+        self, model: FLOWER, tokenizer: Tokenizer, protocol: Protocol, *, chunk: int = 10, sampling_steps: int = 4
+    ) -> None:
+        super().__init__()
+        cfg = model.config
+        if len(protocol.cameras) < cfg.num_views:
+            raise UserError(f"FLOWER needs {cfg.num_views} cameras, the preset renders {len(protocol.cameras)}")
+        if not 1 <= chunk <= cfg.act_window_size:
+            raise UserError(f"FLOWER chunk must lie in 1..{cfg.act_window_size}, got {chunk}")
+        self.model = model
+        self.tokenizer = tokenizer
+        self.cameras = tuple(protocol.cameras)
+        self.image_size = protocol.image_size
+        self.chunk = chunk
+        self.sampling_steps = sampling_steps
+        pad = tokenizer.token_to_id("<pad>")
+        self._pad_id = 1 if pad is None else pad
+        self._generators: dict[int, torch.Generator] = {}
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.flow_embedding.device
+
+    def reset_slot(self, slot: int, seed: int) -> None:
+        self._generators[slot] = torch.Generator(device="cpu").manual_seed(int(seed))
+
+    def noise(self, slots: Sequence[int]) -> torch.Tensor:
+        """The next initial noise ``[len(slots), T, 7]``, one draw from each slot's generator."""
+        cfg = self.model.config
+        shape = (cfg.act_window_size, cfg.action_dim)
+        return torch.stack([torch.randn(shape, generator=self._generators[s]) for s in slots])
+
+    def tokenize(self, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-padded prompt ids ``[B, L]`` and their mask (True = real token)."""
+        encodings = self.tokenizer.encode_batch([policy_prompt(i) for i in instructions])
+        length = max(len(e.ids) for e in encodings)
+        ids = torch.full((len(encodings), length), self._pad_id, dtype=torch.long)
+        mask = torch.zeros((len(encodings), length), dtype=torch.bool)
+        for row, e in enumerate(encodings):
+            ids[row, : len(e.ids)] = torch.tensor(e.ids, dtype=torch.long)
+            mask[row, : len(e.ids)] = True
+        return ids, mask
+
+    def images(self, frames: Sequence[Frames]) -> torch.Tensor:
+        """``[B, V, H, W, 3]`` uint8, static camera first (``rgb_static``, then ``rgb_gripper``)."""
+        views = self.cameras[: self.model.config.num_views]
+        return torch.from_numpy(np.stack([np.stack([np.asarray(f[c], dtype=np.uint8) for c in views]) for f in frames]))
+
+    @torch.no_grad()
+    def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        missing = [s for s in slots if s not in self._generators]
+        if missing:
+            raise RuntimeError(f"FLOWER slots {missing} were never reset")
+        device = self.device
+        pixels = self.model.preprocess(self.images(frames).to(device))
+        ids, mask = self.tokenize(instructions)
+        noise = self.noise(slots).to(device)
+        actions = self.model(pixels, ids.to(device), noise, mask.to(device), steps=self.sampling_steps)
+        return actions[:, : self.chunk].double().cpu().numpy()
+
+    def close(self) -> None:
+        self.model.configure_ivra(IVRAConfig())
+        self._generators.clear()
+
+
+def build_policy(
+    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str
+) -> FLOWERPolicy:
+    """FLOWER for a suite: the given checkpoint, else the preset's hub id for the suite."""
+    source = checkpoint or preset.checkpoint_for(suite)
+    if not source:
+        raise UserError(f"no FLOWER checkpoint for suite {suite.name!r}; pass one explicitly")
+    model, report = load_flower(source, device=device)
+    try:
+        model.configure_ivra(ivra)
+    except ValueError as e:
+        raise UserError(f"FLOWER IVRA settings: {e}") from None
+    return FLOWERPolicy(
+        model,
+        load_tokenizer(report.folder),
+        preset.protocol,
+        chunk=int(preset.model.get("chunk", model.config.act_window_size)),
+        sampling_steps=int(preset.model.get("sampling_steps", model.config.sampling_steps)),
+    )

@@ -1,0 +1,195 @@
+"""Tiny random FLOWER checkpoints in the released layout, for tests and smoke runs.
+
+The folder looks like a released one (``model.safetensors`` with FLOWER's own key names, a
+Hydra ``config.yaml``) plus what released repos leave to microsoft/Florence-2-large: a
+``florence2_config.json`` with the tiny sizes and a tiny BART-layout ``tokenizer.json``. The
+state dict includes the keys the loader must skip (the LM bias, the two other action types,
+the action-space embedder), so the whole key map is exercised. The text encoder keeps
+Florence-2-large's 12 layers, so the preset's IVRA layer 11 exists.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+import yaml
+from safetensors.torch import save_file
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+from torch import nn
+
+from libero_ivra.policies.flower import keymap
+from libero_ivra.policies.flower.config import CLIP_MEAN, CLIP_STD, PROMPT_TEMPLATE, FlowerConfig
+from libero_ivra.policies.flower.modeling import FLOWER
+
+TINY_VISION = {
+    "embed_dim": [16, 32, 48, 64],
+    "num_heads": [1, 2, 3, 4],
+    "num_groups": [1, 2, 3, 4],
+    "depths": [1, 1, 1, 1],
+    "patch_size": [7, 3, 3, 3],
+    "patch_stride": [4, 2, 2, 2],
+    "patch_padding": [3, 1, 1, 1],
+    "patch_prenorm": [False, True, True, True],
+    "window_size": 12,
+    "mlp_ratio": 4.0,
+    "projection_dim": 32,
+    "max_position_embeddings": 50,
+    "max_temporal_embeddings": 100,
+}
+TINY_TEXT = {
+    "d_model": 32,
+    "encoder_layers": 12,
+    "encoder_attention_heads": 2,
+    "encoder_ffn_dim": 64,
+    "activation_function": "gelu",
+    "scale_embedding": False,
+}
+TINY_HEAD = {"dit_dim": 48, "n_heads": 2, "n_layers": 2}
+TINY_IMAGE_SIZE = 112
+MAX_POSITIONS = 256
+#: The other action types of the released head (FVC ``ActionIndex``), present but unused on LIBERO.
+OTHER_ACTION_TYPES = {"joint_single": 8, "bimanual_nav": 16}
+
+_CORPUS = [
+    "open the middle drawer of the cabinet",
+    "put the bowl on the plate",
+    "pick up the black bowl next to the ramekin and place it on the plate",
+    "turn on the stove and put the moka pot on it",
+    "put both the alphabet soup and the tomato sauce in the basket",
+    "push the plate to the front of the stove",
+    "put the cream cheese in the bowl",
+    "put the wine bottle on top of the cabinet",
+]
+_SPECIALS = ["<s>", "<pad>", "</s>", "<unk>", "<mask>"]
+
+
+def make_tokenizer(vocab_size: int = 360) -> Tokenizer:
+    """A byte-level BPE in the BART layout (specials 0-4, ``<s> ... </s>``), trained on LIBERO text."""
+    tok = Tokenizer(models.BPE(unk_token=None))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size,
+        special_tokens=_SPECIALS,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,
+    )
+    tok.train_from_iterator([PROMPT_TEMPLATE.format(instruction=s) for s in _CORPUS] + _CORPUS, trainer=trainer)
+    tok.post_processor = processors.RobertaProcessing(("</s>", 2), ("<s>", 0), add_prefix_space=False)
+    return tok
+
+
+def tiny_config(vocab_rows: int) -> FlowerConfig:
+    text = dict(TINY_TEXT, vocab_size=vocab_rows, max_position_embeddings=MAX_POSITIONS, pad_token_id=1,
+                bos_token_id=0, eos_token_id=2)
+    return FlowerConfig(vision=dict(TINY_VISION), text=text, **TINY_HEAD)
+
+
+def _randomize(model: nn.Module, gen: torch.Generator) -> None:
+    """Stand-in "pretrained" weights: norms near 1, matrices at 1/sqrt(fan_in), embeddings N(0, 0.5).
+
+    The shared adaLN controller is zero-initialised in the released code; here it is random so
+    that the global adaLN path matters.
+    """
+
+    def normal(p: torch.Tensor, std: float, mean: float = 0.0) -> None:
+        p.copy_(torch.randn(p.shape, generator=gen) * std + mean)
+
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, (nn.LayerNorm, nn.RMSNorm)):
+                normal(module.weight, 0.1, 1.0)
+                if getattr(module, "bias", None) is not None:
+                    normal(module.bias, 0.05)
+            elif isinstance(module, (nn.Linear, nn.Conv2d)):
+                fan_in = module.weight[0].numel()
+                normal(module.weight, 1.0 / math.sqrt(fan_in))
+                if module.bias is not None:
+                    normal(module.bias, 0.05)
+            elif isinstance(module, nn.Embedding):
+                normal(module.weight, 0.5)
+
+
+def _unused_released_tensors(cfg: FlowerConfig, vocab_rows: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    d = cfg.dit_dim
+    out = {"vlm.language_model.final_logits_bias": torch.zeros(1, vocab_rows)}
+    for name, dim in OTHER_ACTION_TYPES.items():
+        out[f"adaln.{name}.modCX.1.weight"] = torch.randn(9 * d, d, generator=gen) / math.sqrt(d)
+        out[f"action_encoders.{name}.fc1.weight"] = torch.randn(d, dim, generator=gen) / math.sqrt(dim)
+        out[f"action_encoders.{name}.fc1.bias"] = torch.zeros(d)
+        out[f"action_encoders.{name}.fc2.weight"] = torch.randn(d, d, generator=gen) / math.sqrt(d)
+        out[f"action_encoders.{name}.fc2.bias"] = torch.zeros(d)
+        out[f"action_decoders.{name}.weight"] = torch.randn(dim, d, generator=gen) / math.sqrt(d)
+        out[f"action_decoders.{name}.bias"] = torch.zeros(dim)
+    out["action_space_embedder.action_embeddings"] = torch.randn(3, 256, generator=gen) * 0.5
+    out["action_space_embedder.mlp.0.weight"] = torch.randn(d, 256, generator=gen) / 16.0
+    out["action_space_embedder.mlp.0.bias"] = torch.zeros(d)
+    out["action_space_embedder.mlp.2.weight"] = torch.randn(d, d, generator=gen) / math.sqrt(d)
+    out["action_space_embedder.mlp.2.bias"] = torch.zeros(d)
+    return out
+
+
+def _hydra_config(cfg: FlowerConfig) -> dict:
+    transform = [
+        {"_target_": "torchvision.transforms.Resize", "size": TINY_IMAGE_SIZE, "antialias": True},
+        {"_target_": "flower.utils.transforms.ScaleImageTensor"},
+        {"_target_": "torchvision.transforms.Normalize", "mean": list(CLIP_MEAN), "std": list(CLIP_STD)},
+    ]
+    model = {
+        "_target_": "flower.models.flower.FLOWERVLA",
+        "vlm_path": "microsoft/Florence-2-large",
+        "multistep": 10,
+        "num_sampling_steps": cfg.sampling_steps,
+        "action_dim": cfg.action_dim,
+        "act_window_size": cfg.act_window_size,
+        "use_second_view": True,
+        "second_view_key": "image_wrist",
+        "action_type_adaln": True,
+        "use_causal_attention": True,
+        "use_cross_attn": True,
+        "use_adaln_cond": False,
+        "use_readout_token": False,
+        "use_proprio": False,
+        "dit_dim": cfg.dit_dim,
+        "n_heads": cfg.n_heads,
+        "n_layers": cfg.n_layers,
+        "use_rope": True,
+        "use_nope": False,
+        "query_seq_len": cfg.query_seq_len,
+        "rope_theta": cfg.rope_theta,
+        "load_pretrained": True,
+        "pretrained_model_path": "model.safetensors",
+    }
+    return {"model": model, "datamodule": {"transforms": {"val": {"rgb_static": transform, "rgb_gripper": transform}}}}
+
+
+def make_tiny_checkpoint(directory: str | Path, seed: int = 0, naming: str = "released") -> Path:
+    """Write a tiny random FLOWER checkpoint to ``directory``; returns the folder.
+
+    naming: ``released`` (``vlm.language_model.model.encoder.*``, ``mlp.fc1``; both copies of
+    the shared embedding) or ``legacy`` (``vlm.language_encoder.*``, ``mlp.c_fc1``; the
+    encoder's copy only).
+    """
+    if naming not in keymap.NAMINGS:
+        raise ValueError(f"naming must be one of {keymap.NAMINGS}, got {naming!r}")
+    folder = Path(directory)
+    folder.mkdir(parents=True, exist_ok=True)
+    tokenizer = make_tokenizer()
+    vocab_rows = tokenizer.get_vocab_size() + 1  # + <Flow>, added by FLOWER's resize
+    cfg = tiny_config(vocab_rows)
+    gen = torch.Generator().manual_seed(seed)
+    model = FLOWER(cfg)
+    _randomize(model, gen)
+    native = {k: v for k, v in model.state_dict().items() if k != "flow_embedding"}
+    tensors = keymap.to_released(native, naming)
+    tensors.update(_unused_released_tensors(cfg, vocab_rows, gen))
+    save_file({k: v.detach().clone().contiguous() for k, v in tensors.items()}, str(folder / "model.safetensors"))
+    (folder / "config.yaml").write_text(yaml.safe_dump(_hydra_config(cfg), sort_keys=False), encoding="utf-8")
+    florence = {"vision_config": TINY_VISION, "text_config": dict(TINY_TEXT, vocab_size=vocab_rows - 1,
+                                                                   max_position_embeddings=MAX_POSITIONS)}
+    (folder / "florence2_config.json").write_text(json.dumps(florence, indent=2), encoding="utf-8")
+    tokenizer.save(str(folder / "tokenizer.json"))
+    return folder

@@ -1,0 +1,97 @@
+"""FLOWER's VLM: Florence-2's DaViT tower, multimodal projector and BART encoder (no decoder).
+
+Built from transformers' native Florence-2 modules. FLOWER deletes Florence-2's decoder and LM
+head (FVC flower/models/flower.py ``_setup_vlm``); here they are never built.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+from torch import nn
+from transformers import BartConfig, Florence2Config, Florence2VisionConfig
+from transformers.models.bart.modeling_bart import BartEncoder
+from transformers.models.florence2.modeling_florence2 import Florence2MultiModalProjector, Florence2VisionBackbone
+
+from libero_ivra.policies.flower.config import FlowerConfig
+
+
+def florence2_config(cfg: FlowerConfig) -> Florence2Config:
+    """The native ``Florence2Config`` for the vision tower, projector and encoder."""
+    vision = Florence2VisionConfig(**cfg.vision, drop_path_rate=0.0)
+    text = BartConfig(
+        **cfg.text,
+        decoder_layers=0,
+        dropout=0.0,
+        attention_dropout=0.0,
+        activation_dropout=0.0,
+        encoder_layerdrop=0.0,
+    )
+    text._attn_implementation = "sdpa"
+    vision._attn_implementation = "sdpa"
+    return Florence2Config(vision_config=vision, text_config=text)
+
+
+class FlowerVLM(nn.Module):
+    """Florence-2 cut down to what FLOWER runs.
+
+    ``encode_images``: per image ``1 + g*g`` tokens, the spatially pooled token first, then the
+    patches in row-major order (``Florence2MultiModalProjector``; flower.md 5).
+    ``encoder``: the 12-layer post-LN BART encoder over ``inputs_embeds`` (learned positions over
+    the whole sequence, then ``layernorm_embedding``; flower.md 1.2 step 6).
+    ``encoder.embed_tokens`` is the shared token embedding (scale 1.0).
+    """
+
+    def __init__(self, cfg: FlowerConfig) -> None:
+        super().__init__()
+        config = florence2_config(cfg)
+        self.vision_tower = Florence2VisionBackbone(config.vision_config)
+        self.multi_modal_projector = Florence2MultiModalProjector(config)
+        self.encoder = BartEncoder(config.text_config)
+
+    @property
+    def key_projection(self) -> nn.Linear:
+        """The qkv Linear of the last DaViT block's channel attention (the released IVRA code's source)."""
+        return self.vision_tower.blocks[-1][-1].channel_block.channel_attn.qkv
+
+    def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """``[B, 3, H, W]`` normalised pixels -> ``[B, 1 + g*g, d]`` image tokens."""
+        maps = self.vision_tower(pixel_values).last_hidden_state
+        return self.multi_modal_projector(maps)
+
+    @contextmanager
+    def capture_vision(self, source: str) -> Iterator[list[torch.Tensor]]:
+        """Record patch features of the vision pass run inside the block, as ``[B, g*g, C]``.
+
+        ``davit_keys``: the key third of the last block's channel-attention qkv output (what the
+        released IVRA FLOWER overlay reads, there in a second vision pass).
+        ``davit_output``: the last DaViT stage output, i.e. the patch features before projection.
+        """
+        captured: list[torch.Tensor] = []
+        if source == "davit_keys":
+            module: nn.Module = self.key_projection
+
+            def hook(_m: nn.Module, _inp: tuple, out: torch.Tensor) -> None:
+                captured.append(out.chunk(3, dim=-1)[1].float())
+
+        elif source == "davit_output":
+            module = self.vision_tower.blocks[-1][-1]
+
+            def hook(_m: nn.Module, _inp: tuple, out: torch.Tensor) -> None:
+                captured.append(out.flatten(2).transpose(1, 2).float())
+
+        else:
+            raise ValueError(f"unknown FLOWER IVRA source {source!r}; use davit_keys or davit_output")
+        handle = module.register_forward_hook(hook)
+        try:
+            yield captured
+        finally:
+            handle.remove()
+
+    def embed(self, input_ids: torch.Tensor) -> torch.Tensor:
+        return self.encoder.embed_tokens(input_ids)
+
+    def encode(self, inputs_embeds: torch.Tensor, attention_mask: torch.Tensor | None) -> torch.Tensor:
+        return self.encoder(inputs_embeds=inputs_embeds, attention_mask=attention_mask).last_hidden_state
