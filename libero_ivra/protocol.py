@@ -96,10 +96,13 @@ def _resolve(name_or_path: str, kind: str, what: str) -> tuple[str, dict[str, An
     return name_or_path, _read_toml(files[name_or_path], what)
 
 
+STANDARD_SUITES = ("spatial", "object", "goal", "long", "90")
+
+
 def _natural(name: str) -> tuple:
-    order = ("spatial", "object", "goal", "long", "90")
+    """Standard suites first in the usual order, then the LIBERO-PRO variants."""
     base = name.split("_")[0]
-    return (order.index(base) if base in order else len(order), name)
+    return ("_" in name, STANDARD_SUITES.index(base) if base in STANDARD_SUITES else len(STANDARD_SUITES), name)
 
 
 def suite_names() -> list[str]:

@@ -18,6 +18,18 @@ def test_five_standard_suites_with_reference_limits():
     assert suite_names()[:5] == ["spatial", "object", "goal", "long", "90"]
 
 
+def test_libero_pro_variants_use_their_base_suite():
+    variants = [n for n in suite_names() if "_" in n]
+    assert len(variants) == 16
+    for base, benchmark, steps in [("spatial", "libero_spatial", 220), ("object", "libero_object", 280),
+                                   ("goal", "libero_goal", 300), ("long", "libero_10", 520)]:
+        for kind in ("lan", "object", "swap", "task"):
+            s = load_suite(f"{base}_{kind}")
+            assert (s.benchmark, s.base, s.checkpoint_suite, s.max_steps, s.n_tasks) == (
+                f"{benchmark}_{kind}", benchmark, benchmark, steps, 10)
+    assert load_policy_preset("openvla").checkpoint_for(load_suite("goal_swap")) == "openvla/openvla-7b-finetuned-libero-goal"
+
+
 def test_openvla_preset_matches_run_libero_eval():
     p = load_policy_preset("openvla")
     assert (p.protocol.image_size, p.protocol.cameras, p.protocol.rotate_180) == (256, ("agentview",), True)

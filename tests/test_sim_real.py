@@ -58,6 +58,24 @@ def test_policy_sees_requested_cameras_at_requested_size(suite, preset, shape_by
     assert policy.instructions[0] and len(set(policy.instructions)) == 1
 
 
+@pytest.mark.parametrize(
+    "benchmark, instruction",
+    [("libero_goal_lan", "open the cabinet’s middle drawer"),  # the perturbed text from the BDDL
+     ("libero_goal_swap", "open the middle drawer of the cabinet")],
+)
+def test_libero_pro_variants_run(benchmark, instruction):
+    protocol = load_policy_preset("openvla").protocol
+    policy = RecordingPolicy(protocol)
+    pool = LocalPool(replace(protocol, wait_steps=1))
+    records = []
+    try:
+        evaluate(pool, policy, [EpisodeKey(benchmark, 0, 0)], max_steps=2, base_seed=7, on_episode=records.append)
+    finally:
+        pool.close()
+    assert [(r.steps, r.error) for r in records] == [(2, None)]
+    assert policy.instructions == [instruction, instruction]
+
+
 def test_rotation_follows_the_preset():
     rotated = load_policy_preset("openvla").protocol
     raw = replace(rotated, rotate_180=False, wait_steps=0)
