@@ -132,6 +132,188 @@ def make_tiny(
     console.print(f"wrote a tiny random {model} checkpoint to {out}")
 
 
+def _ab_executor(device: str, workers: int, fresh: bool):
+    """An executor for the A/B and nightly matrices: one progress bar per run, then the run's name."""
+    from libero_ivra.run.progress import RunProgress
+    from libero_ivra.run.runner import execute
+
+    def run_one(spec, out: Path) -> str:
+        with RunProgress(console) as progress:
+            name, _ = execute(spec, out, fresh=fresh, device=device, workers=workers,
+                              on_start=progress.start, on_episode=progress.advance)
+        return name
+
+    return run_one
+
+
+@app.command()
+def compare(
+    suite: Optional[str] = typer.Option(None, help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
+    model: Optional[str] = typer.Option(None, help="Policy preset run with IVRA off (A) and on (B)."),
+    runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead."),
+    tasks: Optional[str] = typer.Option(None, help="Comma-separated task ids (default: all)."),
+    trials: Optional[int] = typer.Option(None, help="Trials per task (default: the suite's 50)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Policy-step limit (default: the protocol's)."),
+    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
+    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="B's LLM layer(s), e.g. 20 or 19,20."),
+    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="B's mixing weight in [0, 1]."),
+    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="B's position: P0..P4 or output."),
+    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="B's affinity features, e.g. dino:-2."),
+    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="B clips negative affinities."),
+    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
+    workers: int = typer.Option(1, help="Env slots evaluated together."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
+) -> None:
+    """Paired A/B comparison (IVRA off vs on on the same episodes), or of two stored runs with --runs."""
+    from libero_ivra.report.ab import ab_specs, run_ab
+    from libero_ivra.report.compare import compare as compare_pairs
+    from libero_ivra.report.terminal import print_comparison
+    from libero_ivra.report.writer import write_comparison
+    from libero_ivra.run.runner import STORE_NAME
+    from libero_ivra.store import Store
+
+    if runs and (suite or model):
+        raise UserError("give either --runs A B or --suite and --model, not both")
+    if runs:
+        pairs = [runs]
+    elif suite and model:
+        specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
+                         trials=trials, max_steps=max_steps, checkpoint=checkpoint,
+                         ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
+                         ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+        pairs = run_ab(specs, out, _ab_executor(device, workers, fresh=False))
+    else:
+        raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
+    store_path = out / STORE_NAME
+    with Store.open(store_path) as store:
+        comparison = compare_pairs(store, pairs)
+    html = write_comparison(out / "report", store_path, comparison)
+    print_comparison(console, comparison, html)
+
+
+@app.command()
+def report(
+    folder: Path = typer.Argument(..., help="A report folder (holding report.json) or the folder above it."),
+) -> None:
+    """Re-render a comparison or nightly report from the stored runs its report.json names."""
+    from libero_ivra.report.writer import rerender
+
+    target = folder / "report" if not (folder / "report.json").exists() and (folder / "report").is_dir() else folder
+    console.print(f"re-rendered {rerender(target)}", highlight=False)
+
+
+@app.command()
+def nightly(
+    config: Path = typer.Option(Path("nightly.toml"), help="Nightly matrix (TOML)."),
+    store: Optional[Path] = typer.Option(None, help="Nightly store folder (default: the config's, else "
+                                                    "~/.cache/libero-ivra/nightly)."),
+) -> None:
+    """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression."""
+    from libero_ivra.report.nightly import load_config, night
+    from libero_ivra.report.terminal import print_nightly
+    from libero_ivra.report.writer import write_nightly
+
+    cfg = load_config(config, store)
+    result = night(cfg, _ab_executor(cfg.device, cfg.workers, fresh=True))
+    print_nightly(console, result, write_nightly(cfg.report, result))
+    sys.exit(result.exit_code)  # a return value would be dropped by main()'s standalone_mode=False
+
+
+baseline_app = typer.Typer(no_args_is_help=True, help="Accepted baselines of the nightly store.")
+app.add_typer(baseline_app, name="baseline")
+
+
+def _nightly_store(store: Path | None, config: Path | None) -> Path:
+    from libero_ivra.report.nightly import DEFAULT_STORE, load_config
+
+    if store is not None:
+        return store.expanduser().resolve()
+    return load_config(config).store if config is not None else DEFAULT_STORE.expanduser()
+
+
+@baseline_app.command("accept")
+def baseline_accept(
+    runs: Optional[list[str]] = typer.Argument(None, help="Run name(s) to accept."),
+    latest: bool = typer.Option(False, "--latest", help="Accept the latest run of every configuration."),
+    store: Optional[Path] = typer.Option(None, help="Nightly store folder (default ~/.cache/libero-ivra/nightly)."),
+    config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
+) -> None:
+    """Make runs the accepted baselines of their configurations."""
+    from libero_ivra.baseline import accept, latest_runs
+    from libero_ivra.run.runner import STORE_NAME
+    from libero_ivra.store import Store
+
+    folder = _nightly_store(store, config)
+    with Store.open(folder / STORE_NAME) as db:
+        chosen = list(runs or []) + (latest_runs(db) if latest else [])
+        if not chosen:
+            raise UserError("name the run(s) to accept, or pass --latest")
+        for b in accept(folder, db, chosen):
+            console.print(f"accepted {b.run} as the baseline of {b.label}", highlight=False)
+
+
+@baseline_app.command("list")
+def baseline_list(
+    store: Optional[Path] = typer.Option(None, help="Nightly store folder (default ~/.cache/libero-ivra/nightly)."),
+    config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
+) -> None:
+    """The accepted baseline of each configuration."""
+    from libero_ivra.baseline import load_baselines
+    from libero_ivra.report.fmt import when
+
+    baselines = load_baselines(_nightly_store(store, config))
+    if not baselines:
+        console.print("no accepted baselines")
+    for b in sorted(baselines.values(), key=lambda b: b.label):
+        console.print(f"{b.label}: {b.run} (accepted {when(b.accepted_at)})", highlight=False)
+
+
+@app.command()
+def show(
+    run_name: str = typer.Argument(..., metavar="RUN", help="Run name (see `libero-ivra results`)."),
+    task: int = typer.Option(..., help="Task id."),
+    trial: int = typer.Option(..., help="Trial (initial-state index)."),
+    out: Path = typer.Option(Path("runs"), help="Output folder holding results.sqlite."),
+    suite: Optional[str] = typer.Option(None, help="Benchmark name, when the run spans several suites."),
+    frames: bool = typer.Option(False, "--frames", help="Replay the stored actions and write a strip of frames."),
+    n_frames: int = typer.Option(8, "--n-frames", help="Frames in the strip."),
+) -> None:
+    """Print one episode's record; with --frames, replay it deterministically and save a frame strip."""
+    from libero_ivra.replay import protocol_from_spec, replay, write_strip
+    from libero_ivra.run.runner import STORE_NAME
+    from libero_ivra.spec import EpisodeKey
+    from libero_ivra.store import Store
+
+    with Store.open(out / STORE_NAME) as store:
+        meta = store.get_run(run_name)
+        key = EpisodeKey(suite or meta.spec["suite"], task, trial)
+        rows = [r for r in store.episodes(run_name) if r.key == key]
+        if not rows:
+            raise UserError(f"run {run_name!r} has no episode {key.suite} task {task} trial {trial}")
+        row, actions = rows[0], store.episode_actions(run_name, key)
+    outcome = "error" if row.error else ("success" if row.success else "failure")
+    for label, value in [("run", run_name), ("episode", f"{key.suite} task {task} trial {trial}"), ("outcome", outcome),
+                         ("steps", row.steps), ("seed", row.seed), ("wall", f"{row.wall_s:.1f} s"),
+                         ("error", row.error or "-"), ("video", row.video_path or "-"),
+                         ("action digest", row.action_digest), ("first frame hash", row.first_frame_hash or "-")]:
+        console.print(f"{label:>16}: {value}", highlight=False, markup=False)
+    if not frames:
+        return
+    if n_frames < 1:
+        raise UserError(f"--n-frames must be at least 1, got {n_frames}")
+    from libero_ivra.sim.rendering import check_egl
+
+    check_egl()
+    result = replay(protocol_from_spec(meta.spec), key, actions, n_frames=n_frames)
+    path = write_strip(result.frames, out / "frames" / f"{run_name}-{key.suite}-t{task}-i{trial}.png",
+                       f"{run_name}  {key.suite} task {task} trial {trial}: {outcome} after {row.steps} steps")
+    replayed = "success" if result.done_at is not None else "no success"
+    same_start = "same initial frame" if result.first_frame_hash == row.first_frame_hash else "initial frame DIFFERS (rendering drift?)"
+    console.print(f"{'replay':>16}: {replayed}" + (f" at step {result.done_at}" if result.done_at else "") + f", {same_start}",
+                  markup=False)
+    console.print(f"{'frames':>16}: {path}", markup=False)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: user errors and usage errors become one line on stderr and exit code 2."""
     command = typer.main.get_command(app)

@@ -1,0 +1,270 @@
+"""Paired comparison of two runs on their shared episode keys.
+
+Two runs form a valid pair when they share episode keys and agree on everything but the
+policy configuration (same ``protocol_hash``: suite, protocol, step limit, base seed), so a
+shared key means the same initial state and the same seed. Every figure here is computed
+from the stored episodes of the pair.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+from libero_ivra.errors import UserError
+from libero_ivra.report.drift import FieldChange, drift_warnings, fingerprint_changes, frame_mismatches
+from libero_ivra.report.published import published_rate
+from libero_ivra.spec import EpisodeKey
+from libero_ivra.stats import (
+    PairedTable,
+    mcnemar_exact,
+    mcnemar_exact_greater,
+    paired_difference_interval,
+    wilson_interval,
+)
+from libero_ivra.store import EpisodeRow, RunRow, Store
+
+PAIRED_TEST = (
+    "exact McNemar test (two-sided binomial test of the discordant pairs b and c against 1/2); "
+    "pooled rows use the discordant pairs summed over all their episodes"
+)
+DELTA_INTERVAL = "Newcombe hybrid score interval for the difference of paired proportions (method 10, 1998)"
+RATE_INTERVAL = "Wilson score interval"
+
+
+@dataclass(frozen=True)
+class PairedResult:
+    """Paired statistics of B against A on one set of shared episodes."""
+
+    table: PairedTable
+    ci_a: tuple[float, float]
+    ci_b: tuple[float, float]
+    delta_ci: tuple[float, float]
+    p_value: float  # two-sided exact McNemar
+    p_worse: float  # one-sided: B worse than A
+    p_better: float  # one-sided: B better than A
+
+    @classmethod
+    def of(cls, table: PairedTable) -> "PairedResult":
+        return cls(
+            table=table,
+            ci_a=wilson_interval(table.successes_a, table.n),
+            ci_b=wilson_interval(table.successes_b, table.n),
+            delta_ci=paired_difference_interval(table),
+            p_value=mcnemar_exact(table.a_only, table.b_only),
+            p_worse=mcnemar_exact_greater(table.a_only, table.b_only),
+            p_better=mcnemar_exact_greater(table.b_only, table.a_only),
+        )
+
+    @property
+    def rate_a(self) -> float | None:
+        return self.table.successes_a / self.table.n if self.table.n else None
+
+    @property
+    def rate_b(self) -> float | None:
+        return self.table.successes_b / self.table.n if self.table.n else None
+
+    def to_dict(self) -> dict[str, Any]:
+        t = self.table
+        return {
+            "episodes": t.n, "successes_a": t.successes_a, "successes_b": t.successes_b,
+            "rate_a": self.rate_a, "rate_b": self.rate_b, "ci95_a": list(self.ci_a), "ci95_b": list(self.ci_b),
+            "delta": t.delta, "delta_ci95": list(self.delta_ci),
+            "both": t.both, "b": t.a_only, "c": t.b_only, "neither": t.neither,
+            "p_mcnemar": self.p_value, "p_worse": self.p_worse, "p_better": self.p_better,
+        }
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """What a report shows about one run: its configuration, hashes and fingerprint."""
+
+    run: str
+    suite_name: str
+    benchmark: str
+    model: str
+    kind: str
+    checkpoint: str | None
+    ivra: dict[str, Any]
+    max_steps: int
+    spec_hash: str
+    policy_hash: str
+    protocol_hash: str
+    fingerprint: dict[str, Any]
+    started_at: float
+    ended_at: float | None
+    episodes: int
+    errors: int
+
+    @classmethod
+    def of(cls, row: RunRow, episodes: list[EpisodeRow]) -> "RunInfo":
+        spec, policy = row.spec, row.spec["policy"]
+        return cls(
+            run=row.run, suite_name=spec["suite_name"], benchmark=spec["suite"], model=policy["model"],
+            kind=policy["kind"], checkpoint=policy.get("checkpoint"), ivra=policy["ivra"], max_steps=spec["max_steps"],
+            spec_hash=row.spec_hash, policy_hash=row.policy_hash, protocol_hash=row.protocol_hash,
+            fingerprint=row.fingerprint, started_at=row.started_at, ended_at=row.ended_at,
+            episodes=len(episodes), errors=sum(e.error is not None for e in episodes),
+        )
+
+    @property
+    def ivra_enabled(self) -> bool:
+        return bool(self.ivra.get("enabled"))
+
+    @property
+    def policy_text(self) -> str:
+        """E.g. ``openvla`` or ``openvla + IVRA (layers 20, P0, lambda 0.3, dino:-2, clip)``."""
+        if not self.ivra_enabled:
+            return self.model
+        v = self.ivra
+        parts = [f"layers {','.join(str(x) for x in v.get('layers', []))}", str(v.get("position")),
+                 f"lambda {v.get('lam')}"]
+        if v.get("source"):
+            parts.append(str(v["source"]))
+        parts.append("clip" if v.get("clip_negative") else "no clip")
+        return f"{self.model} + IVRA ({', '.join(parts)})"
+
+    @property
+    def published(self) -> float | None:
+        return published_rate(self.kind, self.ivra_enabled, self.benchmark)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "run": self.run, "suite_name": self.suite_name, "suite": self.benchmark, "model": self.model,
+            "kind": self.kind, "checkpoint": self.checkpoint, "ivra": self.ivra, "policy": self.policy_text,
+            "max_steps": self.max_steps, "spec_hash": self.spec_hash, "policy_hash": self.policy_hash,
+            "protocol_hash": self.protocol_hash, "fingerprint": self.fingerprint, "started_at": self.started_at,
+            "ended_at": self.ended_at, "episodes": self.episodes, "errors": self.errors,
+            "published_success": self.published,
+        }
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    suite: str  # benchmark name
+    task_id: int
+    result: PairedResult
+    videos: list[tuple[int, str | None, str | None]] = field(default_factory=list)  # (trial, video A, video B)
+
+
+@dataclass(frozen=True)
+class PairComparison:
+    """One pair of runs (one suite): per-task and pooled paired statistics, and drift."""
+
+    a: RunInfo
+    b: RunInfo
+    tasks: list[TaskResult]
+    pooled: PairedResult
+    only_a: int  # episodes stored for A but not for B (left out)
+    only_b: int
+    fingerprint_changes: list[FieldChange]
+    frame_mismatches: list[EpisodeKey]
+
+    @property
+    def suite_name(self) -> str:
+        return self.a.suite_name
+
+    def warnings(self, label_a: str, label_b: str) -> list[str]:
+        return drift_warnings(f"{label_b} ({self.b.run})", f"{label_a} ({self.a.run})", self.fingerprint_changes,
+                              self.frame_mismatches, self.pooled.table.n)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "suite_name": self.suite_name, "run_a": self.a.run, "run_b": self.b.run,
+            "pooled": self.pooled.to_dict(), "episodes_only_in_a": self.only_a, "episodes_only_in_b": self.only_b,
+            "published_a": self.a.published, "published_b": self.b.published,
+            "fingerprint_changes": [{"field": c.field, "a": c.before, "b": c.after} for c in self.fingerprint_changes],
+            "first_frame_mismatches": [[k.suite, k.task_id, k.trial] for k in self.frame_mismatches],
+            "tasks": [{"suite": t.suite, "task_id": t.task_id, **t.result.to_dict(),
+                       "videos": [{"trial": i, "a": va, "b": vb} for i, va, vb in t.videos]} for t in self.tasks],
+        }
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Pairs of runs (typically one per suite) of policy A against policy B, and their pooled result."""
+
+    label_a: str
+    label_b: str
+    pairs: list[PairComparison]
+    overall: PairedResult
+
+    def warnings(self) -> list[str]:
+        return [w for p in self.pairs for w in p.warnings(self.label_a, self.label_b)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "label_a": self.label_a, "label_b": self.label_b,
+            "tests": {"rate_interval": RATE_INTERVAL, "delta_interval": DELTA_INTERVAL, "paired_test": PAIRED_TEST},
+            "overall": self.overall.to_dict(), "suites": [p.to_dict() for p in self.pairs],
+            "runs": {r.run: r.to_dict() for p in self.pairs for r in (p.a, p.b)},
+        }
+
+
+def _protocol_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    out = []
+    for name in ("suite", "max_steps", "seed"):
+        if a.get(name) != b.get(name):
+            out.append(f"{name} {a.get(name)} vs {b.get(name)}")
+    pa, pb = a.get("protocol") or {}, b.get("protocol") or {}
+    out += [f"protocol {k} {pa.get(k)} vs {pb.get(k)}" for k in sorted(set(pa) | set(pb)) if pa.get(k) != pb.get(k)]
+    return out
+
+
+def check_pair(a: RunRow, b: RunRow) -> None:
+    """Refuse (UserError) a pair that is not a valid paired comparison."""
+    if a.run == b.run:
+        raise UserError(f"cannot compare run {a.run!r} with itself")
+    if a.protocol_hash != b.protocol_hash:
+        diffs = _protocol_differences(a.spec, b.spec) or ["the protocol hash"]
+        raise UserError(f"runs {a.run!r} and {b.run!r} differ in more than the policy configuration: "
+                        f"{'; '.join(diffs)}")
+
+
+def compare_runs(store: Store, run_a: str, run_b: str) -> PairComparison:
+    """Pair two stored runs on their shared episode keys (refusing invalid pairs)."""
+    row_a, row_b = store.get_run(run_a), store.get_run(run_b)
+    check_pair(row_a, row_b)
+    eps_a, eps_b = store.episodes(run_a), store.episodes(run_b)
+    by_a = {e.key: e for e in eps_a}
+    by_b = {e.key: e for e in eps_b}
+    shared = sorted(by_a.keys() & by_b.keys())
+    if not shared:
+        raise UserError(f"runs {run_a!r} ({len(by_a)} episodes) and {run_b!r} ({len(by_b)} episodes) "
+                        "share no episode keys")
+    per_task: dict[tuple[str, int], list[EpisodeKey]] = defaultdict(list)
+    for key in shared:
+        per_task[(key.suite, key.task_id)].append(key)
+    tasks = []
+    for (suite, task_id), keys in sorted(per_task.items()):
+        table = PairedTable.from_outcomes((by_a[k].success, by_b[k].success) for k in keys)
+        videos = [(k.trial, by_a[k].video_path, by_b[k].video_path) for k in keys
+                  if by_a[k].video_path or by_b[k].video_path]
+        tasks.append(TaskResult(suite, task_id, PairedResult.of(table), videos))
+    pooled = sum((t.result.table for t in tasks), PairedTable(0, 0, 0, 0))
+    return PairComparison(
+        a=RunInfo.of(row_a, eps_a), b=RunInfo.of(row_b, eps_b), tasks=tasks, pooled=PairedResult.of(pooled),
+        only_a=len(by_a) - len(shared), only_b=len(by_b) - len(shared),
+        fingerprint_changes=fingerprint_changes(row_a.fingerprint, row_b.fingerprint),
+        frame_mismatches=frame_mismatches([by_a[k] for k in shared], [by_b[k] for k in shared]),
+    )
+
+
+def side_labels(pairs: list[PairComparison]) -> tuple[str, str]:
+    """Names for the two sides: the policy descriptions when they tell the sides apart, else A and B."""
+    a = {p.a.policy_text for p in pairs}
+    b = {p.b.policy_text for p in pairs}
+    if len(a) == 1 and len(b) == 1 and a != b:
+        return a.pop(), b.pop()
+    return "A", "B"
+
+
+def compare(store: Store, pairs: list[tuple[str, str]], labels: tuple[str, str] | None = None) -> Comparison:
+    """Compare several run pairs (e.g. one per suite) and pool them."""
+    if not pairs:
+        raise UserError("nothing to compare")
+    results = [compare_runs(store, a, b) for a, b in pairs]
+    overall = sum((p.pooled.table for p in results), PairedTable(0, 0, 0, 0))
+    label_a, label_b = labels or side_labels(results)
+    return Comparison(label_a, label_b, results, PairedResult.of(overall))

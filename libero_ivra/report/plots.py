@@ -1,0 +1,105 @@
+"""Report figures (matplotlib, Agg), returned as PNG data URIs to embed in a single HTML page."""
+
+from __future__ import annotations
+
+import base64
+import io
+from dataclasses import dataclass
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402 - after choosing the backend
+
+from libero_ivra.report.history import Series  # noqa: E402
+from libero_ivra.report.published import PUBLISHED_NOTE  # noqa: E402
+
+COLOR_A, COLOR_B = "#7f8c9a", "#d9622b"
+
+
+@dataclass(frozen=True)
+class SuccessGroup:
+    """One group of bars: A and B success (fractions) with their intervals, and published percent."""
+
+    name: str
+    rate_a: float
+    ci_a: tuple[float, float]
+    rate_b: float
+    ci_b: tuple[float, float]
+    published_a: float | None = None
+    published_b: float | None = None
+
+
+def _data_uri(fig: plt.Figure) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _whiskers(rate: float, ci: tuple[float, float]) -> tuple[list[float], list[float]]:
+    return [100 * (rate - ci[0])], [100 * (ci[1] - rate)]
+
+
+def success_plot(groups: list[SuccessGroup], label_a: str, label_b: str, title: str) -> str:
+    """Grouped bars of A and B success per group with Wilson 95% whiskers; published values as markers."""
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.5 * len(groups) + 2), 3.6))
+    width = 0.36
+    published_shown = False
+    for i, g in enumerate(groups):
+        lo, hi = _whiskers(g.rate_a, g.ci_a)
+        ax.bar(i - width / 2, 100 * g.rate_a, width, color=COLOR_A, yerr=[lo, hi], capsize=4,
+               label=label_a if i == 0 else None)
+        lo, hi = _whiskers(g.rate_b, g.ci_b)
+        ax.bar(i + width / 2, 100 * g.rate_b, width, color=COLOR_B, yerr=[lo, hi], capsize=4,
+               label=label_b if i == 0 else None)
+        for x, pub in ((i - width / 2, g.published_a), (i + width / 2, g.published_b)):
+            if pub is not None:
+                ax.plot(x, pub, marker="D", color="black", markerfacecolor="white", linestyle="none",
+                        label=None if published_shown else PUBLISHED_NOTE)
+                published_shown = True
+    ax.set_xticks(range(len(groups)), [g.name for g in groups])
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3)
+    return _data_uri(fig)
+
+
+def delta_plot(items: list[tuple[str, float, tuple[float, float]]], label_a: str, label_b: str) -> str:
+    """Horizontal bars of ``B - A`` per task (points), in the given order, with paired 95% whiskers."""
+    fig, ax = plt.subplots(figsize=(6.5, max(1.6, 0.32 * len(items) + 1.0)))
+    ys = list(range(len(items)))[::-1]
+    for y, (_, d, (lo, hi)) in zip(ys, items):
+        ax.barh(y, 100 * d, color=COLOR_B if d > 0 else COLOR_A if d < 0 else "#bbbbbb",
+                xerr=[[100 * (d - lo)], [100 * (hi - d)]], capsize=3, height=0.6)
+    ax.axvline(0, color="black", linewidth=0.8)
+    ax.set_yticks(ys, [name for name, _, _ in items], fontsize=8)
+    ax.set_xlim(-105, 105)
+    ax.set_xlabel(f"success of {label_b} minus {label_a} (points)", fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+    return _data_uri(fig)
+
+
+def history_plot(nights: list[str], series: list[Series]) -> str:
+    """Success per configuration and night with Wilson 95% whiskers; accepted baselines ringed."""
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(nights) + 3), 4))
+    offset = 0.25 / max(1, len(series))
+    for k, s in enumerate(series):
+        xs = [p.night + (k - (len(series) - 1) / 2) * offset for p in s.points]
+        ys = [100 * p.rate for p in s.points]
+        err = [[100 * (p.rate - p.ci[0]) for p in s.points], [100 * (p.ci[1] - p.rate) for p in s.points]]
+        line = ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=s.label)
+        base = [(x, y) for x, y, p in zip(xs, ys, s.points) if p.baseline]
+        if base:
+            ax.plot(*zip(*base), marker="o", markersize=13, markerfacecolor="none", linestyle="none",
+                    color=line[0].get_color())
+    ax.set_xticks(range(len(nights)), nights, rotation=30, ha="right", fontsize=8)
+    ax.set_xlim(-0.5, len(nights) - 0.5)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.set_title("success per configuration across nights (ringed: accepted baseline)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _data_uri(fig)

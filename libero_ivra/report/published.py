@@ -1,0 +1,28 @@
+"""Published LIBERO success rates (percent) for reference columns: published, not measured here.
+
+They are full-protocol numbers (all tasks, 50 trials per task, standard step limits) from the
+OpenVLA and FLOWER papers and the IVRA paper; a run on fewer tasks, trials or steps is not
+comparable to them.
+"""
+
+from __future__ import annotations
+
+PUBLISHED_NOTE = "published, not measured here"
+
+_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+_TABLE: dict[tuple[str, bool], tuple[float, ...]] = {
+    ("openvla", False): (84.7, 88.4, 79.2, 53.7),
+    ("openvla", True): (85.5, 89.6, 81.2, 54.2),
+    ("flower", False): (97.2, 99.3, 96.9, 94.5, 93.4),
+    ("flower", True): (97.3, 99.9, 97.6, 94.9, 96.0),
+}
+
+
+def published_rate(model_kind: str, ivra: bool, benchmark: str) -> float | None:
+    """The published success rate in percent, or None when there is none for this combination."""
+    values = _TABLE.get((model_kind, ivra))
+    if values is None or benchmark not in _SUITES:
+        return None
+    index = _SUITES.index(benchmark)
+    return values[index] if index < len(values) else None

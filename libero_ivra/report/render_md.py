@@ -1,0 +1,99 @@
+"""Markdown reports: a paired comparison and a nightly regression report."""
+
+from __future__ import annotations
+
+from libero_ivra.report import fmt
+from libero_ivra.report.compare import DELTA_INTERVAL, PAIRED_TEST, RATE_INTERVAL, Comparison, PairComparison
+from libero_ivra.report.published import PUBLISHED_NOTE
+from libero_ivra.report.verdict import NightlyReport
+
+
+def _table(headers: list[str], rows: list[list[str]]) -> list[str]:
+    def line(cells: list[str]) -> str:
+        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+
+    return [line(headers), "|" + "|".join("---" for _ in headers) + "|", *(line(r) for r in rows), ""]
+
+
+def _warnings(lines: list[str]) -> list[str]:
+    return [f"> **WARNING** {w}" for w in lines] + ([""] if lines else [])
+
+
+def _method(label_a: str, label_b: str) -> list[str]:
+    return [
+        f"A = {label_a}, B = {label_b}, paired on identical episode keys (same initial state and seed).",
+        f"Success intervals: {RATE_INTERVAL}, 95%. Delta = B - A in percentage points; its interval: "
+        f"{DELTA_INTERVAL}, 95%. b = episodes A solved and B failed, c = the reverse. Test: {PAIRED_TEST}.",
+        "",
+    ]
+
+
+def _summary(comparison: Comparison) -> list[str]:
+    rows = [[p.suite_name, *fmt.result_cells(p.pooled), fmt.published(p.a.published), fmt.published(p.b.published)]
+            for p in comparison.pairs]
+    if len(comparison.pairs) > 1:
+        rows.append(["all suites", *fmt.result_cells(comparison.overall), "", ""])
+    headers = ["suite", *fmt.RESULT_HEADERS, f"A {PUBLISHED_NOTE}", f"B {PUBLISHED_NOTE}"]
+    return _table(headers, rows)
+
+
+def _tasks(pair: PairComparison, heading: str) -> list[str]:
+    rows = [[str(t.task_id), *fmt.result_cells(t.result)] for t in fmt.sorted_tasks(pair)]
+    out = [f"{heading} {pair.suite_name}: per task, by delta", ""]
+    out += _table(["task", *fmt.RESULT_HEADERS], rows)
+    if pair.only_a or pair.only_b:
+        out += [f"Left out (not in both runs): {pair.only_a} episodes of A, {pair.only_b} of B.", ""]
+    return out
+
+
+def _runs(pair: PairComparison, label_a: str, label_b: str) -> list[str]:
+    a, b = fmt.run_rows(pair.a), fmt.run_rows(pair.b)
+    return _table(["", f"A: {label_a}", f"B: {label_b}"], [[n, va, vb] for (n, va), (_, vb) in zip(a, b)])
+
+
+def comparison_body(c: Comparison, heading: str = "##") -> list[str]:
+    out = _method(c.label_a, c.label_b) + [f"{heading} Per suite", ""] + _summary(c)
+    for pair in c.pairs:
+        out += _tasks(pair, heading + "#")
+    out += [f"{heading} Runs", ""]
+    for pair in c.pairs:
+        out += [f"{heading}# {pair.suite_name}", ""] + _runs(pair, c.label_a, c.label_b)
+    return out
+
+
+def comparison_markdown(c: Comparison) -> str:
+    out = [f"# Paired comparison: {c.label_a} vs {c.label_b}", ""] + _warnings(c.warnings()) + comparison_body(c)
+    return "\n".join(out)
+
+
+def nightly_markdown(r: NightlyReport) -> str:
+    counts = {s: sum(c.verdict.status == s for c in r.checks) for s in ("regressed", "improved", "unchanged")}
+    out = [f"# Nightly regression report: {r.night}", ""] + _warnings(r.warnings())
+    out += [f"**{counts['regressed']} regressed, {counts['improved']} improved, {counts['unchanged']} unchanged** "
+            f"of {len(r.checks)} configurations (exit code {r.exit_code}). Store: `{r.store}`.", "",
+            f"Each configuration is compared with its accepted baseline on the shared episodes. Regression: "
+            f"{r.thresholds.describe()}. Unchanged rows show the 95% interval of the difference "
+            f"({DELTA_INTERVAL}).", "", "History: [history.html](history.html)", "", "## Verdicts", ""]
+    rows = []
+    for c in r.checks:
+        if c.comparison is None:
+            rows.append([c.label, "-", c.run, "-", "-", "-", "-", "-", "-", c.verdict.text])
+            continue
+        p = c.comparison.pooled
+        rows.append([c.label, c.baseline or "-", c.run, f"{fmt.pct(p.rate_a)} ({p.table.successes_a}/{p.table.n})",
+                     f"{fmt.pct(p.rate_b)} ({p.table.successes_b}/{p.table.n})", fmt.pts(p.table.delta),
+                     str(p.table.a_only), str(p.table.b_only), fmt.pvalue(p.p_worse), c.verdict.text])
+    out += _table(["configuration", "baseline run", "tonight's run", "baseline", "tonight", "delta (pts)", "b", "c",
+                   "one-sided p (worse)", "verdict"], rows)
+    for comparison in r.ivra_effect:
+        out += [f"## IVRA effect tonight: {comparison.label_a} vs {comparison.label_b}", ""]
+        out += comparison_body(comparison, heading="###")
+    details = [c for c in r.checks if c.comparison is not None]
+    if details:
+        out += ["## Per task against the baseline (A = baseline, B = tonight)", ""]
+        for c in details:
+            out += [f"### {c.label}", ""] + _table(
+                ["task", *fmt.RESULT_HEADERS],
+                [[str(t.task_id), *fmt.result_cells(t.result)] for t in fmt.sorted_tasks(c.comparison)])
+            out += _runs(c.comparison, "baseline", "tonight")
+    return "\n".join(out)

@@ -1,0 +1,112 @@
+"""Nightly verdicts: each configuration's run against its accepted baseline.
+
+A configuration regresses when the one-sided exact McNemar test of "tonight is worse than
+the baseline" on the shared episodes has p < alpha *and* the success rate dropped by at
+least the minimum effect; it improves under the mirror condition; otherwise it is
+unchanged and the row shows the paired 95% interval of the difference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from libero_ivra.errors import UserError
+from libero_ivra.report.compare import Comparison, PairComparison, PairedResult
+
+REGRESSED, IMPROVED, UNCHANGED, NO_BASELINE, NOT_COMPARABLE = (
+    "regressed", "improved", "unchanged", "no baseline", "not comparable")
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    alpha: float = 0.05  # one-sided significance level
+    min_effect: float = 5.0  # minimum change of the success rate, in percentage points
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise UserError(f"alpha must lie strictly between 0 and 1, got {self.alpha}")
+        if self.min_effect < 0:
+            raise UserError(f"the minimum effect must not be negative, got {self.min_effect}")
+
+    def describe(self) -> str:
+        return (f"one-sided exact McNemar test at alpha = {self.alpha:g} on the paired episodes, "
+                f"and a change of at least {self.min_effect:g} percentage points")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    status: str
+    text: str  # e.g. "unchanged (CI -4.1 to +3.0 pts)"
+
+
+def _pts(x: float) -> str:
+    return f"{100 * x:+.1f}"
+
+
+def judge(result: PairedResult, thresholds: Thresholds) -> Verdict:
+    """The verdict for one configuration: B is tonight's run, A its baseline."""
+    delta = 100 * result.table.delta
+    low, high = result.delta_ci
+    if result.p_worse < thresholds.alpha and -delta >= thresholds.min_effect:
+        return Verdict(REGRESSED, f"regressed ({delta:+.1f} pts, one-sided p = {result.p_worse:.4f})")
+    if result.p_better < thresholds.alpha and delta >= thresholds.min_effect:
+        return Verdict(IMPROVED, f"improved ({delta:+.1f} pts, one-sided p = {result.p_better:.4f})")
+    return Verdict(UNCHANGED, f"unchanged (CI {_pts(low)} to {_pts(high)} pts)")
+
+
+@dataclass(frozen=True)
+class ConfigCheck:
+    """One configuration of the night: tonight's run, its baseline and the verdict."""
+
+    label: str  # e.g. "goal openvla+IVRA"
+    run: str
+    baseline: str | None
+    comparison: PairComparison | None
+    verdict: Verdict
+
+    def warnings(self) -> list[str]:
+        if self.comparison is None:
+            return []
+        return [f"{self.label}: {w}" for w in self.comparison.warnings("baseline", "tonight")]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "label": self.label, "run": self.run, "baseline": self.baseline, "status": self.verdict.status,
+            "verdict": self.verdict.text, "comparison": self.comparison.to_dict() if self.comparison else None,
+        }
+
+
+@dataclass(frozen=True)
+class NightlyReport:
+    night: str  # when the night started, e.g. "2025-06-01 02:00"
+    store: str  # the nightly store folder
+    thresholds: Thresholds
+    fail_on_drift: bool
+    checks: list[ConfigCheck]
+    ivra_effect: list[Comparison]  # tonight's IVRA off vs on, one comparison per model
+
+    def warnings(self) -> list[str]:
+        """Drift warnings first (they explain everything below), then missing baselines."""
+        drift = [w for c in self.checks for w in c.warnings()]
+        missing = [f"{c.label}: {c.verdict.text}" for c in self.checks if c.verdict.status in (NO_BASELINE, NOT_COMPARABLE)]
+        return drift + missing
+
+    @property
+    def drifted(self) -> bool:
+        return any(c.warnings() for c in self.checks)
+
+    @property
+    def exit_code(self) -> int:
+        """1 when a configuration regressed (or drifted, with fail_on_drift), else 0."""
+        if any(c.verdict.status == REGRESSED for c in self.checks):
+            return 1
+        return 1 if self.fail_on_drift and self.drifted else 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "night": self.night, "store": self.store, "alpha": self.thresholds.alpha,
+            "min_effect_pts": self.thresholds.min_effect, "test": self.thresholds.describe(),
+            "fail_on_drift": self.fail_on_drift, "exit_code": self.exit_code, "warnings": self.warnings(),
+            "checks": [c.to_dict() for c in self.checks], "ivra_effect": [c.to_dict() for c in self.ivra_effect],
+        }

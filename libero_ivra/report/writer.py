@@ -1,0 +1,103 @@
+"""Report folders: ``report.md``, ``report.json`` and ``report.html`` (plus ``history.html`` for nightly).
+
+``report.json`` records where its figures come from (the store and the run pairs), so
+:func:`rerender` can rebuild the folder from the stored episodes at any time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+from libero_ivra.errors import UserError
+from libero_ivra.report.compare import Comparison, compare
+from libero_ivra.report.history import history
+from libero_ivra.report.nightly import build_report
+from libero_ivra.report.render_html import VideoLink, comparison_html, history_html, nightly_html
+from libero_ivra.report.render_md import comparison_markdown, nightly_markdown
+from libero_ivra.report.verdict import NightlyReport, Thresholds
+from libero_ivra.run.runner import STORE_NAME
+from libero_ivra.store import Store
+
+REPORT_FILES = ("report.md", "report.json", "report.html")
+
+
+def _video_link(store_dir: Path, report_dir: Path) -> VideoLink:
+    """Videos stored relative to the store's folder (or absolute), linked relative to the report."""
+    def link(path: str) -> str:
+        p = Path(path)
+        target = p if p.is_absolute() else store_dir / p
+        return quote(Path(os.path.relpath(target.resolve(), report_dir.resolve())).as_posix())
+    return link
+
+
+def _write(report_dir: Path, files: dict[str, str]) -> None:
+    try:
+        report_dir.mkdir(parents=True, exist_ok=True)
+        for name, text in files.items():
+            tmp = report_dir / f".{name}.tmp"
+            tmp.write_text(text, encoding="utf-8")
+            os.replace(tmp, report_dir / name)
+    except OSError as e:
+        raise UserError(f"cannot write the report to {report_dir}: {e.strerror}") from None
+
+
+def _json(kind: str, source: dict[str, Any], body: dict[str, Any], warnings: list[str]) -> str:
+    doc = {"kind": kind, "generated_at": time.time(), "source": source, "warnings": warnings, **body}
+    return json.dumps(doc, indent=2, sort_keys=False) + "\n"
+
+
+def write_comparison(report_dir: Path, store_path: Path, comparison: Comparison) -> Path:
+    """Write the three report files of a paired comparison; returns the HTML path."""
+    source = {"store": str(store_path.resolve()), "pairs": [[p.a.run, p.b.run] for p in comparison.pairs],
+              "labels": [comparison.label_a, comparison.label_b]}
+    link = _video_link(store_path.parent, report_dir)
+    _write(report_dir, {
+        "report.md": comparison_markdown(comparison),
+        "report.json": _json("compare", source, comparison.to_dict(), comparison.warnings()),
+        "report.html": comparison_html(comparison, link),
+    })
+    return report_dir / "report.html"
+
+
+def write_nightly(report_dir: Path, report: NightlyReport) -> Path:
+    """Write the nightly report files and the history page; returns the HTML path."""
+    store_dir = Path(report.store)
+    source = {"store": report.store, "night": report.night, "checks": [[c.run, c.baseline] for c in report.checks],
+              "alpha": report.thresholds.alpha, "min_effect": report.thresholds.min_effect,
+              "fail_on_drift": report.fail_on_drift}
+    with Store.open(store_dir / STORE_NAME) as store:
+        nights, series = history(store)
+    _write(report_dir, {
+        "report.md": nightly_markdown(report),
+        "report.json": _json("nightly", source, report.to_dict(), report.warnings()),
+        "report.html": nightly_html(report, _video_link(store_dir, report_dir)),
+        "history.html": history_html(nights, series, report.store),
+    })
+    return report_dir / "report.html"
+
+
+def rerender(report_dir: Path) -> Path:
+    """Rebuild a report folder from the runs its ``report.json`` names; returns the HTML path."""
+    path = report_dir / "report.json"
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        kind, source = doc["kind"], doc["source"]
+    except FileNotFoundError:
+        raise UserError(f"no report.json in {report_dir}") from None
+    except (ValueError, KeyError, TypeError):
+        raise UserError(f"{path} is not a libero-ivra report") from None
+    if kind == "compare":
+        store_path = Path(source["store"])
+        with Store.open(store_path) as store:
+            comparison = compare(store, [tuple(p) for p in source["pairs"]], tuple(source["labels"]))
+        return write_comparison(report_dir, store_path, comparison)
+    if kind == "nightly":
+        report = build_report(Path(source["store"]), source["night"], [tuple(c) for c in source["checks"]],
+                              Thresholds(source["alpha"], source["min_effect"]), source["fail_on_drift"])
+        return write_nightly(report_dir, report)
+    raise UserError(f"{path} has unknown report kind {kind!r}")

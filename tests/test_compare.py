@@ -1,0 +1,136 @@
+"""Paired comparison of stored runs: statistics, refusals, drift warnings and report files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from test_compare_stores import add_run, fingerprint, open_store, spec
+
+from libero_ivra.cli import main
+from libero_ivra.errors import UserError
+from libero_ivra.report.compare import compare, compare_runs
+from libero_ivra.report.writer import REPORT_FILES, rerender, write_comparison
+from libero_ivra.run.runner import STORE_NAME
+from libero_ivra.stats import mcnemar_exact
+
+
+def _planted(tmp_path):
+    """Task 0: A solves trials 0-7, B solves 0-5 and 8-9 (b=2, c=2); task 1: A solves 0-1, B solves 0-9 (c=8)."""
+    store = open_store(tmp_path)
+    a = add_run(store, spec(), lambda k: k.trial < 8 if k.task_id == 0 else k.trial < 2)
+    b = add_run(store, spec(ivra=True), lambda k: (k.trial < 6 or k.trial >= 8) if k.task_id == 0 else True)
+    return store, a, b
+
+
+def test_per_task_and_pooled_paired_statistics(tmp_path):
+    store, a, b = _planted(tmp_path)
+    pair = compare_runs(store, a, b)
+    t0, t1 = pair.tasks
+    assert (t0.result.table.a_only, t0.result.table.b_only) == (2, 2)
+    assert (t1.result.table.a_only, t1.result.table.b_only) == (0, 8)
+    assert t1.result.table.delta == pytest.approx(0.8)
+    assert t1.result.p_value == pytest.approx(mcnemar_exact(0, 8))
+    pooled = pair.pooled
+    assert (pooled.table.n, pooled.table.successes_a, pooled.table.successes_b) == (20, 10, 18)
+    assert (pooled.table.a_only, pooled.table.b_only) == (2, 10)
+    assert round(pooled.p_value, 4) == 0.0386  # the pooled discordant pairs 2 vs 10
+    low, high = pooled.delta_ci
+    assert low < 0.4 < high and low > 0
+    assert pair.warnings("A", "B") == []
+
+
+def test_overall_pools_suites(tmp_path):
+    store = open_store(tmp_path)
+    pairs = []
+    for suite in ("goal", "spatial"):
+        pairs.append((add_run(store, spec(suite=suite), lambda k: k.trial < 5),
+                      add_run(store, spec(suite=suite, ivra=True), lambda k: k.trial < 7)))
+    c = compare(store, pairs)
+    assert [p.suite_name for p in c.pairs] == ["goal", "spatial"]
+    assert (c.overall.table.n, c.overall.table.b_only, c.overall.table.a_only) == (40, 8, 0)
+    assert c.label_a == "random" and c.label_b.startswith("random + IVRA")
+
+
+def test_refuses_runs_with_different_protocol(tmp_path):
+    store = open_store(tmp_path)
+    a = add_run(store, spec(max_steps=20), lambda k: True)
+    b = add_run(store, spec(max_steps=30, ivra=True), lambda k: True)
+    with pytest.raises(UserError, match="differ in more than the policy configuration: max_steps 20 vs 30"):
+        compare_runs(store, a, b)
+    c = add_run(store, spec(suite="spatial", ivra=True), lambda k: True)
+    with pytest.raises(UserError, match="suite libero_goal vs libero_spatial"):
+        compare_runs(store, a, c)
+
+
+def test_refuses_runs_without_shared_keys(tmp_path):
+    store = open_store(tmp_path)
+    a = add_run(store, spec(tasks=(0,)), lambda k: True)
+    b = add_run(store, spec(tasks=(1,), ivra=True), lambda k: True)
+    with pytest.raises(UserError, match="share no episode keys"):
+        compare_runs(store, a, b)
+    with pytest.raises(UserError, match="with itself"):
+        compare_runs(store, a, a)
+
+
+def test_partial_overlap_compares_shared_keys_only(tmp_path):
+    store = open_store(tmp_path)
+    a = add_run(store, spec(trials=10), lambda k: True)
+    b = add_run(store, spec(trials=4, ivra=True), lambda k: False)
+    pair = compare_runs(store, a, b)
+    assert (pair.pooled.table.n, pair.only_a, pair.only_b) == (8, 12, 0)
+
+
+def test_drift_warnings_for_fingerprint_and_first_frames(tmp_path):
+    store = open_store(tmp_path)
+    a = add_run(store, spec(), lambda k: True)
+    b = add_run(store, spec(ivra=True), lambda k: True, fp=fingerprint(mujoco="3.3.3"),
+                frame=lambda k: "other" if k.trial == 3 else f"frame-{k.task_id}-{k.trial}")
+    c = compare(store, [(a, b)])
+    warnings = c.warnings()
+    assert any("mujoco 3.3.2 -> 3.3.3" in w for w in warnings)
+    assert any("different first frames" in w and "2 of 20" in w for w in warnings)
+    write_comparison(tmp_path / "report", tmp_path / STORE_NAME, c)
+    head = (tmp_path / "report" / "report.md").read_text().splitlines()[:5]
+    assert sum("WARNING" in line for line in head) == 2
+
+
+def test_published_reference_columns(tmp_path):
+    store = open_store(tmp_path)
+    a = add_run(store, spec(model="openvla", checkpoint="org/tiny"), lambda k: True)
+    b = add_run(store, spec(model="openvla", checkpoint="org/tiny", ivra=True), lambda k: True)
+    c = compare(store, [(a, b)])
+    assert (c.pairs[0].a.published, c.pairs[0].b.published) == (79.2, 81.2)
+    write_comparison(tmp_path / "report", tmp_path / STORE_NAME, c)
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "published, not measured here" in md and "79.2%" in md and "81.2%" in md
+
+
+def test_cli_compare_runs_writes_reports_and_rerenders(tmp_path, capsys):
+    store, a, b = _planted(tmp_path)
+    store.close()
+    main(["compare", "--runs", a, b, "--out", str(tmp_path)])
+    for name in REPORT_FILES:
+        assert (tmp_path / "report" / name).is_file()
+    doc = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert doc["kind"] == "compare" and doc["source"]["pairs"] == [[a, b]]
+    assert doc["overall"]["b"] == 2 and doc["overall"]["c"] == 10
+    assert "McNemar" in doc["tests"]["paired_test"] and "Newcombe" in doc["tests"]["delta_interval"]
+    (tmp_path / "report" / "report.html").unlink()
+    rerender(tmp_path / "report")
+    assert (tmp_path / "report" / "report.html").is_file()
+
+
+def test_cli_refusal_is_one_line_exit_2(tmp_path, capsys):
+    store = open_store(tmp_path)
+    a = add_run(store, spec(tasks=(0,)), lambda k: True)
+    b = add_run(store, spec(tasks=(1,), ivra=True), lambda k: True)
+    store.close()
+    with pytest.raises(SystemExit) as exc:
+        main(["compare", "--runs", a, b, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "share no episode keys" in err and len(err.splitlines()) == 1
+    with pytest.raises(SystemExit) as exc:
+        main(["compare", "--out", str(tmp_path)])
+    assert exc.value.code == 2

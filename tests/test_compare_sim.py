@@ -1,0 +1,23 @@
+"""One tiny real A/B through the simulator: compare runs IVRA off and on and writes the report."""
+
+from __future__ import annotations
+
+import json
+
+from libero_ivra.cli import main
+from libero_ivra.run.runner import STORE_NAME
+from libero_ivra.store import Store
+
+
+def test_compare_runs_the_paired_ab_and_reports(tmp_path):
+    main(["compare", "--suite", "goal", "--model", "random", "--tasks", "0", "--trials", "1", "--max-steps", "2",
+          "--out", str(tmp_path)])
+    doc = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert doc["kind"] == "compare" and doc["overall"]["episodes"] == 1
+    assert doc["warnings"] == []  # same environment, and both sides saw the same first frame
+    a, b = doc["source"]["pairs"][0]
+    with Store.open(tmp_path / STORE_NAME) as store:
+        (ea,), (eb,) = store.episodes(a), store.episodes(b)
+        assert store.get_run(a).protocol_hash == store.get_run(b).protocol_hash
+    assert ea.key == eb.key and ea.seed == eb.seed and ea.first_frame_hash and ea.first_frame_hash == eb.first_frame_hash
+    assert (tmp_path / "report" / "report.html").read_text().count("data:image/png;base64,") == 2
