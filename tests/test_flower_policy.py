@@ -159,12 +159,11 @@ def test_ivra_spans_exclude_the_pooled_tokens(checkpoint, tmp_path, size, grid):
     assert starts == {4: [1, 18], 7: [1, 51]}[grid]
     model.configure_ivra(IVRAConfig(enabled=True, layers=(11,), position="output", lam=0.2, source="davit_keys",
                                     clip_negative=False))
-    pixels = model.preprocess(torch.from_numpy(np.stack([[f[c] for c in f] for f in frames(4)])))
-    ids = load_tokenizer(folder).encode(policy_prompt(INSTRUCTIONS[0])).ids
-    ids = torch.tensor([ids, ids])
+    pixels = model.preprocess(torch.from_numpy(np.stack([[f[c] for c in f] for f in frames(4, n=1)])))
+    ids = torch.tensor([load_tokenizer(folder).encode(policy_prompt(INSTRUCTIONS[0])).ids])
     patches = list(range(1, 1 + n)) + list(range(2 + n, 2 + 2 * n))
     assert mixed_positions(model, pixels, ids) == patches
-    # The other source and the paper's clipping also mix exactly the patch tokens.
+    # The stage-output source, with the paper's clipping, mixes exactly the patch tokens too.
     model.configure_ivra(IVRAConfig(enabled=True, layers=(11,), position="output", lam=0.2, source="davit_output"))
     assert mixed_positions(model, pixels, ids) == patches
 

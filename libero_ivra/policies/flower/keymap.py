@@ -17,7 +17,7 @@ naming (tiny.py).
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -174,14 +174,10 @@ def remap(state_dict: Mapping[str, torch.Tensor]) -> Remapped:
     return out
 
 
-def to_released(
-    native: Mapping[str, torch.Tensor], naming: str = "released", *, keep: Callable[[str], bool] | None = None
-) -> dict[str, torch.Tensor]:
+def to_released(native: Mapping[str, torch.Tensor], naming: str = "released") -> dict[str, torch.Tensor]:
     """Write native tensors under released names (the inverse of ``remap``)."""
     out: dict[str, torch.Tensor] = {}
     for key, value in native.items():
-        if keep is not None and not keep(key):
-            continue
         name = released_name(key, naming)
         base = normalise_released(name)
         aliases = [alias for alias, canonical in ALIASES.items() if canonical == base]
@@ -201,13 +197,3 @@ def released_legacy(released: str) -> str:
         released = released.replace(new, old)
     return released
 
-
-def native_shapes(released: Iterable[tuple[str, tuple[int, ...]]]) -> dict[str, tuple[int, ...]]:
-    """Native-named shapes from released (key, shape) pairs, for sizing the model before loading."""
-    shapes: dict[str, tuple[int, ...]] = {}
-    for key, shape in released:
-        key = normalise_released(key)
-        target = native_name(key)
-        if target is not None and not is_ignored(key):
-            shapes[target] = tuple(reversed(shape)) if key in TRANSPOSED else tuple(shape)
-    return shapes
