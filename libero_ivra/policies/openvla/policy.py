@@ -1,0 +1,119 @@
+"""The OpenVLA LIBERO policy: observation pipeline, batched model call, gripper post-processing.
+
+Follows openvla/openvla ``experiments/robot/libero/run_libero_eval.py``: the agentview frame
+(already rotated by the environment layer) goes through the JPEG / Lanczos / center-crop
+pipeline, the processor, greedy decoding and ``normalize_gripper_action`` +
+``invert_gripper_action``. All slots that need an action are decoded in one batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from libero_ivra.errors import UserError
+from libero_ivra.ivra import IVRAConfig
+from libero_ivra.policies.base import Frames, Policy
+from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
+from libero_ivra.policies.openvla.loading import load_config, load_from_folder, resolve_checkpoint
+from libero_ivra.policies.openvla.modeling import OpenVLA
+from libero_ivra.policies.openvla.preprocess import libero_preprocess
+from libero_ivra.policies.openvla.processing import OpenVLAProcessor
+from libero_ivra.protocol import PolicyPreset, Protocol, SuiteProtocol
+
+_MODEL_SETTINGS = ("center_crop",)
+
+
+class OpenVLAPolicy(Policy):
+    """Greedy OpenVLA on the first camera of the protocol; nothing stochastic, so ``reset`` keeps no state."""
+
+    def __init__(
+        self,
+        model: OpenVLA,
+        processor: OpenVLAProcessor,
+        protocol: Protocol,
+        unnorm_key: str,
+        center_crop: bool = True,
+        ivra: IVRAConfig | None = None,
+    ) -> None:
+        self.cameras = tuple(protocol.cameras)
+        self.image_size = protocol.image_size
+        self.model: OpenVLA | None = model
+        self.processor = processor
+        self.center_crop = center_crop
+        self.unnorm_key = resolve_unnorm_key(model.norm_stats, unnorm_key)
+        self._prompts: dict[str, torch.Tensor] = {}
+        model.configure_ivra(ivra)
+
+    def reset(self, slot: int, seed: int) -> None:
+        """Greedy decoding keeps no per-episode state."""
+
+    def _input_ids(self, instruction: str) -> torch.Tensor:
+        if instruction not in self._prompts:
+            self._prompts[instruction] = self.processor.input_ids([instruction])[0]
+        return self._prompts[instruction]
+
+    def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        camera = self.cameras[0]
+        images = [libero_preprocess(f[camera], crop=self.center_crop) for f in frames]
+        pixel_values = self.processor.pixel_values(images)
+        input_ids = [self._input_ids(text) for text in instructions]
+        actions = self.model.predict_action(input_ids, pixel_values, self.unnorm_key)
+        return postprocess_gripper(actions)
+
+    def close(self) -> None:
+        """Detach IVRA and drop the model, returning its GPU memory."""
+        model, self.model = self.model, None
+        if model is not None:
+            model.configure_ivra(None)
+            on_cuda = model.device.type == "cuda"
+            del model
+            if on_cuda:
+                torch.cuda.empty_cache()
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except RuntimeError:
+        raise UserError(f"unknown device {device!r}") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"device {device!r} requested but CUDA is not available")
+    return resolved
+
+
+def build_policy(
+    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str
+) -> OpenVLAPolicy:
+    """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU.
+
+    checkpoint: a local folder or hub id; None takes the preset's checkpoint for the suite.
+    """
+    unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
+    if unknown:
+        raise UserError(f"model preset {preset.name!r}: unknown OpenVLA settings {', '.join(unknown)}")
+    checkpoint = checkpoint or preset.checkpoint_for(suite)
+    if checkpoint is None:
+        raise UserError(
+            f"there is no released OpenVLA checkpoint for {suite.checkpoint_suite}; pass a checkpoint explicitly"
+        )
+    folder, local = resolve_checkpoint(checkpoint)
+    config = load_config(folder, local)
+    unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
+    processor = OpenVLAProcessor.from_pretrained(folder)
+    torch_device = resolve_device(device)
+    dtype = torch.bfloat16 if torch_device.type == "cuda" else torch.float32
+    model = load_from_folder(folder, config, device=torch_device, dtype=dtype, attn_implementation="sdpa")
+    return OpenVLAPolicy(
+        model,
+        processor,
+        preset.protocol,
+        unnorm_key=unnorm_key,
+        center_crop=bool(preset.model.get("center_crop", True)),
+        ivra=ivra,
+    )

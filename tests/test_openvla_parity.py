@@ -1,0 +1,109 @@
+"""Golden parity with the official OpenVLA HF code (tests/fixtures/openvla_tiny, see its README)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from libero_ivra.policies.openvla import OpenVLA
+from libero_ivra.policies.openvla.processing import ImageProcessor
+
+FIXTURE = Path(__file__).parent / "fixtures" / "openvla_tiny"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small CPU models run fastest on one thread (and do not thrash a shared machine)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    """The fixture checkpoint unchanged, with fixture_meta.json's timm sizes merged into config.json."""
+    folder = tmp_path_factory.mktemp("openvla_golden")
+    for name in ("config.json", "model.safetensors", "dataset_statistics.json", "generation_config.json"):
+        shutil.copy(FIXTURE / name, folder / name)
+    config = json.loads((FIXTURE / "config.json").read_text())
+    config["timm_overrides"] = json.loads((FIXTURE / "fixture_meta.json").read_text())["timm_overrides"]
+    (folder / "config.json").write_text(json.dumps(config))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def model(checkpoint) -> OpenVLA:
+    return OpenVLA.from_pretrained(checkpoint)
+
+
+@pytest.fixture(scope="module")
+def inputs() -> dict[str, np.ndarray]:
+    return dict(np.load(FIXTURE / "inputs.npz"))
+
+
+@pytest.fixture(scope="module")
+def expected() -> dict[str, np.ndarray]:
+    return dict(np.load(FIXTURE / "expected.npz"))
+
+
+def test_config_defaults_are_transformers_4_40_1(model):
+    text = model.language_model.config
+    assert text.rms_norm_eps == 1e-6
+    assert text.max_position_embeddings == 2048
+    assert text.rope_parameters["rope_theta"] == 10000.0
+    assert text.hidden_act == "silu" and not text.attention_bias and not text.tie_word_embeddings
+    assert (text.bos_token_id, text.eos_token_id, text.pad_token_id) == (1, 2, 32000)
+    assert model.config.action_vocab_size == 32000
+    assert model.language_model.lm_head.weight.data_ptr() != model.language_model.model.embed_tokens.weight.data_ptr()
+
+
+def test_tokens_and_actions_match(model, inputs, expected):
+    ids = torch.from_numpy(inputs["input_ids"])[None].repeat(4, 1)  # no empty token: predict appends it
+    pixel_values = torch.from_numpy(inputs["pixel_values"])
+    np.testing.assert_array_equal(model.predict_tokens(ids, pixel_values).numpy(), expected["generated_tokens"])
+    actions = model.predict_action(ids, pixel_values, unnorm_key="libero_goal")
+    np.testing.assert_allclose(actions, expected["actions"], rtol=0, atol=1e-12)
+
+
+def test_vision_and_projector_features_match(model, inputs, expected):
+    with torch.inference_mode():
+        features, _ = model.vision_backbone(torch.from_numpy(inputs["pixel_values"]))
+        projected = model.projector(features)
+    np.testing.assert_allclose(features[:, :4].numpy(), expected["vision_features_first4"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(projected[:, :4].numpy(), expected["projector_features_first4"], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("attn_implementation", ["sdpa", "eager"])
+def test_logits_and_hidden_states_match(checkpoint, inputs, expected, attn_implementation):
+    model = OpenVLA.from_pretrained(checkpoint, attn_implementation=attn_implementation)
+    ids = torch.from_numpy(inputs["input_ids_with_29871"])[None].repeat(4, 1)
+    out = model(ids, torch.from_numpy(inputs["pixel_values"]), output_hidden_states=True, logits_to_keep=1)
+    assert out.hidden_states[0].shape == (4, 278, 64) and out.logits.shape == (4, 1, 32064)
+    np.testing.assert_allclose(out.logits[:, -1].numpy(), expected["last_position_logits"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(
+        out.hidden_states[0][0].numpy(), expected["llm_hidden_states_layer0_input_img0"], rtol=0, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        out.hidden_states[1][0].numpy(), expected["llm_hidden_states_layer1_input_img0"], rtol=0, atol=1e-5
+    )
+
+
+def test_step_action_logits_match(model, inputs, expected):
+    """The cached decode steps see what the reference's steps see (teacher-forced on its tokens)."""
+    tokens = expected["generated_tokens"]
+    ids = np.concatenate([np.tile(inputs["input_ids_with_29871"], (4, 1)), tokens[:, :-1]], axis=1)
+    out = model(torch.from_numpy(ids), torch.from_numpy(inputs["pixel_values"]), logits_to_keep=7)
+    steps = out.logits[:, :, 31744:32000].numpy()
+    np.testing.assert_allclose(steps, expected["step_action_logits"], rtol=0, atol=1e-4)
+
+
+def test_processor_pixel_values_match(inputs):
+    pixel_values = ImageProcessor()(list(inputs["images_uint8"]))
+    assert pixel_values.dtype == torch.float32 and pixel_values.shape == (4, 6, 224, 224)
+    np.testing.assert_allclose(pixel_values.numpy(), inputs["pixel_values"], rtol=0, atol=1e-6)

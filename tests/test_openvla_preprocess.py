@@ -1,0 +1,57 @@
+"""TensorFlow-free LIBERO preprocessing vs TensorFlow 2.22 (tests/fixtures/openvla_preprocess)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from libero_ivra.policies.openvla.preprocess import (
+    center_crop,
+    crop_box,
+    jpeg_round_trip,
+    lanczos_resize,
+    libero_preprocess,
+)
+
+FIXTURE = Path(__file__).parent / "fixtures" / "openvla_preprocess" / "preprocess.npz"
+IMAGES = range(5)  # LIBERO agentview, LIBERO wrist, gradient, noise, checkerboard
+
+
+@pytest.fixture(scope="module")
+def reference() -> dict[str, np.ndarray]:
+    return dict(np.load(FIXTURE))
+
+
+def assert_close_uint8(ours: np.ndarray, theirs: np.ndarray) -> None:
+    """Within one intensity level, on at most 0.1% of the values."""
+    assert ours.dtype == np.uint8 and ours.shape == theirs.shape
+    diff = np.abs(ours.astype(np.int16) - theirs.astype(np.int16))
+    assert diff.max() <= 1
+    assert np.count_nonzero(diff) <= 0.001 * diff.size
+
+
+def test_crop_box_is_the_reference_float32_box(reference):
+    np.testing.assert_array_equal(crop_box(), reference["crop_box"][0])
+
+
+@pytest.mark.parametrize("k", IMAGES)
+def test_jpeg_round_trip(reference, k):
+    np.testing.assert_array_equal(jpeg_round_trip(reference[f"input_{k}"]), reference[f"jpeg_{k}"])
+
+
+@pytest.mark.parametrize("k", IMAGES)
+def test_lanczos_resize(reference, k):
+    assert_close_uint8(lanczos_resize(reference[f"jpeg_{k}"]), reference[f"resized_{k}"])
+
+
+@pytest.mark.parametrize("k", IMAGES)
+def test_center_crop(reference, k):
+    np.testing.assert_array_equal(center_crop(reference[f"resized_{k}"]), reference[f"cropped_{k}"])
+
+
+@pytest.mark.parametrize("k", IMAGES)
+def test_whole_pipeline(reference, k):
+    assert_close_uint8(libero_preprocess(reference[f"input_{k}"], crop=True), reference[f"cropped_{k}"])
+    assert_close_uint8(libero_preprocess(reference[f"input_{k}"], crop=False), reference[f"resized_{k}"])
