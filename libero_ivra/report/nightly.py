@@ -148,8 +148,8 @@ def run_matrix(config: NightlyConfig, execute: Executor) -> list[str]:
 def _check(store: Store, run: str, baseline: str | None, thresholds: Thresholds) -> ConfigCheck:
     label = config_label(store.get_run(run).spec)
     if baseline is None:
-        return ConfigCheck(label, run, None, None,
-                           Verdict(NO_BASELINE, f"no accepted baseline; accept one with `libero-ivra baseline accept {run}`"))
+        hint = f"libero-ivra baseline accept {run} --store {store.path.parent}"
+        return ConfigCheck(label, run, None, None, Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`"))
     try:
         pair = compare_runs(store, baseline, run)
     except UserError as e:
