@@ -223,7 +223,7 @@ class IVRAInjector:
               only through attention.
       P2      ``attn(x)``, the attention output before dropout and the residual add.
       P3      ``h = ln1(...)``, the residual stream after attention and its layer norm.
-      P4      the MLP input ``fc1``'s input. Its value is h (the same as P3), but the residual
+      P4      the MLP input (``fc1``'s input). Its value is h (as at P3), but the residual
               keeps the unmixed h, so the mix reaches the output only through the MLP.
       output  ``out``, the block output (what the released FLOWER code mixes after the last
               encoder layer).
