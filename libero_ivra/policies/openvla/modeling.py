@@ -156,7 +156,7 @@ class OpenVLA(nn.Module):
         self.bos_token_id = int(text.bos_token_id)
         self.checkpoint_dir: Path | None = None
         self._ivra: IVRAInjector | None = None
-        self._ivra_tap: tuple[str, int] | None = None
+        self._ivra_source: tuple[str, int] | None = None  # (backbone name, block index)
         self._ivra_clip_negative = True
 
     @classmethod
@@ -190,25 +190,29 @@ class OpenVLA(nn.Module):
         """
         if self._ivra is not None:
             self._ivra.remove()
-            self._ivra, self._ivra_tap = None, None
+            self._ivra, self._ivra_source = None, None
         if config is None or not config.enabled:
             return
-        tap = self.vision_backbone.resolve_source(config.source or "dino:-2")
+        source = self.vision_backbone.resolve_source(config.source or "dino:-2")
         try:
             injector = IVRAInjector(self.language_model.model.layers, config)
         except ValueError as e:
             raise UserError(str(e)) from None
-        self._ivra, self._ivra_tap, self._ivra_clip_negative = injector, tap, config.clip_negative
+        self._ivra, self._ivra_source, self._ivra_clip_negative = injector, source, config.clip_negative
 
     def _ivra_taps(self) -> dict[str, int]:
-        return dict([self._ivra_tap]) if self._ivra_tap else {}
+        """The vision block outputs the affinity needs, ``{backbone: block}`` (none without IVRA)."""
+        if self._ivra_source is None:
+            return {}
+        name, block = self._ivra_source
+        return {name: block}
 
     @contextlib.contextmanager
     def _ivra_prefill(self, batch: MultimodalBatch, tapped: dict[str, torch.Tensor]) -> Iterator[None]:
         if self._ivra is None:
             yield
             return
-        name, _ = self._ivra_tap
+        name, _ = self._ivra_source
         weights = affinity_weights(tapped[name].float(), clip_negative=self._ivra_clip_negative)
         with self._ivra.visual_tokens(batch.visual_starts, weights[:, None]):
             yield
