@@ -9,12 +9,25 @@ always set ``MUJOCO_EGL_DEVICE_ID`` explicitly, so the CUDA list never doubles a
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import os
 import sys
 
 from libero_ivra.errors import UserError
 
 EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
+
+
+def _preload_triton() -> None:
+    """Load triton (PyTorch's kernel compiler, which bundles its own LLVM) before any EGL context.
+
+    Mesa's llvmpipe also links LLVM; once a Mesa EGL context exists, loading triton's library
+    segfaults (seen with torch 2.14 + Mesa 22.3: ``import torchvision`` after rendering). The
+    reverse order works, so a process that renders loads triton first when it is installed.
+    """
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        importlib.import_module("triton")
 
 
 def configure_headless(egl_device: int | None = None) -> None:
@@ -30,6 +43,7 @@ def configure_headless(egl_device: int | None = None) -> None:
         return
     os.environ["MUJOCO_GL"] = "egl"
     os.environ["PYOPENGL_PLATFORM"] = "egl"
+    _preload_triton()
     if egl_device is not None:
         os.environ["MUJOCO_EGL_DEVICE_ID"] = str(egl_device)
         # A simulator-only process needs no CUDA devices; an unrelated CUDA list would trip
@@ -43,14 +57,22 @@ def configure_headless(egl_device: int | None = None) -> None:
 def check_egl() -> None:
     """Create and free a tiny EGL context; raise a one-line UserError when EGL cannot start."""
     configure_headless()
-    try:
-        import mujoco
+    import mujoco
 
-        ctx = mujoco.GLContext(8, 8)
-        ctx.make_current()
-        ctx.free()
-    except Exception as e:  # noqa: BLE001 - any EGL failure means the same fix
+    failure = None
+    previous = sys.unraisablehook
+    sys.unraisablehook = lambda _unraisable: None  # a half-built GLContext complains from __del__
+    try:
+        try:
+            ctx = mujoco.GLContext(8, 8)
+            ctx.make_current()
+            ctx.free()
+        except Exception as e:  # noqa: BLE001 - any EGL failure means the same fix
+            failure = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+    finally:
+        sys.unraisablehook = previous
+    if failure is not None:
         raise UserError(
-            f"headless EGL rendering could not start ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
-            f"install the Debian packages {EGL_PACKAGES} (NVIDIA machines also need the driver's EGL library)"
-        ) from None
+            f"headless EGL rendering could not start ({failure}); install the Debian packages {EGL_PACKAGES}"
+            " (NVIDIA machines also need the driver's EGL library)"
+        )
