@@ -43,7 +43,15 @@ def run(
     ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features, e.g. dino:-2."),
     ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
     device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
-    workers: int = typer.Option(1, help="Env slots evaluated together (one batched policy call per step)."),
+    workers: str = typer.Option("1", help="Simulator processes (N or auto: one per usable core), per actor with Ray."),
+    batch_size: Optional[int] = typer.Option(
+        None, "--batch-size", help="Env slots per batched policy call (default: one per worker)."),
+    backend: str = typer.Option("local", help="local, or ray (shards episodes over Ray actors, one GPU each)."),
+    ray_address: Optional[str] = typer.Option(
+        None, "--ray-address", help="Existing Ray cluster (host:port, ray://host:port, auto); default: start a local one."),
+    ray_actors: Optional[int] = typer.Option(
+        None, "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs)."),
+    video: int = typer.Option(0, "--video", help="Save the first N episodes of each task as MP4 under OUT/videos/."),
     fresh: bool = typer.Option(False, "--fresh", help="Start a new run instead of resuming."),
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
@@ -59,7 +67,8 @@ def run(
     )
     with RunProgress(console) as progress:
         run_name, todo = execute(
-            spec, out, fresh=fresh, device=device, workers=workers,
+            spec, out, fresh=fresh, device=device, workers=workers, batch_size=batch_size, backend=backend,
+            ray_address=ray_address, ray_actors=ray_actors, video=video,
             on_start=progress.start, on_episode=progress.advance,
         )
     print_run_table(console, out / STORE_NAME, run_name, spec)

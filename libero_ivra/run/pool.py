@@ -3,6 +3,10 @@
 A pool has ``n_slots`` env slots. ``start`` puts episodes into slots (reset, fixed initial
 state, settle phase) and ``step`` advances the given slots by one action each. Both take and
 return dicts keyed by slot so that a pool of worker processes can serve them in parallel.
+
+A result with ``lost`` set means the process serving the slot died (segfault, driver abort,
+out-of-memory kill): the episode itself is not at fault and may be run again from its start.
+An ``error`` without ``lost`` is the episode's own failure and is stored as such.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ class StartResult:
     instruction: str
     first_frame_hash: str | None
     error: str | None = None
+    lost: bool = False
 
 
 @dataclass
@@ -30,6 +35,7 @@ class StepResult:
     frames: Frames | None
     done: bool
     error: str | None = None
+    lost: bool = False
 
 
 def describe(exc: BaseException) -> str:

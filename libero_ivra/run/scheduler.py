@@ -4,6 +4,11 @@ A slot whose episode ends takes the next episode key from the queue, so no slot 
 the slowest episode. The policy is asked only for the slots that are active this step.
 Everything stochastic is seeded from the episode key, so results do not depend on the
 number of slots or on which episodes share a batch.
+
+An episode whose simulator process died is put back at the head of the queue and run again
+from its start (same seed, same initial state, so the retry reproduces what the lost attempt
+would have done), up to ``MAX_RETRIES`` times; after that it is stored as an error naming
+the cause.
 """
 
 from __future__ import annotations
@@ -20,6 +25,20 @@ from libero_ivra.run.pool import describe
 from libero_ivra.sim.libero_env import Frames
 from libero_ivra.spec import EpisodeKey
 from libero_ivra.store import EpisodeRecord
+from libero_ivra.video import Clip, VideoRecorder
+
+MAX_RETRIES = 2
+
+
+@dataclass
+class LoopStats:
+    """Where the loop's wall time went: the batched policy call versus waiting for the simulator."""
+
+    wall_s: float = 0.0
+    policy_s: float = 0.0
+    sim_s: float = 0.0  # pool.start (reset, initial state, settle phase) and pool.step
+    policy_steps: int = 0  # env steps taken on policy actions, over all slots
+    retries: int = 0  # episodes started again after their simulator process died
 
 
 @dataclass
@@ -30,13 +49,16 @@ class _Episode:
     frames: Frames | None = None
     instruction: str = ""
     first_frame_hash: str | None = None
+    clip: Clip | None = None
     actions: list[np.ndarray] = field(default_factory=list)
 
     def record(self, success: bool, error: str | None = None) -> EpisodeRecord:
         actions = np.asarray(self.actions, dtype=np.float64).reshape(-1, 7)
+        video = self.clip.save(success, error) if self.clip is not None else None
         return EpisodeRecord(
             key=self.key, success=success, steps=len(actions), wall_s=time.monotonic() - self.started,
             error=error, seed=self.seed, actions=actions, first_frame_hash=self.first_frame_hash,
+            video_path=video,
         )
 
 
@@ -48,19 +70,34 @@ def evaluate(
     max_steps: int,
     base_seed: int,
     on_episode: Callable[[EpisodeRecord], None],
-) -> None:
+    recorder: VideoRecorder | None = None,
+) -> LoopStats:
     """Run every key to completion and hand each finished episode to ``on_episode``.
 
     An episode succeeds on the first ``done``; running out of ``max_steps`` policy steps is a
     failure; an exception in the env or the policy is recorded as an error with its message.
     """
+    stats = LoopStats()
+    loop_started = time.monotonic()
     queue = deque(keys)
     free = list(range(pool.n_slots))
     active: dict[int, _Episode] = {}
+    attempts: dict[EpisodeKey, int] = {}
 
     def finish(slot: int, success: bool, error: str | None = None) -> None:
         on_episode(active.pop(slot).record(success, error))
         free.append(slot)
+
+    def lose(slot: int, cause: str) -> None:
+        ep = active.pop(slot)
+        free.append(slot)
+        tries = attempts[ep.key] = attempts.get(ep.key, 0) + 1
+        if tries > MAX_RETRIES:
+            ep.clip = None
+            on_episode(ep.record(False, f"{cause} (gave up after {tries} attempts)"))
+        else:
+            stats.retries += 1
+            queue.appendleft(ep.key)
 
     while queue or active:
         assignments = {}
@@ -69,18 +106,27 @@ def evaluate(
         if assignments:
             started = time.monotonic()
             episodes = {s: _Episode(k, k.seed(base_seed), started) for s, k in assignments.items()}
-            for slot, res in pool.start(assignments).items():
+            results = pool.start(assignments)
+            stats.sim_s += time.monotonic() - started
+            for slot, res in results.items():
                 ep = active[slot] = episodes[slot]
                 ep.first_frame_hash = res.first_frame_hash
+                if res.lost:
+                    lose(slot, res.error)
+                    continue
                 if res.error is not None:
                     finish(slot, False, res.error)
                     continue
                 ep.frames, ep.instruction = res.frames, res.instruction
+                if recorder is not None and recorder.wants(ep.key):
+                    ep.clip = recorder.open(ep.key, ep.instruction)
+                    ep.clip.add(ep.frames)
                 policy.reset(slot, ep.seed)
         if not active:
             continue
 
         slots = sorted(active)
+        t0 = time.monotonic()
         try:
             actions = np.asarray(
                 policy.act(slots, [active[s].frames for s in slots], [active[s].instruction for s in slots]),
@@ -93,10 +139,21 @@ def evaluate(
             for slot in slots:
                 finish(slot, False, message)
             continue
+        finally:
+            stats.policy_s += time.monotonic() - t0
 
-        for slot, res in pool.step({s: a for s, a in zip(slots, actions)}).items():
+        t0 = time.monotonic()
+        results = pool.step({s: a for s, a in zip(slots, actions)})
+        stats.sim_s += time.monotonic() - t0
+        stats.policy_steps += len(slots)
+        for slot, res in results.items():
             ep = active[slot]
+            if res.lost:
+                lose(slot, res.error)
+                continue
             ep.actions.append(actions[slots.index(slot)])
+            if res.frames is not None and ep.clip is not None:
+                ep.clip.add(res.frames)
             if res.error is not None:
                 finish(slot, False, res.error)
             elif res.done:
@@ -105,3 +162,5 @@ def evaluate(
                 finish(slot, False)
             else:
                 ep.frames = res.frames
+    stats.wall_s = time.monotonic() - loop_started
+    return stats

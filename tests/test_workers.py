@@ -1,0 +1,152 @@
+"""Simulator worker processes: layout independence, recovery from a killed worker, retry limit, bad input.
+
+The LIBERO tests use task 0 of LIBERO-Goal with a small render size and a short settle phase
+so that they stay quick on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from libero_ivra.cli import main
+from libero_ivra.policies.plumbing import RandomPolicy
+from libero_ivra.protocol import load_policy_preset
+from libero_ivra.run import runner
+from libero_ivra.run.pool import StartResult, StepResult
+from libero_ivra.run.runner import STORE_NAME, execute
+from libero_ivra.run.scheduler import MAX_RETRIES, evaluate
+from libero_ivra.run.workers import layout
+from libero_ivra.spec import EpisodeKey, build_spec
+from libero_ivra.store import Store
+
+PRESET = """
+name = "quick-random"
+kind = "random"
+
+[protocol]
+image_size = 96
+cameras = ["agentview"]
+rotate_180 = true
+wait_steps = 2
+wait_action = [0, 0, 0, 0, 0, 0, -1]
+env_seed = 0
+"""
+TRIALS = 3
+MAX_STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def spec(tmp_path_factory):
+    path = tmp_path_factory.mktemp("preset") / "quick-random.toml"
+    path.write_text(PRESET)
+    return build_spec(suite="goal", model=str(path), tasks=(0,), trials=TRIALS, max_steps=MAX_STEPS)
+
+
+def records(out: Path, run: str) -> dict[EpisodeKey, tuple]:
+    with Store.open(out / STORE_NAME) as store:
+        rows = store.episodes(run)
+    assert len({r.key for r in rows}) == len(rows)
+    return {r.key: (r.success, r.steps, r.action_digest, r.seed, r.first_frame_hash, r.error) for r in rows}
+
+
+@pytest.fixture(scope="module")
+def reference(spec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("workers1")
+    run, _ = execute(spec, out, workers=1, batch_size=1)
+    return records(out, run)
+
+
+def test_reference_run_is_complete(spec, reference):
+    assert set(reference) == set(spec.episode_keys())
+    assert all(error is None and steps == MAX_STEPS for _, steps, _, _, _, error in reference.values())
+
+
+def test_two_workers_and_batch_three_give_the_same_records(spec, reference, tmp_path):
+    run, _ = execute(spec, tmp_path, workers=2, batch_size=3)
+    assert records(tmp_path, run) == reference
+
+
+class KillingPolicy(RandomPolicy):
+    """Random actions; on its third call it SIGKILLs simulator worker 0 (mid-episode)."""
+
+    def __init__(self, protocol) -> None:
+        super().__init__(protocol)
+        self.calls = 0
+        self.killed: int | None = None
+
+    def act(self, slots, frames, instructions):
+        self.calls += 1
+        if self.calls == 3:
+            worker = next(p for p in mp.active_children() if p.name == "libero-sim-0")
+            os.kill(worker.pid, signal.SIGKILL)
+            self.killed = worker.pid
+        return super().act(slots, frames, instructions)
+
+
+def test_sigkilled_worker_is_replaced_and_its_episode_rerun(spec, reference, tmp_path, monkeypatch):
+    policy = KillingPolicy(spec.preset.protocol)
+    monkeypatch.setattr(runner, "build_policy", lambda *a, **k: policy)
+    run, _ = execute(spec, tmp_path, workers=2, batch_size=2)
+    assert policy.killed is not None
+    assert records(tmp_path, run) == reference
+
+
+class LosingPool:
+    """A pool whose process serving slot 0 dies on every step."""
+
+    n_slots = 2
+
+    def __init__(self) -> None:
+        self.starts: list[EpisodeKey] = []
+
+    def start(self, assignments):
+        self.starts += assignments.values()
+        return {s: StartResult({"agentview": np.zeros((2, 2, 3), np.uint8)}, "task", "h") for s in assignments}
+
+    def step(self, actions):
+        return {s: StepResult(None, False, "simulator worker 0 died during step: killed by SIGSEGV", lost=True)
+                if s == 0 else StepResult({"agentview": np.zeros((2, 2, 3), np.uint8)}, False) for s in actions}
+
+
+def test_episode_is_retried_twice_then_stored_with_the_cause():
+    pool, done = LosingPool(), []
+    keys = [EpisodeKey("libero_goal", 0, t) for t in range(2)]
+    stats = evaluate(pool, RandomPolicy(load_policy_preset("random").protocol), keys, max_steps=3, base_seed=7,
+                     on_episode=done.append)
+    lost = next(r for r in done if r.error)
+    assert sorted(r.key for r in done) == keys
+    assert pool.starts.count(lost.key) == MAX_RETRIES + 1
+    assert "SIGSEGV" in lost.error and f"gave up after {MAX_RETRIES + 1} attempts" in lost.error
+    assert stats.retries == MAX_RETRIES
+
+
+def test_auto_layout_fits_cores_batch_and_episodes():
+    assert layout(None, None, episodes=10, cores=4) == (4, 4)
+    assert layout(None, 3, episodes=10, cores=8) == (3, 3)
+    assert layout(None, None, episodes=2, cores=16) == (2, 2)
+    assert layout(2, 6, episodes=10) == (2, 6)
+    assert layout(2, None, episodes=1) == (1, 1)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--workers", "0"], "workers must be at least 1"),
+    (["--workers", "many"], "workers must be a positive integer or 'auto'"),
+    (["--workers", "3", "--batch-size", "2"], "must not exceed the batch size"),
+    (["--batch-size", "0"], "batch size must be at least 1"),
+    (["--video", "-1"], "--video must be 0 or more"),
+    (["--backend", "slurm"], "backend must be one of"),
+])
+def test_bad_layout_is_one_line_and_exit_2(flags, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1", "--out", str(out), *flags])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not out.exists()
