@@ -73,6 +73,15 @@ def test_tiny_checkpoint_round_trips(tiny):
     assert model.empty_token_id == OpenVLAProcessor.from_pretrained(tiny).empty_token_id != 29871
 
 
+def test_bf16_load_keeps_rotary_frequencies_in_float32(tiny):
+    """As ``from_pretrained(torch_dtype=bfloat16)`` in the reference: weights bf16, inv_freq float32."""
+    model = OpenVLA.from_pretrained(tiny, dtype=torch.bfloat16)
+    assert {p.dtype for p in model.parameters()} == {torch.bfloat16}
+    assert model.language_model.model.rotary_emb.inv_freq.dtype == torch.float32
+    tokens = model.predict_tokens([torch.tensor([1, 5, 6])], torch.zeros(1, 6, 224, 224))
+    assert tokens.shape == (1, 7)
+
+
 def test_tiny_checkpoint_is_deterministic(tiny, tmp_path):
     again = make_tiny_checkpoint(tmp_path / "again", seed=0)
     a, b = load_file(str(tiny / "model.safetensors")), load_file(str(again / "model.safetensors"))
