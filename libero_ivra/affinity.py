@@ -9,7 +9,8 @@ overlaid, on one colour scale shared by all panels.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,3 +111,55 @@ def draw_figure(views: Sequence[AffinityView], points: Sequence[tuple[float, flo
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
+
+
+@contextmanager
+def capture_block(layers, index: int, at_input: bool) -> Iterator[list]:
+    """Record the hidden states ``[B, L, D]`` entering (``at_input``) or leaving ``layers[index]``.
+
+    Registered after any IVRA hooks on the same layer, so with IVRA on it records the mixed
+    tokens. Every call is recorded; the first one is the prefill.
+    """
+    layer = layers[index]
+    captured: list = []
+    if at_input:
+        def hook(_m, args, kwargs):
+            captured.append((args[0] if args else kwargs["hidden_states"]).detach().float().cpu())
+
+        handle = layer.register_forward_pre_hook(hook, with_kwargs=True)
+    else:
+        def hook(_m, _args, output):
+            captured.append((output[0] if isinstance(output, tuple) else output).detach().float().cpu())
+
+        handle = layer.register_forward_hook(hook)
+    try:
+        yield captured
+    finally:
+        handle.remove()
+
+
+def ivra_layer(config, n_layers: int) -> tuple[int, bool]:
+    """The layer whose tokens a figure shows and whether at its input: the first IVRA layer's
+    input for P0, else the last IVRA layer's output (after every mixed position)."""
+    if config.position == "P0":
+        return config.layers[0] % n_layers, True
+    return config.layers[-1] % n_layers, False
+
+
+def observation_at(policy, protocol, key, step: int) -> tuple[dict, str]:
+    """The frames a policy sees at policy step ``step`` of episode ``key`` (the policy drives the
+    first ``step`` steps, with whatever IVRA setting it was built with), and the instruction."""
+    from libero_ivra.sim.libero_env import LiberoTaskEnv
+
+    env = LiberoTaskEnv(key.suite, key.task_id, protocol)
+    try:
+        frames = env.start(key.trial)
+        for _ in range(protocol.wait_steps):
+            frames, _ = env.step(np.asarray(protocol.wait_action))
+        policy.reset(0, key.seed())
+        for _ in range(step):
+            action = policy.act([0], [frames], [env.instruction])[0]
+            frames, _ = env.step(action)
+        return frames, env.instruction
+    finally:
+        env.close()

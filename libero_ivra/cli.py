@@ -75,17 +75,22 @@ def run(
 
 
 @app.command()
-def suites(as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+def suites(
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    pro: bool = typer.Option(False, "--pro", help="Also list the 16 LIBERO-PRO robustness variants."),
+) -> None:
     """List the suites with their task ids, instructions and step limits."""
-    from libero_ivra.protocol import load_suite, suite_names
+    from libero_ivra.protocol import STANDARD_SUITES, load_suite, suite_names
     from libero_ivra.sim.libero_env import task_infos
 
     listing = []
     for name in suite_names():
+        if not pro and name not in STANDARD_SUITES:
+            continue
         s = load_suite(name)
         listing.append({
-            "name": s.name, "benchmark": s.benchmark, "n_tasks": s.n_tasks, "max_steps": s.max_steps,
-            "trials": s.trials,
+            "name": s.name, "benchmark": s.benchmark, "base": s.base or None, "n_tasks": s.n_tasks,
+            "max_steps": s.max_steps, "trials": s.trials,
             "tasks": [{"task_id": t.task_id, "name": t.name, "instruction": t.instruction} for t in task_infos(s.benchmark)],
         })
     if as_json:
@@ -321,6 +326,80 @@ def show(
     console.print(f"{'replay':>16}: {replayed}" + (f" at step {result.done_at}" if result.done_at else "") + f", {same_start}",
                   markup=False)
     console.print(f"{'frames':>16}: {path}", markup=False)
+
+
+@app.command()
+def affinity(
+    model: str = typer.Option(..., help="openvla or flower (or a preset of either)."),
+    suite: str = typer.Option(..., help="Suite name."),
+    task: int = typer.Option(0, help="Task id."),
+    trial: int = typer.Option(0, help="Trial (initial-state index)."),
+    step: int = typer.Option(0, help="Policy step whose frame is shown (the policy drives the steps before it, IVRA off)."),
+    point: Optional[str] = typer.Option(None, help="Reference point X,Y in pixels of the model's input image (default: centre)."),
+    grid: bool = typer.Option(False, "--grid", help="Contact sheet over a 3x3 lattice of points instead of one point."),
+    view: Optional[str] = typer.Option(None, help="Camera to show (FLOWER has two; default: all the model uses)."),
+    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
+    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="LLM layer(s) of IVRA."),
+    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="Mixing weight in [0, 1]."),
+    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="P0, P1, P2, P3, P4 or output."),
+    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features."),
+    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
+    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
+    out: Path = typer.Option(Path("affinity.png"), help="PNG file to write."),
+) -> None:
+    """Draw the affinity maps IVRA uses and what it does to the visual tokens, for one frame."""
+    import dataclasses
+    import importlib
+
+    from libero_ivra.affinity import draw_figure, grid_points, observation_at
+    from libero_ivra.policies import MODEL_KINDS, build_policy
+    from libero_ivra.sim.rendering import check_egl
+    from libero_ivra.spec import build_spec
+
+    spec = build_spec(suite=suite, model=model, tasks=(task,), trials=trial + 1, checkpoint=checkpoint, ivra=True,
+                      ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
+                      ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+    if spec.preset.kind not in MODEL_KINDS:
+        raise UserError(f"affinity maps need a model with a vision encoder ({', '.join(MODEL_KINDS)}), got {model!r}")
+    if step < 0:
+        raise UserError(f"--step must be 0 or more, got {step}")
+    out_dir = out.parent if str(out.parent) else Path(".")
+    from libero_ivra.run.runner import check_out_dir
+
+    check_out_dir(out_dir)
+    check_egl()
+    policy = build_policy(spec.preset, suite=spec.suite, checkpoint=spec.checkpoint,
+                          ivra=dataclasses.replace(spec.ivra, enabled=False), device=device)
+    try:
+        (key,) = [k for k in spec.episode_keys() if k.trial == trial]
+        frames, instruction = observation_at(policy, spec.preset.protocol, key, step)
+        adapter = importlib.import_module(f"libero_ivra.policies.{spec.preset.kind}.affinity")
+        views = adapter.affinity_views(policy, frames, instruction, spec.ivra)
+    finally:
+        policy.close()
+    if view is not None:
+        views = [v for v in views if v.name == view]
+        if not views:
+            raise UserError(f"--view must be one of the cameras the model uses: {', '.join(spec.preset.protocol.cameras)}")
+    h, w = views[0].image.shape[:2]
+    if grid:
+        points = grid_points((w, h))
+    elif point:
+        try:
+            x, y = (float(v) for v in point.split(","))
+        except ValueError:
+            raise UserError(f"--point must be X,Y, got {point!r}") from None
+        if not (0 <= x < w and 0 <= y < h):
+            raise UserError(f"--point ({x:g}, {y:g}) lies outside the {w}x{h} model input image")
+        points = [(x, y)]
+    else:
+        points = [(w / 2, h / 2)]
+    ivra = spec.ivra
+    title = (f"{spec.preset.name}  {spec.suite.benchmark} task {task} trial {trial} step {step}: \"{instruction}\"\n"
+             f"IVRA layer {list(ivra.layers)} {ivra.position}, lambda {ivra.lam}, source {ivra.source}, "
+             f"{'negatives clipped' if ivra.clip_negative else 'no clipping'}")
+    draw_figure(views, points, out, title=title)
+    console.print(f"wrote {out}", markup=False)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -54,3 +54,14 @@ def test_figure_has_four_panels_and_the_requested_size(tmp_path):
     assert [m.shape for m in maps] == [(8, 8)] * 3 and np.isclose(maps[0][0, 0], 1.0)
     path = draw_figure([view], [(10, 10), (50, 50)], tmp_path / "fig.png", dpi=50, panel_inches=2.0)
     assert Image.open(path).size == (4 * 2 * 50, int(round((2 * 2.0 + 0.6) * 50)))
+
+
+def test_affinity_command_with_a_tiny_checkpoint(tmp_path):
+    from libero_ivra.cli import main
+
+    ckpt, fig = tmp_path / "ckpt", tmp_path / "fig.png"
+    main(["make-tiny", "openvla", str(ckpt)])
+    main(["affinity", "--model", "openvla", "--suite", "goal", "--task", "0", "--trial", "0", "--step", "1",
+          "--point", "150,120", "--checkpoint", str(ckpt), "--device", "cpu", "--out", str(fig)])
+    # One view, one point: a row of four 3.2-inch panels plus the title band, at 100 dpi.
+    assert Image.open(fig).size == (1280, 380)
