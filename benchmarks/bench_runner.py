@@ -101,7 +101,7 @@ def main() -> None:
 
     def fractions(s: LoopStats) -> list[str]:
         other = max(0.0, s.wall_s - s.policy_s - s.sim_s)
-        return [f"{100 * x / s.wall_s:.1f}%" for x in (s.policy_s, s.sim_s, other)]
+        return [f"{100 * x / s.wall_s:.2f}%" for x in (s.policy_s, s.sim_s, other)]
 
     table.add_row("raw LIBERO env, in process", f"{raw:.2f}", "1.00", "-", "-", "-")
     table.add_row("runner, zero policy, workers=1", f"{w1:.2f}", f"{w1 / raw:.2f} of raw", *fractions(s1))
