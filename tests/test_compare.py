@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_compare_stores import add_run, fingerprint, open_store, spec
+from planted_stores import add_run, fingerprint, open_store, spec
 
 from libero_ivra.cli import main
 from libero_ivra.errors import UserError

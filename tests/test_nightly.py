@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_compare_stores import fake_executor, fingerprint, open_store
+from planted_stores import fake_executor, fingerprint, open_store
 
 from libero_ivra import cli
 from libero_ivra.baseline import accept, latest_runs, load_baselines

@@ -6,12 +6,10 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("ray")
-
-from libero_ivra.cli import main  # noqa: E402
-from libero_ivra.run.runner import STORE_NAME, execute  # noqa: E402
-from libero_ivra.spec import build_spec  # noqa: E402
-from libero_ivra.store import Store  # noqa: E402
+from libero_ivra.cli import main
+from libero_ivra.run.runner import STORE_NAME, execute
+from libero_ivra.spec import build_spec
+from libero_ivra.store import Store
 
 PRESET = """
 name = "quick-random"

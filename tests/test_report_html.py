@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from PIL import Image, ImageStat
-from test_compare_stores import add_run, fake_executor, open_store, spec
+from planted_stores import add_run, fake_executor, open_store, spec
 
 from libero_ivra.baseline import accept, latest_runs
 from libero_ivra.report.compare import compare

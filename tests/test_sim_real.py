@@ -7,9 +7,9 @@ import pytest
 
 from libero_ivra.policies.base import Policy
 from libero_ivra.protocol import load_policy_preset
-from libero_ivra.run.pool import LocalPool
 from libero_ivra.run.runner import STORE_NAME, execute
 from libero_ivra.run.scheduler import evaluate
+from libero_ivra.run.workers import ProcessPool
 from libero_ivra.sim.libero_env import LiberoTaskEnv
 from libero_ivra.spec import EpisodeKey, build_spec
 from libero_ivra.store import Store
@@ -41,7 +41,7 @@ class RecordingPolicy(Policy):
 def test_policy_sees_requested_cameras_at_requested_size(suite, preset, shape_by_camera):
     protocol = load_policy_preset(preset).protocol
     policy = RecordingPolicy(protocol)
-    pool = LocalPool(protocol)
+    pool = ProcessPool(protocol, n_slots=1)  # frames reach the policy through shared memory
     records = []
     key = EpisodeKey(suite, 0, 0)
     try:
@@ -66,7 +66,7 @@ def test_policy_sees_requested_cameras_at_requested_size(suite, preset, shape_by
 def test_libero_pro_variants_run(benchmark, instruction):
     protocol = load_policy_preset("openvla").protocol
     policy = RecordingPolicy(protocol)
-    pool = LocalPool(replace(protocol, wait_steps=1))
+    pool = ProcessPool(replace(protocol, wait_steps=1), n_slots=1)
     records = []
     try:
         evaluate(pool, policy, [EpisodeKey(benchmark, 0, 0)], max_steps=2, base_seed=7, on_episode=records.append)

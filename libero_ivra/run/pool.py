@@ -85,21 +85,3 @@ class EnvSlot:
         if self._env is not None:
             self._env.close()
         self._env, self._task = None, None
-
-
-class LocalPool:
-    """All slots in this process, stepped one after another."""
-
-    def __init__(self, protocol: Protocol, n_slots: int = 1) -> None:
-        self.n_slots = n_slots
-        self._slots = [EnvSlot(protocol) for _ in range(n_slots)]
-
-    def start(self, assignments: dict[int, EpisodeKey]) -> dict[int, StartResult]:
-        return {s: self._slots[s].start(k) for s, k in assignments.items()}
-
-    def step(self, actions: dict[int, np.ndarray]) -> dict[int, StepResult]:
-        return {s: self._slots[s].step(a) for s, a in actions.items()}
-
-    def close(self) -> None:
-        for slot in self._slots:
-            slot.close()
