@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import logging
 import os
 import sys
 
@@ -30,6 +31,14 @@ def _preload_triton() -> None:
         importlib.import_module("triton")
 
 
+_MACRO_FILE_ADVICE = ("No private macro file found", "It is recommended to use a private macro file", "To setup, run:")
+
+
+def _quiet_macro_file_advice(record: logging.LogRecord) -> bool:
+    """robosuite advises on every import to create a private macro file; we use its defaults."""
+    return not str(record.msg).startswith(_MACRO_FILE_ADVICE)
+
+
 def configure_headless(egl_device: int | None = None) -> None:
     """Select EGL rendering for this process. Must run before MuJoCo or robosuite is imported.
 
@@ -43,6 +52,9 @@ def configure_headless(egl_device: int | None = None) -> None:
         return
     os.environ["MUJOCO_GL"] = "egl"
     os.environ["PYOPENGL_PLATFORM"] = "egl"
+    logger = logging.getLogger("robosuite_logs")
+    if _quiet_macro_file_advice not in logger.filters:
+        logger.addFilter(_quiet_macro_file_advice)
     _preload_triton()
     if egl_device is not None:
         os.environ["MUJOCO_EGL_DEVICE_ID"] = str(egl_device)
