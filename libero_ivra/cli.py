@@ -146,7 +146,7 @@ def make_tiny(
     console.print(f"wrote a tiny random {model} checkpoint to {out}")
 
 
-def _ab_executor(device: str, workers: int, fresh: bool):
+def _ab_executor(device: str, workers: int | str, fresh: bool):
     """An executor for the A/B and nightly matrices: one progress bar per run, then the run's name."""
     from libero_ivra.run.progress import RunProgress
     from libero_ivra.run.runner import execute
@@ -175,7 +175,7 @@ def compare(
     ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="B's affinity features, e.g. dino:-2."),
     ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="B clips negative affinities."),
     device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
-    workers: int = typer.Option(1, help="Env slots evaluated together."),
+    workers: str = typer.Option("1", help="Simulator processes (N or auto), one env slot each."),
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
 ) -> None:
     """Paired A/B comparison (IVRA off vs on on the same episodes), or of two stored runs with --runs."""
