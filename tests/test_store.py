@@ -71,3 +71,22 @@ def test_unknown_run_lists_the_known_ones(tmp_path):
     with _new(tmp_path / "results.sqlite") as store:
         with pytest.raises(UserError, match=r"no run 'r2'.*runs: r1"):
             store.get_run("r2")
+
+
+def test_a_run_from_another_environment_is_not_resumed(tmp_path):
+    from libero_ivra.fingerprint import environment_fingerprint
+    from libero_ivra.run.runner import STORE_NAME, execute
+    from libero_ivra.spec import build_spec
+
+    spec = build_spec(suite="goal", model="zero", tasks=(0,), trials=2, max_steps=2)
+    old = environment_fingerprint()
+    old["versions"]["mujoco"] = "3.3.3"
+    with Store.open(tmp_path / STORE_NAME, create=True) as store:
+        store.create_run("r1", spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash, old)
+        store.add_episode("r1", EpisodeRecord(EpisodeKey("libero_goal", 0, 0), False, 2, 0.1, None, 1, np.zeros((2, 7))))
+    before = (tmp_path / STORE_NAME).read_bytes()
+    with pytest.raises(UserError, match=r"run r1 was recorded in another environment \(mujoco 3.3.3 -> 3.3.2\).*--fresh"):
+        execute(spec, tmp_path)
+    with Store.open(tmp_path / STORE_NAME) as store:
+        assert [r.trial for r in store.episodes("r1")] == [0]
+    assert (tmp_path / STORE_NAME).read_bytes() == before

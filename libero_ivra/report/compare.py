@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from libero_ivra.errors import UserError
-from libero_ivra.report.drift import FieldChange, drift_warnings, fingerprint_changes, frame_mismatches
+from libero_ivra.fingerprint import FieldChange, fingerprint_changes
+from libero_ivra.report.drift import drift_warnings, frame_mismatches
 from libero_ivra.report.published import published_rate
 from libero_ivra.spec import EpisodeKey
 from libero_ivra.stats import (

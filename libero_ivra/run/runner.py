@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from libero_ivra.errors import UserError
-from libero_ivra.fingerprint import environment_fingerprint
+from libero_ivra.fingerprint import environment_fingerprint, fingerprint_changes
 from libero_ivra.policies import build_policy
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, check_layout, layout, parse_workers
@@ -51,7 +51,12 @@ def check_out_dir(out: Path) -> None:
 
 
 def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
-    """Which run to continue and which episodes are still to do (reads, never writes)."""
+    """Which run to continue and which episodes are still to do (reads, never writes).
+
+    A run is only continued in the environment it was recorded in: when a drift-relevant
+    version, the GPU or its driver differ, its episodes would mix two environments, so the
+    user is asked for ``--fresh`` instead.
+    """
     keys = spec.episode_keys()
     path = out / STORE_NAME
     if fresh or not path.exists():
@@ -59,7 +64,15 @@ def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
     with Store.open(path) as store:
         run = store.latest_run(spec.spec_hash)
         done = store.finished_keys(run) if run else set()
-    return RunPlan(run, [k for k in keys if k not in done], len(keys))
+        recorded = store.get_run(run).fingerprint if run else None
+    todo = [k for k in keys if k not in done]
+    if run and todo:
+        changes = fingerprint_changes(recorded, environment_fingerprint())
+        if changes:
+            diffs = ", ".join(f"{c.field} {c.before or 'unknown'} -> {c.after or 'unknown'}" for c in changes)
+            raise UserError(f"run {run} was recorded in another environment ({diffs}); resuming it would mix "
+                            "episodes of both: pass --fresh to start a new run")
+    return RunPlan(run, todo, len(keys))
 
 
 def new_run_name(spec: RunSpec) -> str:
