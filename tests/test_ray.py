@@ -11,18 +11,7 @@ from libero_ivra.run.runner import STORE_NAME, execute
 from libero_ivra.spec import build_spec
 from libero_ivra.store import Store
 
-PRESET = """
-name = "quick-random"
-kind = "random"
-
-[protocol]
-image_size = 96
-cameras = ["agentview"]
-rotate_180 = true
-wait_steps = 2
-wait_action = [0, 0, 0, 0, 0, 0, -1]
-env_seed = 0
-"""
+QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
 
 
 def records(out: Path, run: str) -> dict:
@@ -32,9 +21,7 @@ def records(out: Path, run: str) -> dict:
 
 
 def test_two_local_actors_give_the_records_of_a_local_run(tmp_path):
-    preset = tmp_path / "quick-random.toml"
-    preset.write_text(PRESET)
-    spec = build_spec(suite="goal", model=str(preset), tasks=(0,), trials=2, max_steps=5)
+    spec = build_spec(suite="goal", model=str(QUICK_RANDOM), tasks=(0,), trials=2, max_steps=5)
     local_run, _ = execute(spec, tmp_path / "local", workers=1)
     ray_run, _ = execute(spec, tmp_path / "ray", workers=1, backend="ray", ray_actors=2)
     expected = records(tmp_path / "local", local_run)

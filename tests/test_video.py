@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import imageio_ffmpeg
 import numpy as np
 
@@ -10,18 +12,7 @@ from libero_ivra.spec import EpisodeKey, build_spec
 from libero_ivra.store import Store
 from libero_ivra.video import VideoRecorder
 
-PRESET = """
-name = "quick-random"
-kind = "random"
-
-[protocol]
-image_size = 96
-cameras = ["agentview"]
-rotate_180 = true
-wait_steps = 2
-wait_action = [0, 0, 0, 0, 0, 0, -1]
-env_seed = 0
-"""
+QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
 
 
 def count_frames(path) -> tuple[int, tuple[int, int]]:
@@ -32,9 +23,7 @@ def count_frames(path) -> tuple[int, tuple[int, int]]:
 
 
 def test_first_trial_of_each_task_is_filmed_and_its_path_stored(tmp_path):
-    preset = tmp_path / "quick-random.toml"
-    preset.write_text(PRESET)
-    spec = build_spec(suite="goal", model=str(preset), tasks=(0,), trials=2, max_steps=4)
+    spec = build_spec(suite="goal", model=str(QUICK_RANDOM), tasks=(0,), trials=2, max_steps=4)
     out = tmp_path / "out"
     run, _ = execute(spec, out, workers=1, video=1)
     with Store.open(out / STORE_NAME) as store:

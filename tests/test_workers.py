@@ -25,27 +25,14 @@ from libero_ivra.run.workers import layout
 from libero_ivra.spec import EpisodeKey, build_spec
 from libero_ivra.store import Store
 
-PRESET = """
-name = "quick-random"
-kind = "random"
-
-[protocol]
-image_size = 96
-cameras = ["agentview"]
-rotate_180 = true
-wait_steps = 2
-wait_action = [0, 0, 0, 0, 0, 0, -1]
-env_seed = 0
-"""
+QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
 TRIALS = 3
 MAX_STEPS = 6
 
 
 @pytest.fixture(scope="module")
-def spec(tmp_path_factory):
-    path = tmp_path_factory.mktemp("preset") / "quick-random.toml"
-    path.write_text(PRESET)
-    return build_spec(suite="goal", model=str(path), tasks=(0,), trials=TRIALS, max_steps=MAX_STEPS)
+def spec():
+    return build_spec(suite="goal", model=str(QUICK_RANDOM), tasks=(0,), trials=TRIALS, max_steps=MAX_STEPS)
 
 
 def records(out: Path, run: str) -> dict[EpisodeKey, tuple]:
