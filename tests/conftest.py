@@ -1,5 +1,18 @@
 """Shared test set-up: headless EGL before anything imports MuJoCo or robosuite."""
 
+import pytest
+
 from libero_ivra.sim.rendering import configure_headless
 
 configure_headless()
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Small CPU models run fastest on one thread (and do not thrash a shared machine)."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

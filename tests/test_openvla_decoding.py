@@ -18,13 +18,7 @@ INSTRUCTIONS = [
 IVRA = IVRAConfig(enabled=True, layers=(20,), position="P0", lam=0.3, source="dino:-2")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Small CPU models run fastest on one thread (and do not thrash a shared machine)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -21,13 +21,7 @@ from libero_ivra.policies.openvla.processing import ImageProcessor, prompt_for
 from libero_ivra.protocol import load_policy_preset, load_suite
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Small CPU models run fastest on one thread (and do not thrash a shared machine)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -16,13 +16,7 @@ from libero_ivra.policies.openvla.processing import ImageProcessor
 FIXTURE = Path(__file__).parent / "fixtures" / "openvla_tiny"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Small CPU models run fastest on one thread (and do not thrash a shared machine)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -21,32 +21,26 @@ from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, 
 from torch import nn
 
 from libero_ivra.policies.flower import keymap
-from libero_ivra.policies.flower.config import CLIP_MEAN, CLIP_STD, PROMPT_TEMPLATE, FlowerConfig
+from libero_ivra.policies.flower.config import (
+    CLIP_MEAN,
+    CLIP_STD,
+    FLORENCE2_LARGE_TEXT,
+    FLORENCE2_LARGE_VISION,
+    PROMPT_TEMPLATE,
+    FlowerConfig,
+)
 from libero_ivra.policies.flower.modeling import FLOWER
 
+# Florence-2-large's layout at tiny widths (every structural setting kept).
 TINY_VISION = {
+    **FLORENCE2_LARGE_VISION,
     "embed_dim": [16, 32, 48, 64],
     "num_heads": [1, 2, 3, 4],
     "num_groups": [1, 2, 3, 4],
     "depths": [1, 1, 1, 1],
-    "patch_size": [7, 3, 3, 3],
-    "patch_stride": [4, 2, 2, 2],
-    "patch_padding": [3, 1, 1, 1],
-    "patch_prenorm": [False, True, True, True],
-    "window_size": 12,
-    "mlp_ratio": 4.0,
     "projection_dim": 32,
-    "max_position_embeddings": 50,
-    "max_temporal_embeddings": 100,
 }
-TINY_TEXT = {
-    "d_model": 32,
-    "encoder_layers": 12,
-    "encoder_attention_heads": 2,
-    "encoder_ffn_dim": 64,
-    "activation_function": "gelu",
-    "scale_embedding": False,
-}
+TINY_TEXT = {**FLORENCE2_LARGE_TEXT, "d_model": 32, "encoder_attention_heads": 2, "encoder_ffn_dim": 64}
 TINY_HEAD = {"dit_dim": 48, "n_heads": 2, "n_layers": 2}
 TINY_IMAGE_SIZE = 112
 MAX_POSITIONS = 256
