@@ -24,7 +24,7 @@ from rich.console import Console
 from rich.table import Table
 
 from libero_ivra.policies.plumbing import ZeroPolicy
-from libero_ivra.protocol import load_policy_preset
+from libero_ivra.presets import load_policy_preset
 from libero_ivra.run.scheduler import LoopStats, evaluate
 from libero_ivra.run.workers import ProcessPool
 from libero_ivra.spec import BASE_SEED, EpisodeKey

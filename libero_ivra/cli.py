@@ -80,7 +80,7 @@ def suites(
     pro: bool = typer.Option(False, "--pro", help="Also list the 16 LIBERO-PRO robustness variants."),
 ) -> None:
     """List the suites with their task ids, instructions and step limits."""
-    from libero_ivra.protocol import STANDARD_SUITES, load_suite, suite_names
+    from libero_ivra.presets import STANDARD_SUITES, load_suite, suite_names
     from libero_ivra.sim.libero_env import task_infos
 
     listing = []

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from libero_ivra.protocol import Protocol
+from libero_ivra.presets import Protocol
 from libero_ivra.sim.libero_env import LiberoTaskEnv, frame_digest
 from libero_ivra.spec import EpisodeKey
 

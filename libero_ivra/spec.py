@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError
-from libero_ivra.ivra import IVRAConfig
-from libero_ivra.protocol import PolicyPreset, SuiteProtocol, load_policy_preset, load_suite
+from libero_ivra.presets import IVRAConfig, PolicyPreset, SuiteProtocol, load_policy_preset, load_suite
 
 BASE_SEED = 7  # OpenVLA's run_libero_eval.py global seed
 

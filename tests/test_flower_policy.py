@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.ivra import IVRAConfig
+from libero_ivra.presets import IVRAConfig
 from libero_ivra.policies import build_policy
 from libero_ivra.policies.flower import FLOWERPolicy, load_flower, load_tokenizer, make_tiny_checkpoint, visual_patch_starts
 from libero_ivra.policies.flower.policy import policy_prompt
-from libero_ivra.protocol import load_policy_preset, load_suite
+from libero_ivra.presets import load_policy_preset, load_suite
 
 INSTRUCTIONS = ["open the middle drawer of the cabinet", "put the bowl on the plate"]
 

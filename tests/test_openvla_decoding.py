@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.ivra import IVRAConfig
+from libero_ivra.presets import IVRAConfig
 from libero_ivra.policies.openvla import OpenVLA, OpenVLAProcessor, make_tiny_checkpoint
 
 INSTRUCTIONS = [

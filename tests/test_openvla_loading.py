@@ -18,7 +18,7 @@ from libero_ivra.policies.openvla import OpenVLA, OpenVLAPolicy, OpenVLAProcesso
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key, tokens_to_normalized
 from libero_ivra.policies.openvla.config import text_config_effective
 from libero_ivra.policies.openvla.processing import ImageProcessor, prompt_for
-from libero_ivra.protocol import load_policy_preset, load_suite
+from libero_ivra.presets import load_policy_preset, load_suite
 
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")

@@ -3,7 +3,7 @@
 import pytest
 
 from libero_ivra.errors import UserError
-from libero_ivra.protocol import load_policy_preset, load_suite, policy_names, suite_names
+from libero_ivra.presets import load_policy_preset, load_suite, policy_names, suite_names
 
 
 def test_five_standard_suites_with_reference_limits():

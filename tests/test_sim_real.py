@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from libero_ivra.policies.base import Policy
-from libero_ivra.protocol import load_policy_preset
+from libero_ivra.presets import load_policy_preset
 from libero_ivra.run.runner import STORE_NAME, execute
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool

@@ -16,7 +16,7 @@ import pytest
 
 from libero_ivra.cli import main
 from libero_ivra.policies.plumbing import RandomPolicy
-from libero_ivra.protocol import load_policy_preset
+from libero_ivra.presets import load_policy_preset
 from libero_ivra.run import runner
 from libero_ivra.run.pool import StartResult, StepResult
 from libero_ivra.run.runner import STORE_NAME, execute

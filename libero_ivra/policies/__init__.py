@@ -9,9 +9,8 @@ from __future__ import annotations
 import importlib
 
 from libero_ivra.errors import UserError
-from libero_ivra.ivra import IVRAConfig
+from libero_ivra.presets import IVRAConfig, PolicyPreset, SuiteProtocol
 from libero_ivra.policies.base import Policy
-from libero_ivra.protocol import PolicyPreset, SuiteProtocol
 
 MODEL_KINDS = ("openvla", "flower")
 

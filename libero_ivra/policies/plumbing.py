@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from libero_ivra.policies.base import ACTION_DIM, Frames, Policy
-from libero_ivra.protocol import Protocol
+from libero_ivra.presets import Protocol
 
 
 class ZeroPolicy(Policy):

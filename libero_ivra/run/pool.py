@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from libero_ivra.protocol import Protocol
+from libero_ivra.presets import Protocol
 from libero_ivra.sim.libero_env import Frames, LiberoTaskEnv, frame_digest
 from libero_ivra.spec import EpisodeKey
 

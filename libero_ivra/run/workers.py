@@ -27,7 +27,7 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 
 from libero_ivra.errors import UserError
-from libero_ivra.protocol import Protocol
+from libero_ivra.presets import Protocol
 from libero_ivra.run.pool import StartResult, StepResult
 from libero_ivra.spec import EpisodeKey
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from libero_ivra.protocol import Protocol
+from libero_ivra.presets import Protocol
 from libero_ivra.sim.rendering import configure_headless
 
 Frames = dict[str, np.ndarray]

@@ -11,7 +11,7 @@ import torch
 import torchvision.transforms.functional as TF
 
 from libero_ivra.affinity import AffinityView, capture_block, ivra_layer
-from libero_ivra.ivra import IVRAConfig
+from libero_ivra.presets import IVRAConfig
 from libero_ivra.policies.flower.modeling import visual_patch_starts
 from libero_ivra.policies.flower.policy import FLOWERPolicy
 

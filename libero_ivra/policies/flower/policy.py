@@ -14,12 +14,11 @@ import torch
 from tokenizers import Tokenizer
 
 from libero_ivra.errors import UserError
-from libero_ivra.ivra import IVRAConfig
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
 from libero_ivra.policies.base import ChunkingPolicy, Frames
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
 from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER
-from libero_ivra.protocol import PolicyPreset, Protocol, SuiteProtocol
 
 
 def policy_prompt(instruction: str) -> str:

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from libero_ivra.affinity import AffinityView, capture_block, ivra_layer
-from libero_ivra.ivra import IVRAConfig
+from libero_ivra.presets import IVRAConfig
 from libero_ivra.policies.openvla.policy import OpenVLAPolicy
 from libero_ivra.policies.openvla.preprocess import libero_preprocess
 

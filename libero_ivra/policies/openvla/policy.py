@@ -14,14 +14,13 @@ import numpy as np
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.ivra import IVRAConfig
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
 from libero_ivra.policies.base import Frames, Policy
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder, resolve_checkpoint
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.openvla.preprocess import libero_preprocess
 from libero_ivra.policies.openvla.processing import OpenVLAProcessor
-from libero_ivra.protocol import PolicyPreset, Protocol, SuiteProtocol
 
 _MODEL_SETTINGS = ("center_crop",)
 

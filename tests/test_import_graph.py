@@ -1,0 +1,31 @@
+"""The store, spec, presets, simulator and report layers never import torch.
+
+Simulator workers, the store and the reports only read configuration data; loading torch
+costs them seconds and hundreds of megabytes each.
+"""
+
+import subprocess
+import sys
+
+import pytest
+
+TORCH_FREE = [
+    "libero_ivra.presets",
+    "libero_ivra.spec",
+    "libero_ivra.store",
+    "libero_ivra.stats",
+    "libero_ivra.sim.libero_env",
+    "libero_ivra.run.pool",
+    "libero_ivra.run.workers",
+    "libero_ivra.report.compare",
+    "libero_ivra.report.writer",
+    "libero_ivra.report.tables",
+]
+
+
+@pytest.mark.parametrize("module", TORCH_FREE)
+def test_layer_does_not_import_torch(module):
+    code = f"import sys, {module}; print(sorted(m for m in ('torch', 'transformers', 'timm') if m in sys.modules))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", f"{module} pulls in {done.stdout.strip()}"
