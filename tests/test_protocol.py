@@ -35,6 +35,7 @@ def test_openvla_preset_matches_run_libero_eval():
     assert (p.protocol.image_size, p.protocol.cameras, p.protocol.rotate_180) == (256, ("agentview",), True)
     assert p.protocol.wait_steps == 10 and p.protocol.wait_action == (0, 0, 0, 0, 0, 0, -1)
     assert p.protocol.max_steps is None and p.protocol.env_seed == 0
+    assert (p.protocol.layouts, p.protocol.reference_loop, p.protocol.simulator) == ("reference", "openvla", "robosuite-1.4.1")
     assert p.checkpoint_for(load_suite("goal")) == "openvla/openvla-7b-finetuned-libero-goal"
     assert p.checkpoint_for(load_suite("long")) == "openvla/openvla-7b-finetuned-libero-10"
     assert p.checkpoint_for(load_suite("90")) is None  # no released OpenVLA checkpoint for libero_90
@@ -48,6 +49,7 @@ def test_flower_preset_matches_flower_eval_libero():
     assert not p.protocol.rotate_180
     assert p.protocol.wait_steps == 5 and p.protocol.wait_action == (0,) * 7
     assert p.protocol.max_steps == 520
+    assert (p.protocol.layouts, p.protocol.reference_loop, p.protocol.simulator) == ("reference", "flower", "robosuite-1.4.0")
     assert p.checkpoint_for(load_suite("90")) == "mbreuss/flower_libero_90"
     assert (p.ivra.position, p.ivra.lam, p.ivra.clip_negative) == ("output", 0.2, False)
 
@@ -77,4 +79,15 @@ def test_invalid_preset_is_a_user_error(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('kind = "zero"\n[protocol]\nimage_size = 128\n')
     with pytest.raises(UserError, match="lacks the field 'cameras'"):
+        load_policy_preset(str(bad))
+
+
+@pytest.mark.parametrize("line, message", [('layouts = "every"', "layouts must be one of reference, first"),
+                                           ('simulator = "robosuite-1.5.1"', "simulator must be one of"),
+                                           ('reference_loop = "lerobot"', "reference_loop must be one of")])
+def test_unknown_layout_or_simulator_is_a_user_error(tmp_path, line, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('kind = "zero"\n[protocol]\nimage_size = 128\ncameras = ["agentview"]\nrotate_180 = false\n'
+                   f"wait_steps = 0\nwait_action = [0, 0, 0, 0, 0, 0, 0]\n{line}\n")
+    with pytest.raises(UserError, match=message):
         load_policy_preset(str(bad))

@@ -1,5 +1,7 @@
 """Run specs: validation, hashing (what identifies a run and a pair), per-episode seeds."""
 
+from dataclasses import replace
+
 import pytest
 
 from libero_ivra.errors import UserError
@@ -30,6 +32,14 @@ def test_ivra_changes_policy_hash_but_not_protocol_hash():
     assert on.label == "goal-random-ivra"
     # Disabled IVRA settings are irrelevant to the outcome, so they do not split runs.
     assert build_spec(suite="goal", model="random", ivra_lambda=0.9).spec_hash == off.spec_hash
+
+
+@pytest.mark.parametrize("setting, value", [("layouts", "first"), ("simulator", "robosuite-1.4.0"), ("reference_loop", "flower")])
+def test_layout_and_simulator_settings_are_part_of_the_protocol_hash(setting, value):
+    base = build_spec(suite="goal", model="random", tasks=(0,), trials=1)
+    other = replace(base, preset=replace(base.preset, protocol=replace(base.preset.protocol, **{setting: value})))
+    assert other.protocol_hash != base.protocol_hash and other.policy_hash == base.policy_hash
+    assert other.to_dict()["protocol"][setting] == value
 
 
 def test_step_limit_comes_from_suite_or_preset_override():

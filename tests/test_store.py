@@ -79,7 +79,7 @@ def test_a_run_from_another_environment_is_not_resumed(tmp_path):
     from libero_ivra.spec import build_spec
 
     spec = build_spec(suite="goal", model="zero", tasks=(0,), trials=2, max_steps=2)
-    old = environment_fingerprint()
+    old = environment_fingerprint(spec.preset.protocol.simulator)
     old["versions"]["mujoco"] = "3.3.3"
     with Store.open(tmp_path / STORE_NAME, create=True) as store:
         store.create_run("r1", spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash, old)

@@ -18,6 +18,9 @@ from libero_ivra.errors import UserError
 
 
 POSITIONS = ("P0", "P1", "P2", "P3", "P4", "output")
+LAYOUTS = ("reference", "first")  # see libero_ivra/sim/layouts.py
+REFERENCE_LOOPS = ("openvla", "flower")
+SIMULATORS = ("robosuite-1.4.1", "robosuite-1.4.0")  # see libero_ivra/sim/simulator.py
 
 
 @dataclass(frozen=True)
@@ -93,7 +96,16 @@ class Protocol:
     wait_steps: int
     wait_action: tuple[float, ...]
     max_steps: int | None = None  # overrides the suite's max steps when set
-    env_seed: int = 0  # env.seed() after creation (OpenVLA's run_libero_eval.py uses 0)
+    env_seed: int = 0  # the reference loop's seed: env.seed(0) (OpenVLA), seed_everything(0) (FLOWER)
+    layouts: str = "reference"  # "reference": trial k gets the reference loop's layout; "first": trial 0's
+    reference_loop: str = "openvla"  # whose eval loop "reference" reproduces: "openvla" or "flower"
+    simulator: str = "robosuite-1.4.0"  # the robosuite the reference ran on
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (("layouts", self.layouts, LAYOUTS), ("reference_loop", self.reference_loop, REFERENCE_LOOPS),
+                                     ("simulator", self.simulator, SIMULATORS)):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -104,7 +116,26 @@ class Protocol:
             "wait_action": list(self.wait_action),
             "max_steps": self.max_steps,
             "env_seed": self.env_seed,
+            "layouts": self.layouts,
+            "reference_loop": self.reference_loop,
+            "simulator": self.simulator,
         }
+
+
+# Runs recorded before these settings existed seeded every reset on the installed robosuite.
+RECORDED_BEFORE_SETTINGS = {"layouts": "first", "reference_loop": "openvla", "simulator": "robosuite-1.4.0"}
+
+
+def protocol_settings(protocol: dict[str, Any]) -> dict[str, str]:
+    """The layout and simulator settings of a stored protocol (``Protocol.to_dict()``)."""
+    return {k: protocol.get(k, default) for k, default in RECORDED_BEFORE_SETTINGS.items()}
+
+
+def settings_text(protocol: dict[str, Any]) -> str:
+    """E.g. ``layouts reference (openvla loop), simulator robosuite-1.4.1``."""
+    s = protocol_settings(protocol)
+    loop = f" ({s['reference_loop']} loop)" if s["layouts"] == "reference" else ""
+    return f"layouts {s['layouts']}{loop}, simulator {s['simulator']}"
 
 
 @dataclass(frozen=True)
@@ -190,6 +221,9 @@ def load_policy_preset(name_or_path: str) -> PolicyPreset:
             wait_action=tuple(float(x) for x in p["wait_action"]),
             max_steps=int(p["max_steps"]) if p.get("max_steps") is not None else None,
             env_seed=int(p.get("env_seed", 0)),
+            layouts=str(p.get("layouts", "reference")),
+            reference_loop=str(p.get("reference_loop", "openvla")),
+            simulator=str(p.get("simulator", "robosuite-1.4.0")),
         )
         if len(protocol.wait_action) != 7:
             raise UserError(f"model preset {name!r}: wait_action must have 7 values")

@@ -67,7 +67,7 @@ def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
         recorded = store.get_run(run).fingerprint if run else None
     todo = [k for k in keys if k not in done]
     if run and todo:
-        changes = fingerprint_changes(recorded, environment_fingerprint())
+        changes = fingerprint_changes(recorded, environment_fingerprint(spec.preset.protocol.simulator))
         if changes:
             diffs = ", ".join(f"{c.field} {c.before or 'unknown'} -> {c.after or 'unknown'}" for c in changes)
             raise UserError(f"run {run} was recorded in another environment ({diffs}); resuming it would mix "
@@ -178,7 +178,7 @@ def _run_and_commit(
         if run is None:
             run = new_run_name(spec)
             store.create_run(run, spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash,
-                             environment_fingerprint())
+                             environment_fingerprint(spec.preset.protocol.simulator))
         if on_start:
             on_start(run, todo)
 

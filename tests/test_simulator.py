@@ -1,0 +1,44 @@
+"""Each protocol's simulator: robosuite 1.4.1 (OpenVLA) emulated on the installed 1.4.0, checked
+against golden data recorded once on a real robosuite 1.4.1 (tests/fixtures/robosuite141/)."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from libero_ivra.sim.simulator import simulator_fingerprint, simulator_models
+from simulator_golden import record
+
+GOLDEN = json.loads((Path(__file__).parent / "fixtures" / "robosuite141" / "golden.json").read_text())
+
+
+def _record(simulator, steps=True):
+    from libero.libero.envs import OffScreenRenderEnv
+
+    return record(OffScreenRenderEnv, lambda: simulator_models(simulator), steps)
+
+
+@pytest.fixture(scope="module")
+def emulated():
+    return _record("robosuite-1.4.1")
+
+
+@pytest.mark.parametrize("field", sorted(GOLDEN["model"]))
+def test_emulated_141_compiles_the_141_scene(emulated, field):
+    assert emulated["model"][field] == GOLDEN["model"][field]
+
+
+def test_emulated_141_steps_like_141(emulated):
+    assert emulated["trajectory"] == GOLDEN["trajectory"]
+
+
+def test_installed_140_is_the_other_simulator():
+    plain = _record("robosuite-1.4.0", steps=False)
+    assert plain["model"]["counts"]["ngeom"] == GOLDEN["model"]["counts"]["ngeom"] - 1
+    assert "robot0_link7_collision" not in plain["model"]["geom_names"]
+    assert "robot0_link7_collision" in GOLDEN["model"]["geom_names"]
+
+
+def test_fingerprint_says_how_the_simulator_was_provided():
+    assert simulator_fingerprint("robosuite-1.4.0") == {"simulator": "robosuite-1.4.0", "provided": "installed"}
+    assert simulator_fingerprint("robosuite-1.4.1")["provided"].startswith("emulated on robosuite-1.4.0")
