@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from libero_ivra.presets import Protocol
+from libero_ivra.presets import Protocol, protocol_settings
 from libero_ivra.sim.libero_env import LiberoTaskEnv, frame_digest
 from libero_ivra.spec import EpisodeKey
 
@@ -27,6 +27,7 @@ class Replay:
 
 def protocol_from_spec(spec: dict) -> Protocol:
     p = dict(spec["protocol"])
+    p.update(protocol_settings(p))  # a run recorded before the layout and simulator settings: as it ran
     p["cameras"] = tuple(p["cameras"])
     p["wait_action"] = tuple(p["wait_action"])
     return Protocol(**p)

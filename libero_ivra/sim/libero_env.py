@@ -18,7 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from libero_ivra.presets import Protocol
+from libero_ivra.sim.layouts import place_rng, replay_resets
 from libero_ivra.sim.rendering import configure_headless
+from libero_ivra.sim.simulator import simulator_models
 
 Frames = dict[str, np.ndarray]
 
@@ -94,15 +96,17 @@ class LiberoTaskEnv:
         suite = _benchmark(benchmark)
         task = suite.get_task(task_id)
         self.protocol = protocol
+        self.benchmark, self.task_id = benchmark, task_id
         bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
         self.instruction: str = instruction_for(benchmark, task, bddl)
         self.init_states = suite.get_task_init_states(task_id)
-        self._env = OffScreenRenderEnv(
-            bddl_file_name=bddl,
-            camera_heights=protocol.image_size,
-            camera_widths=protocol.image_size,
-            camera_names=list(protocol.cameras),
-        )
+        with simulator_models(protocol.simulator):
+            self._env = OffScreenRenderEnv(
+                bddl_file_name=bddl,
+                camera_heights=protocol.image_size,
+                camera_widths=protocol.image_size,
+                camera_names=list(protocol.cameras),
+            )
 
     def frames(self, obs: dict) -> Frames:
         """The policy's view of an observation: requested cameras, rotated 180 degrees if the preset says so.
@@ -119,13 +123,18 @@ class LiberoTaskEnv:
     def start(self, trial: int) -> Frames:
         """Reset to the fixed initial state ``init_states[trial]``; return the first frames.
 
-        The env RNG is re-seeded before every reset (OpenVLA seeds once per task env with
-        ``env.seed(0)``): this makes each episode independent of which episodes ran before it
-        in the same env, so results do not depend on scheduling.
+        Before the reset the global RNG is placed for the protocol's layout setting (the
+        reference loop's trial ``trial``, or the first layout), from the episode key alone: no
+        episode depends on which ran before it in this env, so results do not depend on scheduling.
         """
-        self._env.seed(self.protocol.env_seed)
-        self._env.reset()
+        place_rng(self._env, self.protocol, self.benchmark, self.task_id, trial)
+        with simulator_models(self.protocol.simulator):
+            self._env.reset()
         return self.frames(self._env.set_init_state(self.init_states[trial]))
+
+    def replay_resets(self, n: int) -> None:
+        """Draw from the global RNG what ``n`` resets draw, without rebuilding the scene."""
+        replay_resets(self._env, n)
 
     def step(self, action: np.ndarray) -> tuple[Frames, bool]:
         obs, _reward, done, _info = self._env.step(np.asarray(action, dtype=np.float64).tolist())

@@ -1,0 +1,125 @@
+"""Scene layouts per trial: which fixture placement each trial's episode starts from.
+
+LIBERO's hard ``reset()`` rebuilds the scene and samples the poses of the fixtures (cabinets,
+racks, stoves: bodies without joints) into ``model.body_pos``/``body_quat``; every draw comes
+from NumPy's global RNG (``np.random.uniform``/``randn``/``randint`` in LIBERO's and robosuite's
+placement samplers, robosuite's robot init noise). ``set_init_state`` then restores objects and
+robot but not the fixtures, so a trial's layout is decided by the global RNG state at its reset.
+
+``layouts = "first"``: ``env.seed(env_seed)`` before every reset; every trial gets the layout of
+the first reset after seeding.
+
+``layouts = "reference"``: trial k gets the layout the preset's reference loop gives trial k.
+Before trial k's reset the global RNG is put where that loop has it, by replaying the resets
+before it (``replay_resets``: LIBERO's sampling step alone, ~15 ms instead of a ~2 s rebuild,
+drawing exactly what a hard reset draws). The episode itself then starts with a real reset, so
+the result depends on the episode key alone (never on workers, batch, resume or order).
+- ``reference_loop = "openvla"`` (run_libero_eval.py): each task env gets ``env.seed(0)`` once
+  at creation, then ``reset(); set_init_state(init[k])`` for k = 0, 1, ...: seed, replay k resets.
+- ``reference_loop = "flower"`` (flower_eval_libero.py): ``seed_everything(0)`` once, then per
+  task in suite order: build the env (its constructor resets once), ``reset(); set_init_state``
+  for each of ``n_eval`` trials; the env is never seeded. The RNG state after task t's
+  constructor is shipped per suite (``layout_streams/flower_<suite>.npz``, made by
+  ``benchmarks/make_layout_streams.py``); trial k restores it and replays k resets.
+  Assumed, not checkable without the reference's model: nothing else in that process draws from
+  NumPy's global RNG (the policy samples with torch). ``n_eval`` is 50, every fixed initial
+  state; the script's shipped config runs 20, which gives other layouts from task 1 on.
+Neither episode steps nor ``set_init_state`` draw from the RNG (``tests/test_layouts.py``).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+
+import numpy as np
+
+from libero_ivra.errors import UserError
+
+FLOWER_N_EVAL = 50
+
+
+def replay_resets(env, n: int) -> None:
+    """Draw from the global RNG exactly what ``n`` hard resets of ``env`` (an OffScreenRenderEnv) draw.
+
+    A hard reset compiles a fresh model (fixtures at their XML poses) and data, then runs
+    ``_reset_internal``, whose samplers read the sim (sites on fixtures). Restoring the compiled
+    body poses and resetting the data gives the samplers the same sim, hence the same draws,
+    including the retries after a ``RandomizationError`` (LIBERO's ``ControlEnv.reset`` loop).
+    The sim is left in a sampled state; the episode's own hard reset rebuilds it.
+    """
+    from robosuite.utils.errors import RandomizationError
+
+    inner = env.env
+    if n <= 0:
+        return
+    pos, quat = _compiled_body_poses(inner)
+    model = inner.sim.model
+    for _ in range(n):
+        while True:
+            model.body_pos[:] = pos
+            model.body_quat[:] = quat
+            inner.sim.reset()
+            try:
+                inner._reset_internal()
+                break
+            except RandomizationError:
+                continue
+
+
+def _compiled_body_poses(inner) -> tuple[np.ndarray, np.ndarray]:
+    """The body poses a hard reset starts from (every hard reset of a task env compiles the same XML)."""
+    cached = getattr(inner, "_libero_ivra_body_poses", None)
+    if cached is None:
+        import mujoco
+
+        compiled = mujoco.MjModel.from_xml_string(inner.model.get_xml())
+        cached = inner._libero_ivra_body_poses = (compiled.body_pos.copy(), compiled.body_quat.copy())
+    return cached
+
+
+def flower_stream_file(benchmark: str):
+    return resources.files("libero_ivra.sim").joinpath("layout_streams", f"flower_{benchmark}.npz")
+
+
+def _flower_task_state(benchmark: str, task_id: int) -> tuple:
+    path = flower_stream_file(benchmark)
+    if not path.is_file():
+        raise UserError(f"no FLOWER layout stream for {benchmark}: make it with "
+                        f"'python benchmarks/make_layout_streams.py {benchmark}', or use a preset with layouts = \"first\"")
+    with path.open("rb") as f, np.load(f) as d:
+        return ("MT19937", d["keys"][task_id].copy(), int(d["pos"][task_id]), int(d["has_gauss"][task_id]),
+                float(d["cached_gaussian"][task_id]))
+
+
+def place_rng(env, protocol, benchmark: str, task_id: int, trial: int) -> None:
+    """Put NumPy's global RNG where the protocol's layout setting wants it for trial ``trial``'s reset."""
+    if protocol.layouts == "first":
+        env.seed(protocol.env_seed)
+        return
+    if protocol.reference_loop == "openvla":
+        env.seed(protocol.env_seed)
+    else:
+        np.random.set_state(_flower_task_state(benchmark, task_id))
+    replay_resets(env, trial)
+
+
+def flower_stream(benchmark: str, protocol, n_eval: int = FLOWER_N_EVAL) -> dict[str, np.ndarray]:
+    """Replay flower_eval_libero.py's RNG stream over a suite: the state after each task env's constructor."""
+    from libero_ivra.sim.libero_env import LiberoTaskEnv, task_infos
+
+    states = []
+    np.random.seed(protocol.env_seed)  # seed_everything(0)
+    for info in task_infos(benchmark):
+        env = LiberoTaskEnv(benchmark, info.task_id, protocol)  # its constructor resets once
+        try:
+            states.append(np.random.get_state())
+            env.replay_resets(n_eval)
+        finally:
+            env.close()
+    return {
+        "keys": np.stack([s[1] for s in states]).astype(np.uint32),
+        "pos": np.array([s[2] for s in states], dtype=np.int64),
+        "has_gauss": np.array([s[3] for s in states], dtype=np.int64),
+        "cached_gaussian": np.array([s[4] for s in states], dtype=np.float64),
+        "seed": np.array(protocol.env_seed), "n_eval": np.array(n_eval),
+    }
