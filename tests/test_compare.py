@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 from planted_stores import add_run, fingerprint, open_store, spec
@@ -63,6 +64,17 @@ def test_refuses_runs_with_different_protocol(tmp_path):
         compare_runs(store, a, c)
 
 
+def test_refuses_runs_with_different_layouts_or_simulator(tmp_path):
+    store = open_store(tmp_path)
+    a = add_run(store, spec(), lambda k: True)
+    for setting, value in (("layouts", "first"), ("simulator", "robosuite-1.4.0")):
+        s = spec(ivra=True)
+        s = replace(s, preset=replace(s.preset, protocol=replace(s.preset.protocol, **{setting: value})))
+        b = add_run(store, s, lambda k: True)
+        with pytest.raises(UserError, match=f"protocol {setting} "):
+            compare_runs(store, a, b)
+
+
 def test_refuses_runs_without_shared_keys(tmp_path):
     store = open_store(tmp_path)
     a = add_run(store, spec(tasks=(0,)), lambda k: True)
@@ -119,6 +131,19 @@ def test_cli_compare_runs_writes_reports_and_rerenders(tmp_path, capsys):
     (tmp_path / "report" / "report.html").unlink()
     rerender(tmp_path / "report")
     assert (tmp_path / "report" / "report.html").is_file()
+
+
+def test_results_and_reports_show_layouts_and_simulator(tmp_path, capsys):
+    store, a, b = _planted(tmp_path)
+    store.close()
+    main(["results", str(tmp_path)])
+    assert "layouts reference (openvla loop), simulator robosuite-1.4.1" in capsys.readouterr().out
+    main(["results", str(tmp_path), "--json"])
+    settings = json.loads(capsys.readouterr().out)[0]["settings"]
+    assert settings == {"layouts": "reference", "reference_loop": "openvla", "simulator": "robosuite-1.4.1"}
+    main(["compare", "--runs", a, b, "--out", str(tmp_path)])
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "layouts reference (openvla loop), simulator robosuite-1.4.1" in md
 
 
 def test_cli_refusal_is_one_line_exit_2(tmp_path, capsys):

@@ -15,6 +15,7 @@ from typing import Any
 from libero_ivra.errors import UserError
 from libero_ivra.fingerprint import FieldChange, fingerprint_changes
 from libero_ivra.report.drift import drift_warnings, frame_mismatches
+from libero_ivra.presets import settings_text
 from libero_ivra.report.published import published_rate
 from libero_ivra.spec import EpisodeKey
 from libero_ivra.stats import (
@@ -97,6 +98,7 @@ class RunInfo:
     ended_at: float | None
     episodes: int
     errors: int
+    settings: str  # layouts and simulator, e.g. "layouts reference (openvla loop), simulator robosuite-1.4.1"
 
     @classmethod
     def of(cls, row: RunRow, episodes: list[EpisodeRow]) -> "RunInfo":
@@ -107,6 +109,7 @@ class RunInfo:
             spec_hash=row.spec_hash, policy_hash=row.policy_hash, protocol_hash=row.protocol_hash,
             fingerprint=row.fingerprint, started_at=row.started_at, ended_at=row.ended_at,
             episodes=len(episodes), errors=sum(e.error is not None for e in episodes),
+            settings=settings_text(spec["protocol"]),
         )
 
     @property
@@ -137,7 +140,7 @@ class RunInfo:
             "max_steps": self.max_steps, "spec_hash": self.spec_hash, "policy_hash": self.policy_hash,
             "protocol_hash": self.protocol_hash, "fingerprint": self.fingerprint, "started_at": self.started_at,
             "ended_at": self.ended_at, "episodes": self.episodes, "errors": self.errors,
-            "published_success": self.published,
+            "published_success": self.published, "settings": self.settings,
         }
 
 

@@ -56,7 +56,7 @@ FINGERPRINT_ROWS = (
     ("transformers", ("versions", "transformers")), ("timm", ("versions", "timm")),
     ("numpy", ("versions", "numpy")), ("libero-ivra", ("versions", "libero-ivra")), ("python", ("python",)),
     ("git commit", ("git_commit",)), ("GPU", ("gpu", "name")), ("driver", ("gpu", "driver")),
-    ("host", ("machine", "host")), ("MUJOCO_GL", ("mujoco_gl",)),
+    ("host", ("machine", "host")), ("MUJOCO_GL", ("mujoco_gl",)), ("simulator provided", ("simulator", "provided")),
 )
 
 
@@ -74,5 +74,5 @@ def run_rows(info: RunInfo) -> list[tuple[str, str]]:
             ("episodes", f"{info.episodes} ({info.errors} with errors)"),
             ("started", when(info.started_at)), ("ended", when(info.ended_at)),
             ("spec hash", info.spec_hash[:16]), ("policy hash", info.policy_hash[:16]),
-            ("protocol hash", info.protocol_hash[:16])]
+            ("protocol hash", info.protocol_hash[:16]), ("scene and simulator", info.settings)]
     return rows + [(name, fingerprint_value(info.fingerprint, path)) for name, path in FINGERPRINT_ROWS]

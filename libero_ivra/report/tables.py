@@ -9,6 +9,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from libero_ivra.presets import protocol_settings, settings_text
 from libero_ivra.spec import RunSpec
 from libero_ivra.stats import wilson_interval
 from libero_ivra.store import EpisodeRow, Store
@@ -40,6 +41,7 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
         "run": run,
         "spec": meta.spec,
         "spec_hash": meta.spec_hash,
+        "settings": protocol_settings(meta.spec["protocol"]),
         "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
         "tasks": [{"suite": s, "task_id": t, **_summarise(rs)} for (s, t), rs in sorted(by_task.items())],
     }
@@ -57,7 +59,7 @@ def _task_table(summary: dict[str, Any], instructions: dict[int, str] | None = N
     spec = summary["spec"]
     ivra = spec["policy"]["ivra"]
     title = f"{summary['run']}  ({spec['policy']['model']}, IVRA {'on' if ivra.get('enabled') else 'off'})"
-    table = Table(title=title)
+    table = Table(title=title, caption=settings_text(spec["protocol"]))
     for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
                          ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
         table.add_column(col, justify=justify)
