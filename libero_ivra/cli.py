@@ -42,6 +42,9 @@ def run(
     ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="P0, P1, P2, P3, P4 or output."),
     ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features, e.g. dino:-2."),
     ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
+    numerics: Optional[str] = typer.Option(
+        None, "--numerics", help="strict (one sample per forward, batch-invariant, as the reference; the preset "
+                                 "default) or fast (one batched forward per step)."),
     device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
     workers: str = typer.Option("1", help="Simulator processes (N or auto: one per usable core), per actor with Ray."),
     batch_size: Optional[int] = typer.Option(
@@ -64,6 +67,7 @@ def run(
         suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials, max_steps=max_steps,
         checkpoint=checkpoint, ivra=ivra, ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"),
         ivra_lambda=ivra_lambda, ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip,
+        numerics=numerics,
     )
     with RunProgress(console) as progress:
         run_name, todo = execute(

@@ -111,6 +111,12 @@ class RunSpec:
         return [EpisodeKey(self.suite.benchmark, t, i) for t in self.tasks for i in range(self.trials)]
 
 
+def run_numerics(spec: dict[str, Any]) -> str | None:
+    """The numerics mode of a stored ``RunSpec.to_dict()`` (None: a plumbing policy, or a run
+    stored before the setting existed)."""
+    return (spec["policy"].get("model_settings") or {}).get("numerics")
+
+
 def resolve_checkpoint(value: str | None) -> str | None:
     """A local folder (made absolute) or a hub id ``org/name``; a missing path is an error.
 
@@ -143,11 +149,18 @@ def build_spec(
     ivra_position: str | None = None,
     ivra_source: str | None = None,
     ivra_clip: bool | None = None,
+    numerics: str | None = None,
     seed: int = BASE_SEED,
 ) -> RunSpec:
-    """Build and validate a run spec from names and command-line overrides."""
+    """Build and validate a run spec from names and command-line overrides.
+
+    numerics: ``strict`` or ``fast``, overriding the preset's ``[model] numerics`` (a policy
+    setting, so it is in the policy hash); plumbing policies have no numerics and ignore it.
+    """
     suite_p = load_suite(suite)
     preset = load_policy_preset(model)
+    if numerics is not None:
+        preset = preset.with_numerics(numerics)
     overrides = {
         "enabled": ivra,
         "layers": ivra_layers,

@@ -9,7 +9,7 @@ reports and the simulator workers read these objects without paying for it.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -18,6 +18,15 @@ from libero_ivra.errors import UserError
 
 
 POSITIONS = ("P0", "P1", "P2", "P3", "P4", "output")
+
+#: Built-in policies that load no model (tests, benchmarks); model settings do not apply to them.
+PLUMBING_KINDS = ("zero", "random")
+#: Numerics modes of a model policy (``[model] numerics``): ``strict`` decodes every sample in a
+#: forward of its own, so its action never depends on which episodes share its batch (the
+#: reference evaluates one episode at a time); ``fast`` batches the samples of a step into one
+#: padded forward.
+NUMERICS_MODES = ("strict", "fast")
+DEFAULT_NUMERICS = "strict"
 
 
 @dataclass(frozen=True)
@@ -121,6 +130,25 @@ class PolicyPreset:
     def checkpoint_for(self, suite: SuiteProtocol) -> str | None:
         return self.checkpoints.get(suite.checkpoint_suite)
 
+    @property
+    def numerics(self) -> str | None:
+        """The numerics mode of a model preset; None for the plumbing policies."""
+        return None if self.kind in PLUMBING_KINDS else self.model["numerics"]
+
+    def with_numerics(self, numerics: str) -> "PolicyPreset":
+        """This preset in another numerics mode (plumbing policies have none and stay as they are)."""
+        mode = check_numerics(numerics, "--numerics")
+        if self.kind in PLUMBING_KINDS:
+            return self
+        return replace(self, model={**self.model, "numerics": mode})
+
+
+def check_numerics(value: Any, what: str) -> str:
+    """``value`` if it names a numerics mode, else a UserError naming the modes."""
+    if value not in NUMERICS_MODES:
+        raise UserError(f"{what} must be {' or '.join(NUMERICS_MODES)}, got {value!r}")
+    return value
+
 
 def _package_files(kind: str) -> dict[str, Any]:
     root = resources.files("libero_ivra.presets").joinpath(kind)
@@ -193,13 +221,18 @@ def load_policy_preset(name_or_path: str) -> PolicyPreset:
         )
         if len(protocol.wait_action) != 7:
             raise UserError(f"model preset {name!r}: wait_action must have 7 values")
+        kind = d.get("kind", name)
+        model = dict(d.get("model", {}))
+        if kind not in PLUMBING_KINDS:
+            # Stated in every model preset's settings (and so in the policy hash), default or not.
+            model["numerics"] = check_numerics(model.get("numerics", DEFAULT_NUMERICS), f"model preset {name!r}: numerics")
         return PolicyPreset(
             name=d.get("name", name),
-            kind=d.get("kind", name),
+            kind=kind,
             protocol=protocol,
             checkpoints=dict(d.get("checkpoints", {})),
             ivra=IVRAConfig.from_dict(d.get("ivra", {})),
-            model=dict(d.get("model", {})),
+            model=model,
         )
     except KeyError as e:
         raise UserError(f"model preset {name_or_path!r} lacks the field {e.args[0]!r}") from None

@@ -2,8 +2,9 @@
 
 Two runs form a valid pair when they share episode keys and agree on everything but the
 policy configuration (same ``protocol_hash``: suite, protocol, step limit, base seed), so a
-shared key means the same initial state and the same seed. Every figure here is computed
-from the stored episodes of the pair.
+shared key means the same initial state and the same seed. They must also agree on the
+numerics mode (a policy setting, but one that changes how every policy computes, not which
+policy is compared). Every figure here is computed from the stored episodes of the pair.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from libero_ivra.errors import UserError
 from libero_ivra.fingerprint import FieldChange, fingerprint_changes
 from libero_ivra.report.drift import drift_warnings, frame_mismatches
 from libero_ivra.report.published import published_rate
-from libero_ivra.spec import EpisodeKey
+from libero_ivra.spec import EpisodeKey, run_numerics
 from libero_ivra.stats import (
     PairedTable,
     mcnemar_exact,
@@ -88,6 +89,7 @@ class RunInfo:
     kind: str
     checkpoint: str | None
     ivra: dict[str, Any]
+    numerics: str | None  # None: a plumbing policy, or a run stored before the setting existed
     max_steps: int
     spec_hash: str
     policy_hash: str
@@ -103,7 +105,8 @@ class RunInfo:
         spec, policy = row.spec, row.spec["policy"]
         return cls(
             run=row.run, suite_name=spec["suite_name"], benchmark=spec["suite"], model=policy["model"],
-            kind=policy["kind"], checkpoint=policy.get("checkpoint"), ivra=policy["ivra"], max_steps=spec["max_steps"],
+            kind=policy["kind"], checkpoint=policy.get("checkpoint"), ivra=policy["ivra"],
+            numerics=run_numerics(spec), max_steps=spec["max_steps"],
             spec_hash=row.spec_hash, policy_hash=row.policy_hash, protocol_hash=row.protocol_hash,
             fingerprint=row.fingerprint, started_at=row.started_at, ended_at=row.ended_at,
             episodes=len(episodes), errors=sum(e.error is not None for e in episodes),
@@ -133,7 +136,8 @@ class RunInfo:
     def to_dict(self) -> dict[str, Any]:
         return {
             "run": self.run, "suite_name": self.suite_name, "suite": self.benchmark, "model": self.model,
-            "kind": self.kind, "checkpoint": self.checkpoint, "ivra": self.ivra, "policy": self.policy_text,
+            "kind": self.kind, "checkpoint": self.checkpoint, "ivra": self.ivra, "numerics": self.numerics,
+            "policy": self.policy_text,
             "max_steps": self.max_steps, "spec_hash": self.spec_hash, "policy_hash": self.policy_hash,
             "protocol_hash": self.protocol_hash, "fingerprint": self.fingerprint, "started_at": self.started_at,
             "ended_at": self.ended_at, "episodes": self.episodes, "errors": self.errors,
@@ -217,8 +221,13 @@ def check_pair(a: RunRow, b: RunRow) -> None:
     """Refuse (UserError) a pair that is not a valid paired comparison."""
     if a.run == b.run:
         raise UserError(f"cannot compare run {a.run!r} with itself")
+    diffs = []
     if a.protocol_hash != b.protocol_hash:
         diffs = _protocol_differences(a.spec, b.spec) or ["the protocol hash"]
+    numerics_a, numerics_b = run_numerics(a.spec), run_numerics(b.spec)
+    if numerics_a != numerics_b:
+        diffs.append(f"numerics {numerics_a or 'unrecorded'} vs {numerics_b or 'unrecorded'}")
+    if diffs:
         raise UserError(f"runs {a.run!r} and {b.run!r} differ in more than the policy configuration: "
                         f"{'; '.join(diffs)}")
 

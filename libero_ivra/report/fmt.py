@@ -70,6 +70,7 @@ def fingerprint_value(fp: dict, path: tuple[str, ...]) -> str:
 def run_rows(info: RunInfo) -> list[tuple[str, str]]:
     """What identifies a run: configuration, hashes, times and the environment fingerprint."""
     rows = [("run", info.run), ("policy", info.policy_text), ("checkpoint", info.checkpoint or "-"),
+            ("numerics", info.numerics or "-"),
             ("suite", f"{info.suite_name} ({info.benchmark})"), ("max steps", str(info.max_steps)),
             ("episodes", f"{info.episodes} ({info.errors} with errors)"),
             ("started", when(info.started_at)), ("ended", when(info.ended_at)),

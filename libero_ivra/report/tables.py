@@ -9,7 +9,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from libero_ivra.spec import RunSpec
+from libero_ivra.spec import RunSpec, run_numerics
 from libero_ivra.stats import wilson_interval
 from libero_ivra.store import EpisodeRow, Store
 
@@ -56,7 +56,9 @@ def _pct(x: float | None) -> str:
 def _task_table(summary: dict[str, Any], instructions: dict[int, str] | None = None) -> Table:
     spec = summary["spec"]
     ivra = spec["policy"]["ivra"]
-    title = f"{summary['run']}  ({spec['policy']['model']}, IVRA {'on' if ivra.get('enabled') else 'off'})"
+    numerics = run_numerics(spec)
+    title = (f"{summary['run']}  ({spec['policy']['model']}, IVRA {'on' if ivra.get('enabled') else 'off'}"
+             f"{f', {numerics} numerics' if numerics else ''})")
     table = Table(title=title)
     for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
                          ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):

@@ -29,14 +29,25 @@ def policy_prompt(instruction: str) -> str:
 class FLOWERPolicy(ChunkingPolicy):
     """Serves a batch of env slots with one FLOWER model.
 
-    All slots that need a chunk share one vision pass, one encoder pass and one batched
-    sampling loop. The initial noise of each chunk comes from the slot's own CPU
-    ``torch.Generator``, seeded from the episode seed at ``reset``, so a slot's actions do not
-    depend on what else is in the batch and paired runs (IVRA off and on) share their noise.
+    The initial noise of each chunk comes from the slot's own CPU ``torch.Generator``, seeded
+    from the episode seed at ``reset``, so paired runs (IVRA off and on) share their noise.
+    numerics ``fast``: all slots that need a chunk share one vision pass, one encoder pass and
+    one batched sampling loop over right-padded prompts; padding changes the shapes of the
+    matrix products, so a slot's actions depend on its batch in the last bits (measured on
+    CPU), and the simulator carries such differences on. ``strict``: each slot gets a forward
+    of its own, as in the reference's one-episode-at-a-time evaluation, so its actions are
+    bit-identical whatever else is in the batch.
     """
 
     def __init__(
-        self, model: FLOWER, tokenizer: Tokenizer, protocol: Protocol, *, chunk: int = 10, sampling_steps: int = 4
+        self,
+        model: FLOWER,
+        tokenizer: Tokenizer,
+        protocol: Protocol,
+        *,
+        chunk: int = 10,
+        sampling_steps: int = 4,
+        numerics: str,
     ) -> None:
         super().__init__()
         cfg = model.config
@@ -50,6 +61,7 @@ class FLOWERPolicy(ChunkingPolicy):
         self.image_size = protocol.image_size
         self.chunk = chunk
         self.sampling_steps = sampling_steps
+        self.numerics = numerics
         pad = tokenizer.token_to_id("<pad>")
         self._pad_id = 1 if pad is None else pad
         self._generators: dict[int, torch.Generator] = {}
@@ -88,11 +100,18 @@ class FLOWERPolicy(ChunkingPolicy):
         missing = [s for s in slots if s not in self._generators]
         if missing:
             raise RuntimeError(f"FLOWER slots {missing} were never reset")
+        noise = self.noise(slots)
+        if self.numerics == "strict":
+            return np.concatenate([self._sample(frames[b : b + 1], instructions[b : b + 1], noise[b : b + 1])
+                                   for b in range(len(slots))])
+        return self._sample(frames, instructions, noise)
+
+    def _sample(self, frames: Sequence[Frames], instructions: Sequence[str], noise: torch.Tensor) -> np.ndarray:
+        """One model call on a batch: ``[B, chunk, 7]`` float64."""
         device = self.device
         pixels = self.model.preprocess(self.images(frames).to(device))
         ids, mask = self.tokenize(instructions)
-        noise = self.noise(slots).to(device)
-        actions = self.model(pixels, ids.to(device), noise, mask.to(device), steps=self.sampling_steps)
+        actions = self.model(pixels, ids.to(device), noise.to(device), mask.to(device), steps=self.sampling_steps)
         return actions[:, : self.chunk].double().cpu().numpy()
 
     def close(self) -> None:
@@ -118,4 +137,5 @@ def build_policy(
         preset.protocol,
         chunk=int(preset.model.get("chunk", model.config.act_window_size)),
         sampling_steps=int(preset.model.get("sampling_steps", model.config.sampling_steps)),
+        numerics=preset.numerics,
     )

@@ -8,12 +8,21 @@ released checkpoints load unchanged; it adds batched greedy decoding with left p
 Token layout of one sample, exactly as the reference builds it: ``[BOS, 256 image patches,
 prompt ids after BOS..., empty token]``, positions 0..L+255. A batch left-pads every sample to
 the longest, with an attention mask and per-sample position ids starting at 0 on BOS, so each
-sample computes what it would alone.
+sample computes what it would alone, up to rounding: padding changes the shapes of the matrix
+products and attention reductions, and so the last bits of the logits.
+
+Numerics (``set_numerics``): ``fast`` decodes a batch in one left-padded SDPA forward; ``strict``
+decodes each sample in a forward of its own (vision, projector, LLM), as the reference does
+(``predict_action`` supports batch 1 only), so a sample's tokens are bit-identical whatever
+else is in the batch. Strict attention is FlashAttention-2 when ``flash_attn`` is installed and
+the model is on CUDA (the reference loads ``attn_implementation="flash_attention_2"``), eager
+otherwise.
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +45,20 @@ LLAMA2_EMPTY_TOKEN_ID = 29871
 ACTION_TOKENS = 7
 #: Feature sources IVRA can take its affinity from: name -> backbone attribute.
 FEATURE_BACKBONES = {"dino": "featurizer", "siglip": "fused_featurizer"}
+
+
+def numerics_attention(numerics: str, device: torch.device) -> str:
+    """The LLM attention implementation of a numerics mode on ``device``.
+
+    fast: SDPA. strict: FlashAttention-2 when installed and on CUDA (the reference's
+    ``get_vla``), else eager; either way batch 1 per forward.
+    """
+    if numerics == "fast":
+        return "sdpa"
+    if numerics != "strict":
+        raise ValueError(f"numerics must be 'strict' or 'fast', got {numerics!r}")
+    flash = device.type == "cuda" and importlib.util.find_spec("flash_attn") is not None
+    return "flash_attention_2" if flash else "eager"
 
 
 class FusedVisionBackbone(nn.Module):
@@ -158,6 +181,7 @@ class OpenVLA(nn.Module):
         self._ivra: IVRAInjector | None = None
         self._ivra_source: tuple[str, int] | None = None  # (backbone name, block index)
         self._ivra_clip_negative = True
+        self.numerics = "fast"
 
     @classmethod
     def from_pretrained(
@@ -179,6 +203,11 @@ class OpenVLA(nn.Module):
     @property
     def dtype(self) -> torch.dtype:
         return self.projector.fc1.weight.dtype
+
+    def set_numerics(self, numerics: str) -> None:
+        """``strict``: one sample per forward, FlashAttention-2 or eager; ``fast``: batched SDPA."""
+        self.language_model.set_attn_implementation(numerics_attention(numerics, self.device))
+        self.numerics = numerics
 
     # ----------------------------------------------------------------------------- IVRA
 
@@ -311,9 +340,16 @@ class OpenVLA(nn.Module):
         """Greedy action tokens ``[B, max_new_tokens]`` over the full vocab, with a KV cache.
 
         The empty token is appended to each prompt unless already last. IVRA (when configured)
-        mixes the visual tokens during the prefill only; cached decode steps are plain.
+        mixes the visual tokens during the prefill only; cached decode steps are plain. Strict
+        numerics decode the samples one at a time.
         """
         seqs = self._with_empty_token(self._sequences(input_ids, attention_mask))
+        if self.numerics == "strict":
+            return torch.cat([self._greedy([s], pixel_values[b : b + 1], max_new_tokens) for b, s in enumerate(seqs)])
+        return self._greedy(seqs, pixel_values, max_new_tokens)
+
+    def _greedy(self, seqs: list[torch.Tensor], pixel_values: torch.Tensor, max_new_tokens: int) -> torch.LongTensor:
+        """Greedy decoding of one left-padded batch."""
         patches, tapped = self.embed_images(pixel_values, self._ivra_taps())
         batch = self.multimodal_batch(seqs, patches)
         cache = DynamicCache(config=self.language_model.config)

@@ -3,7 +3,8 @@
 Follows openvla/openvla ``experiments/robot/libero/run_libero_eval.py``: the agentview frame
 (already rotated by the environment layer) goes through the JPEG / Lanczos / center-crop
 pipeline, the processor, greedy decoding and ``normalize_gripper_action`` +
-``invert_gripper_action``. All slots that need an action are decoded in one batch.
+``invert_gripper_action``. All slots that need an action go to the model in one call, which
+decodes them one at a time (strict numerics) or in one padded batch (fast).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.openvla.preprocess import libero_preprocess
 from libero_ivra.policies.openvla.processing import OpenVLAProcessor
 
-_MODEL_SETTINGS = ("center_crop",)
+_MODEL_SETTINGS = ("center_crop", "numerics")
 
 
 class OpenVLAPolicy(Policy):
@@ -89,7 +90,7 @@ def resolve_device(device: str) -> torch.device:
 def build_policy(
     preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str
 ) -> OpenVLAPolicy:
-    """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU.
+    """The OpenVLA policy for a suite: bf16 on CUDA, float32 on CPU, in the preset's numerics mode.
 
     checkpoint: a local folder or hub id; None takes the preset's checkpoint for the suite.
     """
@@ -108,6 +109,7 @@ def build_policy(
     torch_device = resolve_device(device)
     dtype = torch.bfloat16 if torch_device.type == "cuda" else torch.float32
     model = load_from_folder(folder, config, device=torch_device, dtype=dtype, attn_implementation="sdpa")
+    model.set_numerics(preset.numerics)
     return OpenVLAPolicy(
         model,
         processor,
