@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -217,3 +219,30 @@ def test_cli_records_the_numerics_mode(openvla_dir, tmp_path, capsys):
     with Store.open(out / STORE_NAME) as store:
         (row,) = store.runs()
         assert row.spec["policy"]["model_settings"]["numerics"] == "fast"
+
+
+# ------------------------------------------------------------------------------ GPU benchmark
+
+BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_numerics_gpu.py"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_numerics_gpu", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gpu_benchmark_refuses_without_cuda(bench, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(UserError, match=r"^bench_numerics_gpu.py needs a CUDA GPU \(--tiny runs a CPU dry run"):
+        bench.main([])
+
+
+def test_gpu_benchmark_dry_run_on_the_tiny_checkpoint(bench, capsys):
+    bench.main(["--tiny", "--frames", "fixture", "--samples", "4", "--batch", "2"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("device: CPU, tiny random checkpoint")
+    assert "strict attention: eager; fast: sdpa, batch 2" in lines
+    assert "fast (batch 2) vs strict: 0.00% of 28 action tokens, 0.0% of 4 samples" in lines

@@ -311,7 +311,8 @@ class OpenVLA(nn.Module):
         output_hidden_states: bool = False,
         logits_to_keep: int = 0,
     ):
-        """One multimodal forward over the prompts as given (no empty token added, no cache).
+        """One multimodal forward over the prompts as given (no empty token added, no cache), always
+        batched: of the numerics mode only its attention implementation applies here.
 
         Returns the ``LlamaForCausalLM`` output; its sequence is the left-padded multimodal one.
         logits_to_keep: compute logits for the last this many positions only (0: all).
