@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
 from typer.exceptions import Abort, Exit, TyperException
@@ -27,32 +27,68 @@ def _parse_ints(value: str | None, what: str) -> tuple[int, ...] | None:
         raise UserError(f"{what} must be a comma-separated list of integers, got {value!r}") from None
 
 
+# Options shared by every command that runs episodes or builds an IVRA configuration: each is
+# declared once here, so their names, defaults and help texts cannot drift apart.
+Tasks = Annotated[Optional[str], typer.Option(help="Comma-separated task ids (default: all).")]
+Trials = Annotated[Optional[int], typer.Option(help="Trials per task (default: the suite's 50).")]
+MaxSteps = Annotated[Optional[int], typer.Option("--max-steps", help="Policy-step limit (default: the protocol's).")]
+Checkpoint = Annotated[Optional[str], typer.Option(help="Local checkpoint folder or hub id (default: the preset's).")]
+IvraLayer = Annotated[Optional[str], typer.Option("--ivra-layer", help="IVRA's LLM layer(s), e.g. 20 or 19,20.")]
+IvraLambda = Annotated[Optional[float], typer.Option("--ivra-lambda", help="IVRA's mixing weight in [0, 1].")]
+IvraPosition = Annotated[Optional[str], typer.Option("--ivra-position", help="IVRA's position: P0..P4 or output.")]
+IvraSource = Annotated[Optional[str], typer.Option("--ivra-source", help="IVRA's affinity features, e.g. dino:-2.")]
+IvraClip = Annotated[Optional[bool], typer.Option("--ivra-clip/--no-ivra-clip", help="Clip negative affinities.")]
+Device = Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")]
+Workers = Annotated[str, typer.Option(help="Simulator processes (N or auto: one per usable core), per actor with Ray.")]
+BatchSize = Annotated[Optional[int], typer.Option(
+    "--batch-size", help="Env slots per batched policy call (default: one per worker).")]
+Backend = Annotated[str, typer.Option(help="local, or ray (shards episodes over Ray actors, one GPU each).")]
+RayAddress = Annotated[Optional[str], typer.Option(
+    "--ray-address", help="Existing Ray cluster (host:port, ray://host:port, auto); default: start a local one.")]
+RayActors = Annotated[Optional[int], typer.Option(
+    "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs).")]
+Video = Annotated[int, typer.Option("--video", help="Save the first N episodes of each task as MP4 under OUT/videos/.")]
+Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
+
+
+def _ivra_overrides(layer: str | None, lam: float | None, position: str | None, source: str | None,
+                    clip: bool | None) -> dict:
+    """The IVRA settings given on the command line, as ``build_spec`` keywords."""
+    return dict(ivra_layers=_parse_ints(layer, "--ivra-layer"), ivra_lambda=lam, ivra_position=position,
+                ivra_source=source, ivra_clip=clip)
+
+
+def _execution(device: str, workers: str, batch_size: int | None, backend: str, ray_address: str | None,
+               ray_actors: int | None, video: int):
+    from libero_ivra.options import ExecutionOptions
+
+    return ExecutionOptions(device=device, workers=workers, batch_size=batch_size, backend=backend,
+                            ray_address=ray_address, ray_actors=ray_actors, video=video)
+
+
 @app.command()
 def run(
     suite: str = typer.Option(..., help="Suite name (spatial, object, goal, long, 90, ...) or a suite TOML file."),
     model: str = typer.Option(..., help="Policy preset (openvla, flower, zero, random) or a preset TOML file."),
-    tasks: Optional[str] = typer.Option(None, help="Comma-separated task ids (default: all)."),
-    trials: Optional[int] = typer.Option(None, help="Trials per task (default: the suite's 50)."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Policy-step limit (default: the protocol's)."),
+    tasks: Tasks = None,
+    trials: Trials = None,
+    max_steps: MaxSteps = None,
     out: Path = typer.Option(Path("runs"), help="Output folder; results go to OUT/results.sqlite."),
-    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
+    checkpoint: Checkpoint = None,
     ivra: bool = typer.Option(False, "--ivra/--no-ivra", help="Apply IVRA at inference."),
-    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="LLM layer(s), e.g. 20 or 19,20."),
-    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="Mixing weight in [0, 1]."),
-    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="P0, P1, P2, P3, P4 or output."),
-    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features, e.g. dino:-2."),
-    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
-    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
-    workers: str = typer.Option("1", help="Simulator processes (N or auto: one per usable core), per actor with Ray."),
-    batch_size: Optional[int] = typer.Option(
-        None, "--batch-size", help="Env slots per batched policy call (default: one per worker)."),
-    backend: str = typer.Option("local", help="local, or ray (shards episodes over Ray actors, one GPU each)."),
-    ray_address: Optional[str] = typer.Option(
-        None, "--ray-address", help="Existing Ray cluster (host:port, ray://host:port, auto); default: start a local one."),
-    ray_actors: Optional[int] = typer.Option(
-        None, "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs)."),
-    video: int = typer.Option(0, "--video", help="Save the first N episodes of each task as MP4 under OUT/videos/."),
-    fresh: bool = typer.Option(False, "--fresh", help="Start a new run instead of resuming."),
+    ivra_layer: IvraLayer = None,
+    ivra_lambda: IvraLambda = None,
+    ivra_position: IvraPosition = None,
+    ivra_source: IvraSource = None,
+    ivra_clip: IvraClip = None,
+    device: Device = "auto",
+    workers: Workers = "1",
+    batch_size: BatchSize = None,
+    backend: Backend = "local",
+    ray_address: RayAddress = None,
+    ray_actors: RayActors = None,
+    video: Video = 0,
+    fresh: Fresh = False,
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
     from libero_ivra.report.tables import print_run_table
@@ -60,17 +96,13 @@ def run(
     from libero_ivra.run.runner import STORE_NAME, execute
     from libero_ivra.spec import build_spec
 
-    spec = build_spec(
-        suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials, max_steps=max_steps,
-        checkpoint=checkpoint, ivra=ivra, ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"),
-        ivra_lambda=ivra_lambda, ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip,
-    )
+    options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
+    spec = build_spec(suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials,
+                      max_steps=max_steps, checkpoint=checkpoint, ivra=ivra,
+                      **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
     with RunProgress(console) as progress:
-        run_name, todo = execute(
-            spec, out, fresh=fresh, device=device, workers=workers, batch_size=batch_size, backend=backend,
-            ray_address=ray_address, ray_actors=ray_actors, video=video,
-            on_start=progress.start, on_episode=progress.advance,
-        )
+        run_name, todo = execute(spec, out, options, fresh=fresh, on_start=progress.start,
+                                 on_episode=progress.advance)
     print_run_table(console, out / STORE_NAME, run_name, spec)
 
 
@@ -139,22 +171,18 @@ def make_tiny(
 
     if model not in MODEL_KINDS:
         raise UserError(f"make-tiny knows {', '.join(MODEL_KINDS)}, got {model!r}")
-    maker = getattr(importlib.import_module(f"libero_ivra.policies.{model}"), "make_tiny_checkpoint", None)
-    if maker is None:
-        raise UserError(f"model {model!r} is not implemented yet")
-    maker(out, seed=seed)
+    importlib.import_module(f"libero_ivra.policies.{model}").make_tiny_checkpoint(out, seed=seed)
     console.print(f"wrote a tiny random {model} checkpoint to {out}")
 
 
-def _ab_executor(device: str, workers: int | str, fresh: bool):
+def _ab_executor(options, fresh: bool):
     """An executor for the A/B and nightly matrices: one progress bar per run, then the run's name."""
     from libero_ivra.run.progress import RunProgress
     from libero_ivra.run.runner import execute
 
     def run_one(spec, out: Path) -> str:
         with RunProgress(console) as progress:
-            name, _ = execute(spec, out, fresh=fresh, device=device, workers=workers,
-                              on_start=progress.start, on_episode=progress.advance)
+            name, _ = execute(spec, out, options, fresh=fresh, on_start=progress.start, on_episode=progress.advance)
         return name
 
     return run_one
@@ -165,17 +193,23 @@ def compare(
     suite: Optional[str] = typer.Option(None, help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
     model: Optional[str] = typer.Option(None, help="Policy preset run with IVRA off (A) and on (B)."),
     runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead."),
-    tasks: Optional[str] = typer.Option(None, help="Comma-separated task ids (default: all)."),
-    trials: Optional[int] = typer.Option(None, help="Trials per task (default: the suite's 50)."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Policy-step limit (default: the protocol's)."),
-    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
-    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="B's LLM layer(s), e.g. 20 or 19,20."),
-    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="B's mixing weight in [0, 1]."),
-    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="B's position: P0..P4 or output."),
-    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="B's affinity features, e.g. dino:-2."),
-    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="B clips negative affinities."),
-    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
-    workers: str = typer.Option("1", help="Simulator processes (N or auto), one env slot each."),
+    tasks: Tasks = None,
+    trials: Trials = None,
+    max_steps: MaxSteps = None,
+    checkpoint: Checkpoint = None,
+    ivra_layer: IvraLayer = None,
+    ivra_lambda: IvraLambda = None,
+    ivra_position: IvraPosition = None,
+    ivra_source: IvraSource = None,
+    ivra_clip: IvraClip = None,
+    device: Device = "auto",
+    workers: Workers = "1",
+    batch_size: BatchSize = None,
+    backend: Backend = "local",
+    ray_address: RayAddress = None,
+    ray_actors: RayActors = None,
+    video: Video = 0,
+    fresh: Fresh = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
 ) -> None:
     """Paired A/B comparison (IVRA off vs on on the same episodes), or of two stored runs with --runs."""
@@ -191,11 +225,11 @@ def compare(
     if runs:
         pairs = [runs]
     elif suite and model:
+        options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
                          trials=trials, max_steps=max_steps, checkpoint=checkpoint,
-                         ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
-                         ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
-        pairs = run_ab(specs, out, _ab_executor(device, workers, fresh=False))
+                         **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
+        pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh))
     else:
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
     store_path = out / STORE_NAME
@@ -228,7 +262,7 @@ def nightly(
     from libero_ivra.report.writer import write_nightly
 
     cfg = load_config(config, store)
-    result = night(cfg, _ab_executor(cfg.device, cfg.workers, fresh=True))
+    result = night(cfg, _ab_executor(cfg.execution, fresh=True))
     print_nightly(console, result, write_nightly(cfg.report, result))
     sys.exit(result.exit_code)  # a return value would be dropped by main()'s standalone_mode=False
 
@@ -338,13 +372,13 @@ def affinity(
     point: Optional[str] = typer.Option(None, help="Reference point X,Y in pixels of the model's input image (default: centre)."),
     grid: bool = typer.Option(False, "--grid", help="Contact sheet over a 3x3 lattice of points instead of one point."),
     view: Optional[str] = typer.Option(None, help="Camera to show (FLOWER has two; default: all the model uses)."),
-    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
-    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="LLM layer(s) of IVRA."),
-    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="Mixing weight in [0, 1]."),
-    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="P0, P1, P2, P3, P4 or output."),
-    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features."),
-    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
-    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
+    checkpoint: Checkpoint = None,
+    ivra_layer: IvraLayer = None,
+    ivra_lambda: IvraLambda = None,
+    ivra_position: IvraPosition = None,
+    ivra_source: IvraSource = None,
+    ivra_clip: IvraClip = None,
+    device: Device = "auto",
     out: Path = typer.Option(Path("affinity.png"), help="PNG file to write."),
 ) -> None:
     """Draw the affinity maps IVRA uses and what it does to the visual tokens, for one frame."""
@@ -357,8 +391,7 @@ def affinity(
     from libero_ivra.spec import build_spec
 
     spec = build_spec(suite=suite, model=model, tasks=(task,), trials=trial + 1, checkpoint=checkpoint, ivra=True,
-                      ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
-                      ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+                      **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
     if spec.preset.kind not in MODEL_KINDS:
         raise UserError(f"affinity maps need a model with a vision encoder ({', '.join(MODEL_KINDS)}), got {model!r}")
     if step < 0:
@@ -368,8 +401,10 @@ def affinity(
 
     check_out_dir(out_dir)
     check_egl()
-    policy = build_policy(spec.preset, suite=spec.suite, checkpoint=spec.checkpoint,
-                          ivra=dataclasses.replace(spec.ivra, enabled=False), device=device)
+    from libero_ivra.options import ExecutionOptions
+
+    ivra_off = dataclasses.replace(spec, ivra=dataclasses.replace(spec.ivra, enabled=False))
+    policy = build_policy(ivra_off, ExecutionOptions(device=device))
     try:
         (key,) = [k for k in spec.episode_keys() if k.trial == trial]
         frames, instruction = observation_at(policy, spec.preset.protocol, key, step)

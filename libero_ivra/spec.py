@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies.hub import is_hub_id
 from libero_ivra.presets import IVRAConfig, PolicyPreset, SuiteProtocol, load_policy_preset, load_suite
 
 BASE_SEED = 7  # OpenVLA's run_libero_eval.py global seed
@@ -122,9 +123,7 @@ def resolve_checkpoint(value: str | None) -> str | None:
     path = Path(value).expanduser()
     if path.exists():
         return str(path.resolve())
-    parts = value.split("/")
-    looks_like_hub_id = len(parts) == 2 and all(parts) and not value.startswith((".", "~")) and "\\" not in value
-    if not looks_like_hub_id:
+    if not is_hub_id(value):
         raise UserError(f"checkpoint path not found: {value}")
     return value
 

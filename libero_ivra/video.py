@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from libero_ivra.presets import Protocol
 from libero_ivra.spec import EpisodeKey
 
 FPS = 20  # LIBERO's control frequency: the video plays in simulated real time
@@ -127,6 +128,11 @@ class VideoRecorder:
         self.per_task = per_task
         self._cameras = tuple(cameras)
         self._upright = rotate_180
+
+    @classmethod
+    def for_run(cls, out_dir: Path, folder: str, per_task: int, protocol: Protocol) -> "VideoRecorder | None":
+        """The recorder a run asks for, or None when it films nothing."""
+        return cls(out_dir, folder, per_task, protocol.cameras, protocol.rotate_180) if per_task else None
 
     def wants(self, key: EpisodeKey) -> bool:
         return key.trial < self.per_task

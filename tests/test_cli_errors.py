@@ -72,12 +72,3 @@ def test_corrupt_or_foreign_store_is_refused_and_untouched(tmp_path, capsys, con
         assert code == 2 and "not a libero-ivra results store" in err and len(err.splitlines()) == 1
     assert store.read_bytes() == before
     assert sorted(p.name for p in out.iterdir()) == ["results.sqlite"]
-
-
-def test_models_without_implementation_say_so(tmp_path, capsys, monkeypatch):
-    import libero_ivra.policies.flower as flower
-
-    monkeypatch.delattr(flower, "build_policy", raising=False)
-    code, err = _run_cli(capsys, *_replace(BASE, "--model", "flower"), "--out", str(tmp_path / "o"))
-    assert code == 2 and "model 'flower' is not implemented yet" in err
-    assert not (tmp_path / "o" / "results.sqlite").exists()

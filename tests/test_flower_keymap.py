@@ -126,7 +126,7 @@ def test_missing_files_and_hub_ids_fail_clearly(tmp_path, monkeypatch):
 
     with pytest.raises(UserError, match="has no model.safetensors"):
         load_flower(str(tmp_path))
-    with pytest.raises(UserError, match="neither a folder nor a hub id"):
+    with pytest.raises(UserError, match="neither a folder nor a Hugging Face hub id"):
         load_flower(str(tmp_path / "nope"))
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "cache"))

@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.presets import IVRAConfig
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy
 from libero_ivra.policies.flower import FLOWERPolicy, load_flower, load_tokenizer, make_tiny_checkpoint, visual_patch_starts
 from libero_ivra.policies.flower.policy import policy_prompt
-from libero_ivra.presets import load_policy_preset, load_suite
+from libero_ivra.presets import IVRAConfig, load_policy_preset
+from libero_ivra.spec import build_spec
 
 INSTRUCTIONS = ["open the middle drawer of the cabinet", "put the bowl on the plate"]
 
@@ -29,9 +30,14 @@ def preset():
     return load_policy_preset("flower")
 
 
+def flower_policy(checkpoint, ivra: IVRAConfig) -> FLOWERPolicy:
+    spec = build_spec(suite="goal", model="flower", tasks=(0,), trials=1, checkpoint=str(checkpoint))
+    return build_policy(dataclasses.replace(spec, ivra=ivra), ExecutionOptions(device="cpu"))
+
+
 @pytest.fixture
 def policy(checkpoint, preset) -> FLOWERPolicy:
-    return build_policy(preset, suite=load_suite("goal"), checkpoint=str(checkpoint), ivra=preset.ivra, device="cpu")
+    return flower_policy(checkpoint, preset.ivra)
 
 
 def frames(seed: int, n: int = 2, size: int = 224) -> list[dict[str, np.ndarray]]:
@@ -42,7 +48,7 @@ def frames(seed: int, n: int = 2, size: int = 224) -> list[dict[str, np.ndarray]
 
 def ivra_policy(checkpoint, preset, **changes) -> FLOWERPolicy:
     ivra = dataclasses.replace(preset.ivra, enabled=True, **changes)
-    return build_policy(preset, suite=load_suite("goal"), checkpoint=str(checkpoint), ivra=ivra, device="cpu")
+    return flower_policy(checkpoint, ivra)
 
 
 def test_preset_wiring(policy):
@@ -176,7 +182,8 @@ def test_ivra_settings_are_validated(checkpoint, preset):
     assert ivra_policy(checkpoint, preset, layers=(-1,), position="P3").model.ivra.position == "P3"
 
 
-def test_build_policy_needs_a_checkpoint(preset):
-    suite = dataclasses.replace(load_suite("goal"), benchmark="libero_unknown")
-    with pytest.raises(UserError, match="no FLOWER checkpoint"):
-        build_policy(preset, suite=suite, checkpoint=None, ivra=preset.ivra, device="cpu")
+def test_build_policy_needs_a_checkpoint():
+    spec = build_spec(suite="goal", model="flower", tasks=(0,), trials=1)
+    spec = dataclasses.replace(spec, suite=dataclasses.replace(spec.suite, benchmark="libero_unknown"))
+    with pytest.raises(UserError, match="no released flower checkpoint for libero_unknown"):
+        build_policy(spec)

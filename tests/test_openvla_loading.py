@@ -14,11 +14,13 @@ from safetensors.torch import load_file, save_file
 
 from libero_ivra.errors import UserError
 from libero_ivra.policies import build_policy as build_any_policy
+from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla import OpenVLA, OpenVLAPolicy, OpenVLAProcessor, build_policy, make_tiny_checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key, tokens_to_normalized
 from libero_ivra.policies.openvla.config import text_config_effective
 from libero_ivra.policies.openvla.processing import ImageProcessor, prompt_for
 from libero_ivra.presets import load_policy_preset, load_suite
+from libero_ivra.spec import build_spec
 
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -164,17 +166,17 @@ def test_no_noops_key_fallback():
     assert resolve_unnorm_key({"libero_goal": {}, **stats}, "libero_goal") == "libero_goal"
 
 
-def test_libero_90_has_no_released_checkpoint(preset):
-    with pytest.raises(UserError, match="no released OpenVLA checkpoint for libero_90") as e:
-        build_policy(preset, suite=load_suite("90"), checkpoint=None, ivra=preset.ivra, device="cpu")
+def test_libero_90_has_no_released_checkpoint():
+    with pytest.raises(UserError, match="no released openvla checkpoint for libero_90") as e:
+        build_any_policy(build_spec(suite="90", model="openvla", tasks=(0,), trials=1))
     one_line(e)
 
 
 def test_offline_hub_id_not_cached(preset, monkeypatch, tmp_path):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setattr(hf_constants, "HF_HUB_CACHE", str(tmp_path))
-    with pytest.raises(UserError, match="openvla/openvla-7b-finetuned-libero-goal is not in the Hugging Face cache") as e:
-        build_policy(preset, suite=load_suite("goal"), checkpoint=None, ivra=preset.ivra, device="cpu")
+    with pytest.raises(UserError, match="'openvla/openvla-7b-finetuned-libero-goal' is not in the Hugging Face cache") as e:
+        build_any_policy(build_spec(suite="goal", model="openvla", tasks=(0,), trials=1))
     one_line(e)
 
 
@@ -223,9 +225,9 @@ def test_gripper_postprocessing():
 # -------------------------------------------------------------------------------- policy
 
 
-def test_policy_acts_in_one_batch(tiny, preset):
-    suite = load_suite("goal")
-    policy = build_any_policy(preset, suite=suite, checkpoint=str(tiny), ivra=replace(preset.ivra, enabled=True), device="auto")
+def test_policy_acts_in_one_batch(tiny):
+    spec = build_spec(suite="goal", model="openvla", tasks=(0,), trials=1, checkpoint=str(tiny), ivra=True)
+    policy = build_any_policy(spec)  # the default device, "auto"
     assert isinstance(policy, OpenVLAPolicy)
     assert policy.cameras == ("agentview",) and policy.image_size == 256 and policy.unnorm_key == "libero_goal"
     rng = np.random.default_rng(3)
@@ -240,4 +242,5 @@ def test_policy_acts_in_one_batch(tiny, preset):
 def test_unknown_model_setting(tiny, preset):
     bad = replace(preset, model={"center_crop": True, "crop_scale": 0.8})
     with pytest.raises(UserError, match="crop_scale"):
-        build_policy(bad, suite=load_suite("goal"), checkpoint=str(tiny), ivra=preset.ivra, device="cpu")
+        build_policy(bad, suite=load_suite("goal"), checkpoint=Checkpoint(tiny, True), ivra=preset.ivra,
+                     device=torch.device("cpu"))

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from libero_ivra.cli import main
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.run.runner import STORE_NAME, execute
 from libero_ivra.spec import build_spec
 from libero_ivra.store import Store
@@ -22,13 +23,13 @@ def records(out: Path, run: str) -> dict:
 
 def test_two_local_actors_give_the_records_of_a_local_run(tmp_path):
     spec = build_spec(suite="goal", model=str(QUICK_RANDOM), tasks=(0,), trials=2, max_steps=5)
-    local_run, _ = execute(spec, tmp_path / "local", workers=1)
-    ray_run, _ = execute(spec, tmp_path / "ray", workers=1, backend="ray", ray_actors=2)
+    local_run, _ = execute(spec, tmp_path / "local", ExecutionOptions(workers=1))
+    ray_run, _ = execute(spec, tmp_path / "ray", ExecutionOptions(workers=1, backend="ray", ray_actors=2))
     expected = records(tmp_path / "local", local_run)
     assert len(expected) == 2
     assert records(tmp_path / "ray", ray_run) == expected
     # Resume: nothing left to do, nothing written twice.
-    again, plan = execute(spec, tmp_path / "ray", workers=1, backend="ray", ray_actors=2)
+    again, plan = execute(spec, tmp_path / "ray", ExecutionOptions(workers=1, backend="ray", ray_actors=2))
     assert again == ray_run and plan.todo == []
 
 

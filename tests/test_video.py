@@ -7,6 +7,7 @@ from pathlib import Path
 import imageio_ffmpeg
 import numpy as np
 
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.run.runner import STORE_NAME, execute
 from libero_ivra.spec import EpisodeKey, build_spec
 from libero_ivra.store import Store
@@ -25,7 +26,7 @@ def count_frames(path) -> tuple[int, tuple[int, int]]:
 def test_first_trial_of_each_task_is_filmed_and_its_path_stored(tmp_path):
     spec = build_spec(suite="goal", model=str(QUICK_RANDOM), tasks=(0,), trials=2, max_steps=4)
     out = tmp_path / "out"
-    run, _ = execute(spec, out, workers=1, video=1)
+    run, _ = execute(spec, out, ExecutionOptions(workers=1, video=1))
     with Store.open(out / STORE_NAME) as store:
         rows = {r.trial: r for r in store.episodes(run)}
     assert rows[1].video_path is None

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from libero_ivra.cli import main
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies.plumbing import RandomPolicy
 from libero_ivra.presets import load_policy_preset
 from libero_ivra.run import runner
@@ -45,7 +46,7 @@ def records(out: Path, run: str) -> dict[EpisodeKey, tuple]:
 @pytest.fixture(scope="module")
 def reference(spec, tmp_path_factory):
     out = tmp_path_factory.mktemp("workers1")
-    run, _ = execute(spec, out, workers=1, batch_size=1)
+    run, _ = execute(spec, out, ExecutionOptions(workers=1, batch_size=1))
     return records(out, run)
 
 
@@ -55,7 +56,7 @@ def test_reference_run_is_complete(spec, reference):
 
 
 def test_two_workers_and_batch_three_give_the_same_records(spec, reference, tmp_path):
-    run, _ = execute(spec, tmp_path, workers=2, batch_size=3)
+    run, _ = execute(spec, tmp_path, ExecutionOptions(workers=2, batch_size=3))
     assert records(tmp_path, run) == reference
 
 
@@ -79,7 +80,7 @@ class KillingPolicy(RandomPolicy):
 def test_sigkilled_worker_is_replaced_and_its_episode_rerun(spec, reference, tmp_path, monkeypatch):
     policy = KillingPolicy(spec.preset.protocol)
     monkeypatch.setattr(runner, "build_policy", lambda *a, **k: policy)
-    run, _ = execute(spec, tmp_path, workers=2, batch_size=2)
+    run, _ = execute(spec, tmp_path, ExecutionOptions(workers=2, batch_size=2))
     assert policy.killed is not None
     assert records(tmp_path, run) == reference
 

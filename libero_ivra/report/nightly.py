@@ -17,6 +17,7 @@ from typing import Any
 
 from libero_ivra.baseline import config_label, load_baselines
 from libero_ivra.errors import UserError
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.report.compare import Comparison, compare, compare_runs
 from libero_ivra.report.history import record_night
 from libero_ivra.report.verdict import (
@@ -34,8 +35,10 @@ from libero_ivra.store import Store
 
 DEFAULT_STORE = Path("~/.cache/libero-ivra/nightly")
 
-_KEYS = {"store", "report", "suites", "models", "ivra", "tasks", "trials", "max_steps", "device", "workers",
-         "checkpoints", "regression"}
+#: Execution options a nightly config may set (the same as ``libero-ivra run``'s).
+_EXECUTION_KEYS = {"device", "workers", "batch_size", "backend", "ray_address", "ray_actors", "video"}
+_KEYS = {"store", "report", "suites", "models", "ivra", "tasks", "trials", "max_steps", "checkpoints", "regression",
+         *_EXECUTION_KEYS}
 _REGRESSION_KEYS = {"alpha", "min_effect", "fail_on_drift"}
 
 
@@ -51,8 +54,7 @@ class NightlyConfig:
     tasks: tuple[int, ...] | None = None
     trials: int | None = None
     max_steps: int | None = None
-    device: str = "auto"
-    workers: int = 1
+    execution: ExecutionOptions = field(default_factory=ExecutionOptions)
     checkpoints: dict[str, str] = field(default_factory=dict)
     thresholds: Thresholds = field(default_factory=Thresholds)
     fail_on_drift: bool = False
@@ -92,6 +94,18 @@ def _int(d: dict[str, Any], key: str) -> int | None:
     return v
 
 
+def _execution(d: dict[str, Any]) -> ExecutionOptions:
+    given = {k: d[k] for k in _EXECUTION_KEYS if k in d}
+    for key in ("batch_size", "ray_actors", "video"):
+        _int(given, key)
+    for key in ("device", "backend", "ray_address"):
+        if key in given and not isinstance(given[key], str):
+            raise UserError(f"nightly config: {key!r} must be a string")
+    if "workers" in given and not (isinstance(given["workers"], str) or _int(given, "workers")):
+        raise UserError("nightly config: 'workers' must be a positive integer or \"auto\"")
+    return ExecutionOptions(**given)
+
+
 def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
     """Read and validate a nightly config; ``store`` (the --store flag) overrides the file's."""
     if not path.is_file():
@@ -127,8 +141,7 @@ def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
         tasks=_list(d, "tasks", int, False),
         trials=_int(d, "trials"),
         max_steps=_int(d, "max_steps"),
-        device=str(d.get("device", "auto")),
-        workers=_int(d, "workers") or 1,
+        execution=_execution(d),
         checkpoints={k: str(_path(v, base, f"checkpoint of {k}")) if v.startswith((".", "/", "~")) else v
                      for k, v in checkpoints.items()},
         thresholds=thresholds,

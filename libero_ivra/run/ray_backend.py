@@ -16,6 +16,7 @@ Needs the optional extra ``libero-ivra[ray]``.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import socket
 import tempfile
@@ -24,6 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from libero_ivra.errors import UserError
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.spec import EpisodeKey, RunSpec
 from libero_ivra.store import EpisodeRecord
 
@@ -97,13 +99,9 @@ class ShardActor:
     ``run`` and ``take`` are served by two threads of the same actor (``max_concurrency=2``).
     """
 
-    def __init__(self, spec: RunSpec, device: str, workers: int, batch_size: int | None,
-                 video: int, video_folder: str) -> None:
+    def __init__(self, spec: RunSpec, options: ExecutionOptions, video_folder: str) -> None:
         self._spec = spec
-        self._device = device
-        self._workers = workers
-        self._batch_size = batch_size
-        self._video = video
+        self._options = options
         self._video_folder = video_folder
         self._done: list[tuple[EpisodeRecord, bytes | None]] = []
         self._lock = threading.Lock()
@@ -127,14 +125,13 @@ class ShardActor:
             with self._lock:
                 self._done.append((rec, clip))
 
-        processes, slots = layout(self._workers, self._batch_size, len(keys))
+        options = self._options
+        processes, slots = layout(options.n_workers, options.batch_size, len(keys))
         try:
             with ProcessPool(protocol, n_slots=slots, n_workers=processes) as pool:
-                policy = build_policy(spec.preset, suite=spec.suite, checkpoint=spec.checkpoint, ivra=spec.ivra,
-                                      device=self._device)
+                policy = build_policy(spec, options)
                 try:
-                    recorder = (VideoRecorder(scratch, self._video_folder, self._video, protocol.cameras,
-                                              protocol.rotate_180) if self._video else None)
+                    recorder = VideoRecorder.for_run(scratch, self._video_folder, options.video, protocol)
                     stats = evaluate(pool, policy, keys, max_steps=spec.max_steps, base_seed=spec.seed,
                                      on_episode=keep, recorder=recorder)
                 finally:
@@ -166,22 +163,19 @@ def _plan_actors(cluster: Cluster, n_keys: int, actors: int | None, workers: int
 def run_sharded(
     cluster: Cluster,
     spec: RunSpec,
+    options: ExecutionOptions,
     keys: list[EpisodeKey],
     commit: Callable[[EpisodeRecord], None],
     *,
     out: Path,
-    device: str,
-    workers: int | None,
-    batch_size: int | None,
-    actors: int | None,
-    video: int,
     video_folder: str,
 ) -> None:
     """Shard ``keys`` round-robin over actors and commit every episode they finish, as it arrives."""
     ray = cluster.ray
-    n, per_actor, gpus = _plan_actors(cluster, len(keys), actors, workers)
+    n, per_actor, gpus = _plan_actors(cluster, len(keys), options.ray_actors, options.n_workers)
     remote = ray.remote(ShardActor).options(num_cpus=per_actor, num_gpus=gpus, max_concurrency=2)
-    handles = [remote.remote(spec, device, per_actor, batch_size, video, video_folder) for _ in range(n)]
+    per_actor_options = dataclasses.replace(options, workers=per_actor)
+    handles = [remote.remote(spec, per_actor_options, video_folder) for _ in range(n)]
     shards = [keys[i::n] for i in range(n)]
     running = {h.run.remote(shard): (i, h) for i, (h, shard) in enumerate(zip(handles, shards))}
     committed: set[EpisodeKey] = set()

@@ -20,15 +20,15 @@ from pathlib import Path
 
 from libero_ivra.errors import UserError
 from libero_ivra.fingerprint import environment_fingerprint, fingerprint_changes
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy
 from libero_ivra.run.scheduler import evaluate
-from libero_ivra.run.workers import ProcessPool, check_layout, layout, parse_workers
+from libero_ivra.run.workers import ProcessPool, layout
 from libero_ivra.spec import EpisodeKey, RunSpec
 from libero_ivra.store import EpisodeRecord, Store
 from libero_ivra.video import VideoRecorder
 
 STORE_NAME = "results.sqlite"
-BACKENDS = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -84,42 +84,21 @@ def video_folder(run: str) -> str:
     return f"videos/{run}"
 
 
-def _check_options(workers: int | None, batch_size: int | None, backend: str, ray_address: str | None,
-                   ray_actors: int | None, video: int) -> None:
-    if backend not in BACKENDS:
-        raise UserError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if backend != "ray" and (ray_address is not None or ray_actors is not None):
-        raise UserError("--ray-address and --ray-actors need --backend ray")
-    if ray_actors is not None and ray_actors < 1:
-        raise UserError(f"Ray actors must be at least 1, got {ray_actors}")
-    if video < 0:
-        raise UserError(f"--video must be 0 or more episodes per task, got {video}")
-    check_layout(workers, batch_size)
-
-
 def execute(
     spec: RunSpec,
     out: Path,
+    options: ExecutionOptions | None = None,
     *,
     fresh: bool = False,
-    device: str = "auto",
-    workers: int | str = 1,
-    batch_size: int | None = None,
-    backend: str = "local",
-    ray_address: str | None = None,
-    ray_actors: int | None = None,
-    video: int = 0,
     on_start: Callable[[str, RunPlan], None] | None = None,
     on_episode: Callable[[EpisodeRecord], None] | None = None,
 ) -> tuple[str, RunPlan]:
     """Run the episodes of ``spec`` that ``out/results.sqlite`` does not hold yet.
 
-    ``workers`` (an int or ``"auto"``) and ``batch_size`` choose the layout: simulator
-    processes and env slots per policy call (per Ray actor with ``backend="ray"``). ``video``
-    films the first that many trials of each task.
+    ``options`` decide how (device, simulator processes, env slots per policy call, backend,
+    video), never what: the episodes are the same under any of them.
     """
-    n_workers = parse_workers(workers)
-    _check_options(n_workers, batch_size, backend, ray_address, ray_actors, video)
+    options = options or ExecutionOptions()
     check_out_dir(out)
     todo = plan(spec, out, fresh)
     if not todo.todo:
@@ -127,32 +106,26 @@ def execute(
             on_start(todo.run or "", todo)
         return todo.run or "", todo
 
-    if backend == "ray":
+    if options.backend == "ray":
         from libero_ivra.run import ray_backend
 
-        cluster = ray_backend.connect(ray_address)
+        cluster = ray_backend.connect(options.ray_address)
 
         def sharded(run: str, commit: Callable[[EpisodeRecord], None]) -> None:
-            ray_backend.run_sharded(
-                cluster, spec, todo.todo, commit, out=out, device=device, workers=n_workers,
-                batch_size=batch_size, actors=ray_actors, video=video, video_folder=video_folder(run),
-            )
+            ray_backend.run_sharded(cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run))
 
         try:
             return _run_and_commit(spec, out, todo, on_start, on_episode, sharded)
         finally:
             cluster.shutdown()
 
-    processes, slots = layout(n_workers, batch_size, len(todo.todo))
+    processes, slots = layout(options.n_workers, options.batch_size, len(todo.todo))
     pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes)
     try:
-        policy = build_policy(spec.preset, suite=spec.suite, checkpoint=spec.checkpoint, ivra=spec.ivra, device=device)
+        policy = build_policy(spec, options)
         try:
             def local(run: str, commit: Callable[[EpisodeRecord], None]) -> None:
-                recorder = None
-                if video:
-                    protocol = spec.preset.protocol
-                    recorder = VideoRecorder(out, video_folder(run), video, protocol.cameras, protocol.rotate_180)
+                recorder = VideoRecorder.for_run(out, video_folder(run), options.video, spec.preset.protocol)
                 evaluate(pool, policy, todo.todo, max_steps=spec.max_steps, base_seed=spec.seed,
                          on_episode=commit, recorder=recorder)
 

@@ -27,6 +27,7 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 
 from libero_ivra.errors import UserError
+from libero_ivra.options import check_layout
 from libero_ivra.presets import Protocol
 from libero_ivra.run.pool import StartResult, StepResult
 from libero_ivra.spec import EpisodeKey
@@ -66,28 +67,6 @@ def egl_devices() -> list[int]:
         return [0]
     n = sum(line.startswith("GPU ") for line in out.stdout.splitlines()) if out.returncode == 0 else 0
     return list(range(n)) or [0]
-
-
-def parse_workers(value: str | int) -> int | None:
-    """``N`` (at least 1) or ``auto`` (returned as None); anything else is a UserError."""
-    text = str(value).strip().lower()
-    if text == "auto":
-        return None
-    try:
-        n = int(text)
-    except ValueError:
-        raise UserError(f"workers must be a positive integer or 'auto', got {value!r}") from None
-    if n < 1:
-        raise UserError(f"workers must be at least 1, got {n}")
-    return n
-
-
-def check_layout(workers: int | None, batch_size: int | None) -> None:
-    """Refuse a batch below 1, or more workers than slots (a worker would have nothing to do)."""
-    if batch_size is not None and batch_size < 1:
-        raise UserError(f"batch size must be at least 1, got {batch_size}")
-    if workers is not None and batch_size is not None and workers > batch_size:
-        raise UserError(f"workers ({workers}) must not exceed the batch size ({batch_size}): a worker would have no slot")
 
 
 def layout(workers: int | None, batch_size: int | None, episodes: int, cores: int | None = None) -> tuple[int, int]:

@@ -7,12 +7,13 @@ checkpoint in the released layout.
 """
 
 from libero_ivra.policies.flower.config import FlowerConfig
-from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
+from libero_ivra.policies.flower.loading import HUB_PATTERNS, load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER, visual_patch_starts
 from libero_ivra.policies.flower.policy import FLOWERPolicy, build_policy
 from libero_ivra.policies.flower.tiny import make_tiny_checkpoint
 
 __all__ = [
+    "HUB_PATTERNS",
     "FLOWER",
     "FLOWERPolicy",
     "FlowerConfig",

@@ -24,6 +24,7 @@ from tokenizers import Tokenizer
 from tokenizers.processors import RobertaProcessing
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies import hub
 from libero_ivra.policies.flower import keymap
 from libero_ivra.policies.flower.config import PROMPT_MAX_TOKENS, FlowerConfig, flower_config, read_hydra_config
 from libero_ivra.policies.flower.modeling import FLOWER
@@ -32,6 +33,7 @@ log = logging.getLogger(__name__)
 
 WEIGHTS = "model.safetensors"
 CONFIG_NAMES = ("config.yaml", "config.json")
+HUB_PATTERNS = [WEIGHTS, *CONFIG_NAMES, "florence2_config.json", "tokenizer.json"]
 TOKENIZER_REPO = "microsoft/Florence-2-large"
 #: Buffers that are pure functions of the config; computed when a checkpoint lacks them.
 COMPUTED_BUFFERS = ("self_attn.cos", "self_attn.sin", "visual_temporal_embed.pos_idx_to_embed")
@@ -48,31 +50,12 @@ class LoadReport:
     transform_from_config: bool = True
 
 
-def _snapshot(repo_id: str, patterns: list[str]) -> Path:
-    from huggingface_hub import constants, snapshot_download
-    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
-
-    try:
-        return Path(snapshot_download(repo_id, allow_patterns=patterns))
-    except (LocalEntryNotFoundError, OfflineModeIsEnabled):
-        why = "HF_HUB_OFFLINE is set" if constants.HF_HUB_OFFLINE else "the hub cannot be reached"
-        raise UserError(
-            f"{repo_id!r} is not in the Hugging Face cache ({constants.HF_HUB_CACHE}) and {why}; "
-            f"download it once online or pass a local folder"
-        ) from None
-    except HfHubHTTPError as e:
-        raise UserError(f"cannot fetch {repo_id!r} from the Hugging Face hub: {str(e).splitlines()[0]}") from None
-
-
-def resolve_checkpoint(checkpoint: str) -> Path:
-    """A folder with the weights and the Hydra config, from a path or a hub id."""
+def resolve_checkpoint(checkpoint: str | Path) -> Path:
+    """A folder with the weights and the Hydra config, from a path (the folder or its weights file) or a hub id."""
     path = Path(checkpoint).expanduser()
     if path.is_file() and path.name == WEIGHTS:
         path = path.parent
-    if not path.exists():
-        if checkpoint.count("/") != 1 or checkpoint.startswith((".", "/", "~")):
-            raise UserError(f"FLOWER checkpoint {checkpoint!r} is neither a folder nor a hub id (owner/name)")
-        path = _snapshot(checkpoint, [WEIGHTS, *CONFIG_NAMES, "florence2_config.json", "tokenizer.json"])
+    path = hub.resolve(str(path) if path.is_dir() else str(checkpoint), HUB_PATTERNS, "FLOWER checkpoint").folder
     if not (path / WEIGHTS).is_file():
         raise UserError(f"FLOWER checkpoint {checkpoint!r} has no {WEIGHTS}")
     return path
@@ -90,7 +73,7 @@ def _read_weights(folder: Path) -> dict[str, torch.Tensor]:
         return {k: f.get_tensor(k) for k in f.keys()}
 
 
-def load_flower(checkpoint: str, device: str | torch.device = "cpu") -> tuple[FLOWER, LoadReport]:
+def load_flower(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[FLOWER, LoadReport]:
     """Build FLOWER from a released checkpoint; every weight the forward needs must be present."""
     folder = resolve_checkpoint(checkpoint)
     hydra = read_hydra_config(_config_file(folder))
@@ -147,7 +130,7 @@ def load_tokenizer(folder: Path) -> Tokenizer:
         path = local
     else:
         try:
-            path = _snapshot(TOKENIZER_REPO, ["tokenizer.json"]) / "tokenizer.json"
+            path = hub.resolve(TOKENIZER_REPO, ["tokenizer.json"], "tokenizer").folder / "tokenizer.json"
         except UserError as e:
             raise UserError(f"FLOWER needs the Florence-2 tokenizer ({TOKENIZER_REPO}, tokenizer.json): {e}") from None
         if not path.is_file():

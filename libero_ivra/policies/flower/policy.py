@@ -16,6 +16,7 @@ from tokenizers import Tokenizer
 from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
 from libero_ivra.policies.base import ChunkingPolicy, Frames
+from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
 from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER
@@ -101,13 +102,10 @@ class FLOWERPolicy(ChunkingPolicy):
 
 
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str
+    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> FLOWERPolicy:
-    """FLOWER for a suite: the given checkpoint, else the preset's hub id for the suite."""
-    source = checkpoint or preset.checkpoint_for(suite)
-    if not source:
-        raise UserError(f"no FLOWER checkpoint for suite {suite.name!r}; pass one explicitly")
-    model, report = load_flower(source, device=device)
+    """FLOWER for a suite from a resolved checkpoint folder."""
+    model, report = load_flower(checkpoint.folder, device=device)
     try:
         model.configure_ivra(ivra)
     except ValueError as e:

@@ -18,13 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from huggingface_hub import constants as hf_constants
-from huggingface_hub import snapshot_download
-from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, OfflineModeIsEnabled
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies import hub
 from libero_ivra.policies.openvla.config import OpenVLAConfig
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.openvla.processing import empty_token_id, has_tokenizer, load_tokenizer
@@ -45,33 +43,10 @@ def to_official_key(key: str) -> str:
     return _GAMMA.sub(r".\1.scale_factor", key)
 
 
-def _offline() -> bool:
-    return hf_constants.HF_HUB_OFFLINE or os.environ.get("HF_HUB_OFFLINE", "").upper() in {"1", "ON", "YES", "TRUE"}
-
-
 def resolve_checkpoint(path_or_id: str | Path) -> tuple[Path, bool]:
-    """A local checkpoint folder, and whether it was given as a local folder (not a hub id).
-
-    Hub ids are looked up in the Hugging Face cache first; they are downloaded only when not
-    cached and ``HF_HUB_OFFLINE`` is not set.
-    """
-    path = Path(path_or_id).expanduser()
-    if path.is_dir():
-        return path, True
-    name = str(path_or_id)
-    if path.exists() or name.startswith((".", "/", "~")) or name.count("/") != 1:
-        raise UserError(f"checkpoint {name!r} is neither a folder nor a Hugging Face hub id (owner/name)")
-    try:
-        return Path(snapshot_download(name, allow_patterns=HUB_PATTERNS, local_files_only=True)), False
-    except (LocalEntryNotFoundError, OfflineModeIsEnabled):
-        pass
-    if _offline():
-        raise UserError(f"checkpoint {name} is not in the Hugging Face cache and HF_HUB_OFFLINE is set")
-    try:
-        return Path(snapshot_download(name, allow_patterns=HUB_PATTERNS)), False
-    except (HfHubHTTPError, LocalEntryNotFoundError, OSError) as e:
-        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise UserError(f"checkpoint {name} is not cached and could not be downloaded: {reason}") from None
+    """A local checkpoint folder, and whether it was given as a local folder (not a hub id)."""
+    checkpoint = hub.resolve(str(path_or_id), HUB_PATTERNS)
+    return checkpoint.folder, checkpoint.local
 
 
 def _read_json(path: Path) -> Any:

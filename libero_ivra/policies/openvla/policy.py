@@ -16,8 +16,9 @@ import torch
 from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
 from libero_ivra.policies.base import Frames, Policy
+from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
-from libero_ivra.policies.openvla.loading import load_config, load_from_folder, resolve_checkpoint
+from libero_ivra.policies.openvla.loading import HUB_PATTERNS, load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.openvla.preprocess import libero_preprocess
 from libero_ivra.policies.openvla.processing import OpenVLAProcessor
@@ -73,41 +74,19 @@ class OpenVLAPolicy(Policy):
                 torch.cuda.empty_cache()
 
 
-def resolve_device(device: str) -> torch.device:
-    """``"auto"`` -> CUDA when available, else CPU."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        resolved = torch.device(device)
-    except RuntimeError:
-        raise UserError(f"unknown device {device!r}") from None
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"device {device!r} requested but CUDA is not available")
-    return resolved
-
-
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str
+    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> OpenVLAPolicy:
-    """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU.
-
-    checkpoint: a local folder or hub id; None takes the preset's checkpoint for the suite.
-    """
+    """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU."""
     unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
     if unknown:
         raise UserError(f"model preset {preset.name!r}: unknown OpenVLA settings {', '.join(unknown)}")
-    checkpoint = checkpoint or preset.checkpoint_for(suite)
-    if checkpoint is None:
-        raise UserError(
-            f"there is no released OpenVLA checkpoint for {suite.checkpoint_suite}; pass a checkpoint explicitly"
-        )
-    folder, local = resolve_checkpoint(checkpoint)
-    config = load_config(folder, local)
+    folder = checkpoint.folder
+    config = load_config(folder, checkpoint.local)
     unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
     processor = OpenVLAProcessor.from_pretrained(folder)
-    torch_device = resolve_device(device)
-    dtype = torch.bfloat16 if torch_device.type == "cuda" else torch.float32
-    model = load_from_folder(folder, config, device=torch_device, dtype=dtype, attn_implementation="sdpa")
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    model = load_from_folder(folder, config, device=device, dtype=dtype, attn_implementation="sdpa")
     return OpenVLAPolicy(
         model,
         processor,
