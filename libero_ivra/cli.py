@@ -93,8 +93,9 @@ def run(
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
     from libero_ivra.report.tables import print_run_table
     from libero_ivra.run.progress import RunProgress
-    from libero_ivra.run.runner import STORE_NAME, execute
+    from libero_ivra.run.runner import execute
     from libero_ivra.spec import build_spec
+    from libero_ivra.store import STORE_NAME
 
     options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
     spec = build_spec(suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials,
@@ -146,11 +147,9 @@ def results(
 ) -> None:
     """Per-task and per-suite success of every run in a results store."""
     from libero_ivra.report.tables import print_results, results_summary
-    from libero_ivra.run.runner import STORE_NAME
-    from libero_ivra.store import Store
+    from libero_ivra.store import Store, store_path
 
-    path = out / STORE_NAME if out.is_dir() else out
-    with Store.open(path) as store:
+    with Store.open(store_path(out)) as store:
         summary = results_summary(store)
     if as_json:
         print(json.dumps(summary, indent=2))
@@ -213,12 +212,11 @@ def compare(
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
 ) -> None:
     """Paired A/B comparison (IVRA off vs on on the same episodes), or of two stored runs with --runs."""
-    from libero_ivra.report.ab import ab_specs, run_ab
+    from libero_ivra.campaigns.ab import ab_specs, run_ab
     from libero_ivra.report.compare import compare as compare_pairs
     from libero_ivra.report.terminal import print_comparison
     from libero_ivra.report.writer import write_comparison
-    from libero_ivra.run.runner import STORE_NAME
-    from libero_ivra.store import Store
+    from libero_ivra.store import STORE_NAME, Store
 
     if runs and (suite or model):
         raise UserError("give either --runs A B or --suite and --model, not both")
@@ -244,7 +242,7 @@ def report(
     folder: Path = typer.Argument(..., help="A report folder (holding report.json) or the folder above it."),
 ) -> None:
     """Re-render a comparison or nightly report from the stored runs its report.json names."""
-    from libero_ivra.report.writer import rerender
+    from libero_ivra.campaigns.reports import rerender
 
     target = folder / "report" if not (folder / "report.json").exists() and (folder / "report").is_dir() else folder
     console.print(f"re-rendered {rerender(target)}", highlight=False)
@@ -257,13 +255,12 @@ def nightly(
                                                     "~/.cache/libero-ivra/nightly)."),
 ) -> None:
     """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression."""
-    from libero_ivra.report.nightly import load_config, night
+    from libero_ivra.campaigns.nightly import load_config, night, write_night
     from libero_ivra.report.terminal import print_nightly
-    from libero_ivra.report.writer import write_nightly
 
     cfg = load_config(config, store)
     result = night(cfg, _ab_executor(cfg.execution, fresh=True))
-    print_nightly(console, result, write_nightly(cfg.report, result))
+    print_nightly(console, result, write_night(cfg.report, result))
     sys.exit(result.exit_code)  # a return value would be dropped by main()'s standalone_mode=False
 
 
@@ -272,7 +269,7 @@ app.add_typer(baseline_app, name="baseline")
 
 
 def _nightly_store(store: Path | None, config: Path | None) -> Path:
-    from libero_ivra.report.nightly import DEFAULT_STORE, load_config
+    from libero_ivra.campaigns.nightly import DEFAULT_STORE, load_config
 
     if store is not None:
         return store.expanduser().resolve()
@@ -287,9 +284,8 @@ def baseline_accept(
     config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
 ) -> None:
     """Make runs the accepted baselines of their configurations."""
-    from libero_ivra.baseline import accept, latest_runs
-    from libero_ivra.run.runner import STORE_NAME
-    from libero_ivra.store import Store
+    from libero_ivra.campaigns.baselines import accept, latest_runs
+    from libero_ivra.store import STORE_NAME, Store
 
     folder = _nightly_store(store, config)
     with Store.open(folder / STORE_NAME) as db:
@@ -306,7 +302,7 @@ def baseline_list(
     config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
 ) -> None:
     """The accepted baseline of each configuration."""
-    from libero_ivra.baseline import load_baselines
+    from libero_ivra.campaigns.baselines import load_baselines
     from libero_ivra.report.fmt import when
 
     baselines = load_baselines(_nightly_store(store, config))
@@ -328,9 +324,8 @@ def show(
 ) -> None:
     """Print one episode's record; with --frames, replay it deterministically and save a frame strip."""
     from libero_ivra.replay import protocol_from_spec, replay, write_strip
-    from libero_ivra.run.runner import STORE_NAME
     from libero_ivra.spec import EpisodeKey
-    from libero_ivra.store import Store
+    from libero_ivra.store import STORE_NAME, Store
 
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from libero_ivra.presets import POSITIONS, IVRAConfig
+from libero_ivra.presets import IVRAConfig
 
 def affinity_weights(features: torch.Tensor, clip_negative: bool = True, eps: float = 1e-6) -> torch.Tensor:
     """Row-normalised cosine affinity between the patches of each image.

@@ -75,6 +75,14 @@ def action_digest(actions: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(actions, dtype="<f8").tobytes()).hexdigest()[:16]
 
 
+STORE_NAME = "results.sqlite"
+
+
+def store_path(out: Path) -> Path:
+    """The store of an output folder (``OUT/results.sqlite``); a path that is not a folder is the store file itself."""
+    return out if out.suffix == ".sqlite" or (out.exists() and not out.is_dir()) else out / STORE_NAME
+
+
 @dataclass(frozen=True)
 class EpisodeRecord:
     key: EpisodeKey

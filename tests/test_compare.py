@@ -10,8 +10,9 @@ from planted_stores import add_run, fingerprint, open_store, spec
 from libero_ivra.cli import main
 from libero_ivra.errors import UserError
 from libero_ivra.report.compare import compare, compare_runs
-from libero_ivra.report.writer import REPORT_FILES, rerender, write_comparison
-from libero_ivra.run.runner import STORE_NAME
+from libero_ivra.campaigns.reports import rerender
+from libero_ivra.report.writer import REPORT_FILES, write_comparison
+from libero_ivra.store import STORE_NAME
 from libero_ivra.stats import mcnemar_exact
 
 

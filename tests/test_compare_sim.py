@@ -5,8 +5,7 @@ from __future__ import annotations
 import json
 
 from libero_ivra.cli import main
-from libero_ivra.run.runner import STORE_NAME
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 
 def test_compare_runs_the_paired_ab_and_reports(tmp_path):

@@ -12,7 +12,8 @@ from torch import nn
 from transformers import BartConfig, BartModel, LlamaConfig, LlamaForCausalLM
 
 from libero_ivra import ivra
-from libero_ivra.ivra import POSITIONS, IVRAConfig, IVRAInjector, affinity_weights, ivra_mix
+from libero_ivra.ivra import IVRAInjector, affinity_weights, ivra_mix
+from libero_ivra.presets import POSITIONS, IVRAConfig
 
 EPS = 1e-6
 N_PATCHES = 8

@@ -3,8 +3,7 @@
 import pytest
 
 from libero_ivra.cli import main
-from libero_ivra.run.runner import STORE_NAME
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 
 @pytest.mark.parametrize("model, steps", [("openvla", 3), ("flower", 12)])

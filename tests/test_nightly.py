@@ -8,12 +8,11 @@ import pytest
 from planted_stores import fake_executor, fingerprint, open_store
 
 from libero_ivra import cli
-from libero_ivra.baseline import accept, latest_runs, load_baselines
+from libero_ivra.campaigns.baselines import accept, latest_runs, load_baselines
+from libero_ivra.campaigns.nightly import load_config, night, write_night
 from libero_ivra.errors import UserError
-from libero_ivra.report.nightly import load_config, night
-from libero_ivra.report.verdict import Thresholds, judge
 from libero_ivra.report.compare import PairedResult
-from libero_ivra.report.writer import write_nightly
+from libero_ivra.report.verdict import Thresholds, judge
 from libero_ivra.stats import PairedTable
 
 CONFIG = """
@@ -103,7 +102,7 @@ def test_drift_warnings_lead_the_report(tmp_path):
     warnings = report.warnings()
     assert any("torch 2.5.1 -> 2.6.0" in w for w in warnings)
     assert any("different first frames" in w and "20 of 20" in w for w in warnings)
-    html = write_nightly(cfg.report, report)
+    html = write_night(cfg.report, report)
     md = (cfg.report / "report.md").read_text().splitlines()
     assert md[0].startswith("# Nightly") and md[2].startswith("> **WARNING**") and "torch" in md[2]
     assert "WARNING" in html.read_text()

@@ -8,9 +8,9 @@ import pytest
 
 from libero_ivra.cli import main
 from libero_ivra.options import ExecutionOptions
-from libero_ivra.run.runner import STORE_NAME, execute
+from libero_ivra.run.runner import execute
 from libero_ivra.spec import build_spec
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
 

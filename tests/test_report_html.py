@@ -11,11 +11,11 @@ import pytest
 from PIL import Image, ImageStat
 from planted_stores import add_run, fake_executor, open_store, spec
 
-from libero_ivra.baseline import accept, latest_runs
+from libero_ivra.campaigns.baselines import accept, latest_runs
+from libero_ivra.campaigns.nightly import load_config, night, write_night
 from libero_ivra.report.compare import compare
-from libero_ivra.report.nightly import load_config, night
-from libero_ivra.report.writer import write_comparison, write_nightly
-from libero_ivra.run.runner import STORE_NAME
+from libero_ivra.report.writer import write_comparison
+from libero_ivra.store import STORE_NAME
 
 CHROMIUM = "/usr/bin/chromium"
 
@@ -101,7 +101,7 @@ def test_nightly_and_history_html_render(tmp_path):
     with open_store(cfg.store) as store:
         accept(cfg.store, store, latest_runs(store))
     report = night(cfg, fake_executor(lambda k: k.trial < 3))
-    html_path = write_nightly(cfg.report, report)
+    html_path = write_night(cfg.report, report)
     html = html_path.read_text()
     _assert_self_contained(html, {"history.html"})
     assert 'class="regressed"' in html

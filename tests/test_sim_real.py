@@ -7,12 +7,12 @@ import pytest
 
 from libero_ivra.policies.base import Policy
 from libero_ivra.presets import load_policy_preset
-from libero_ivra.run.runner import STORE_NAME, execute
+from libero_ivra.run.runner import execute
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool
 from libero_ivra.sim.libero_env import LiberoTaskEnv
 from libero_ivra.spec import EpisodeKey, build_spec
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 
 class RecordingPolicy(Policy):

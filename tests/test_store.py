@@ -7,7 +7,7 @@ import pytest
 
 from libero_ivra.errors import UserError
 from libero_ivra.spec import EpisodeKey
-from libero_ivra.store import EpisodeRecord, Store, action_digest
+from libero_ivra.store import STORE_NAME, EpisodeRecord, Store, action_digest
 
 
 def _record(trial: int, success: bool = False, steps: int = 3) -> EpisodeRecord:
@@ -75,7 +75,7 @@ def test_unknown_run_lists_the_known_ones(tmp_path):
 
 def test_a_run_from_another_environment_is_not_resumed(tmp_path):
     from libero_ivra.fingerprint import environment_fingerprint
-    from libero_ivra.run.runner import STORE_NAME, execute
+    from libero_ivra.run.runner import execute
     from libero_ivra.spec import build_spec
 
     spec = build_spec(suite="goal", model="zero", tasks=(0,), trials=2, max_steps=2)

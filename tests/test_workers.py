@@ -20,11 +20,11 @@ from libero_ivra.policies.plumbing import RandomPolicy
 from libero_ivra.presets import load_policy_preset
 from libero_ivra.run import runner
 from libero_ivra.run.pool import StartResult, StepResult
-from libero_ivra.run.runner import STORE_NAME, execute
+from libero_ivra.run.runner import execute
 from libero_ivra.run.scheduler import MAX_RETRIES, evaluate
 from libero_ivra.run.workers import layout
 from libero_ivra.spec import EpisodeKey, build_spec
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
 TRIALS = 3

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from libero_ivra.fingerprint import FieldChange, fingerprint_changes
+from libero_ivra.fingerprint import FieldChange
 from libero_ivra.spec import EpisodeKey
 from libero_ivra.store import EpisodeRow
 

@@ -1,7 +1,7 @@
 """Report folders: ``report.md``, ``report.json`` and ``report.html`` (plus ``history.html`` for nightly).
 
-``report.json`` records where its figures come from (the store and the run pairs), so
-:func:`rerender` can rebuild the folder from the stored episodes at any time.
+``report.json`` records where its figures come from (the store and the run pairs), so the
+folder can be rebuilt from the stored episodes at any time (``campaigns.reports.rerender``).
 """
 
 from __future__ import annotations
@@ -14,14 +14,11 @@ from typing import Any
 from urllib.parse import quote
 
 from libero_ivra.errors import UserError
-from libero_ivra.report.compare import Comparison, compare
-from libero_ivra.report.history import history
-from libero_ivra.report.nightly import build_report
+from libero_ivra.report.compare import Comparison
+from libero_ivra.report.history import Series
 from libero_ivra.report.render_html import VideoLink, comparison_html, history_html, nightly_html
 from libero_ivra.report.render_md import comparison_markdown, nightly_markdown
-from libero_ivra.report.verdict import NightlyReport, Thresholds
-from libero_ivra.run.runner import STORE_NAME
-from libero_ivra.store import Store
+from libero_ivra.report.verdict import NightlyReport
 
 REPORT_FILES = ("report.md", "report.json", "report.html")
 
@@ -64,14 +61,12 @@ def write_comparison(report_dir: Path, store_path: Path, comparison: Comparison)
     return report_dir / "report.html"
 
 
-def write_nightly(report_dir: Path, report: NightlyReport) -> Path:
-    """Write the nightly report files and the history page; returns the HTML path."""
+def write_nightly(report_dir: Path, report: NightlyReport, nights: list[str], series: list[Series]) -> Path:
+    """Write the nightly report files and the history page (``nights`` and ``series``); returns the HTML path."""
     store_dir = Path(report.store)
     source = {"store": report.store, "night": report.night, "checks": [[c.run, c.baseline] for c in report.checks],
               "alpha": report.thresholds.alpha, "min_effect": report.thresholds.min_effect,
               "fail_on_drift": report.fail_on_drift}
-    with Store.open(store_dir / STORE_NAME) as store:
-        nights, series = history(store)
     _write(report_dir, {
         "report.md": nightly_markdown(report),
         "report.json": _json("nightly", source, report.to_dict(), report.warnings()),
@@ -79,25 +74,3 @@ def write_nightly(report_dir: Path, report: NightlyReport) -> Path:
         "history.html": history_html(nights, series, report.store),
     })
     return report_dir / "report.html"
-
-
-def rerender(report_dir: Path) -> Path:
-    """Rebuild a report folder from the runs its ``report.json`` names; returns the HTML path."""
-    path = report_dir / "report.json"
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        kind, source = doc["kind"], doc["source"]
-    except FileNotFoundError:
-        raise UserError(f"no report.json in {report_dir}") from None
-    except (ValueError, KeyError, TypeError):
-        raise UserError(f"{path} is not a libero-ivra report") from None
-    if kind == "compare":
-        store_path = Path(source["store"])
-        with Store.open(store_path) as store:
-            comparison = compare(store, [tuple(p) for p in source["pairs"]], tuple(source["labels"]))
-        return write_comparison(report_dir, store_path, comparison)
-    if kind == "nightly":
-        report = build_report(Path(source["store"]), source["night"], [tuple(c) for c in source["checks"]],
-                              Thresholds(source["alpha"], source["min_effect"]), source["fail_on_drift"])
-        return write_nightly(report_dir, report)
-    raise UserError(f"{path} has unknown report kind {kind!r}")

@@ -25,10 +25,9 @@ from libero_ivra.policies import build_policy
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, layout
 from libero_ivra.spec import EpisodeKey, RunSpec
-from libero_ivra.store import EpisodeRecord, Store
+from libero_ivra.store import STORE_NAME, EpisodeRecord, Store
 from libero_ivra.video import VideoRecorder
 
-STORE_NAME = "results.sqlite"
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtoco
 from libero_ivra.policies.base import Frames, Policy
 from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
-from libero_ivra.policies.openvla.loading import HUB_PATTERNS, load_config, load_from_folder
+from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.openvla.preprocess import libero_preprocess
 from libero_ivra.policies.openvla.processing import OpenVLAProcessor

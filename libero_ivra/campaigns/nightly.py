@@ -15,11 +15,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from libero_ivra.baseline import config_label, load_baselines
+from libero_ivra.campaigns.baselines import config_label, load_baselines
+from libero_ivra.campaigns.history import history, record_night
 from libero_ivra.errors import UserError
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.report.compare import Comparison, compare, compare_runs
-from libero_ivra.report.history import record_night
+from libero_ivra.report.writer import write_nightly
 from libero_ivra.report.verdict import (
     NO_BASELINE,
     NOT_COMPARABLE,
@@ -29,9 +30,8 @@ from libero_ivra.report.verdict import (
     Verdict,
     judge,
 )
-from libero_ivra.run.runner import STORE_NAME
+from libero_ivra.store import STORE_NAME, Store
 from libero_ivra.spec import RunSpec, build_spec
-from libero_ivra.store import Store
 
 DEFAULT_STORE = Path("~/.cache/libero-ivra/nightly")
 
@@ -204,3 +204,10 @@ def night(config: NightlyConfig, execute: Executor) -> NightlyReport:
         hashes = [store.get_run(r).spec_hash for r in runs]
     checks = [(r, baselines[h].run if h in baselines else None) for r, h in zip(runs, hashes)]
     return build_report(config.store, started, checks, config.thresholds, config.fail_on_drift)
+
+
+def write_night(report_dir: Path, report: NightlyReport) -> Path:
+    """Write a night's report folder with the store's history page; returns the HTML path."""
+    with Store.open(Path(report.store) / STORE_NAME) as store:
+        nights, series = history(store)
+    return write_nightly(report_dir, report, nights, series)
