@@ -323,13 +323,14 @@ def show(
     n_frames: int = typer.Option(8, "--n-frames", help="Frames in the strip."),
 ) -> None:
     """Print one episode's record; with --frames, replay it deterministically and save a frame strip."""
-    from libero_ivra.replay import protocol_from_spec, replay, write_strip
+    from libero_ivra.replay import replay, write_strip
     from libero_ivra.spec import EpisodeKey
     from libero_ivra.store import STORE_NAME, Store
 
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)
-        key = EpisodeKey(suite or meta.spec["suite"], task, trial)
+        stored = meta.stored_spec
+        key = EpisodeKey(suite or stored.benchmark, task, trial)
         rows = [r for r in store.episodes(run_name) if r.key == key]
         if not rows:
             raise UserError(f"run {run_name!r} has no episode {key.suite} task {task} trial {trial}")
@@ -347,7 +348,7 @@ def show(
     from libero_ivra.sim.rendering import check_egl
 
     check_egl()
-    result = replay(protocol_from_spec(meta.spec), key, actions, n_frames=n_frames)
+    result = replay(stored.protocol, key, actions, n_frames=n_frames)
     path = write_strip(result.frames, out / "frames" / f"{run_name}-{key.suite}-t{task}-i{trial}.png",
                        f"{run_name}  {key.suite} task {task} trial {trial}: {outcome} after {row.steps} steps")
     replayed = "success" if result.done_at is not None else "no success"

@@ -25,13 +25,6 @@ class Replay:
     first_frame_hash: str  # equals the stored episode's hash when the initial state renders the same
 
 
-def protocol_from_spec(spec: dict) -> Protocol:
-    p = dict(spec["protocol"])
-    p["cameras"] = tuple(p["cameras"])
-    p["wait_action"] = tuple(p["wait_action"])
-    return Protocol(**p)
-
-
 def replay(protocol: Protocol, key: EpisodeKey, actions: np.ndarray, n_frames: int = 8) -> Replay:
     """Re-run an episode and keep ``n_frames`` evenly spaced frames (the first and last included)."""
     keep = set(np.linspace(0, len(actions), num=min(n_frames, len(actions) + 1)).round().astype(int).tolist())

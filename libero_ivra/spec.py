@@ -20,7 +20,7 @@ from typing import Any
 
 from libero_ivra.errors import UserError
 from libero_ivra.policies.hub import is_hub_id
-from libero_ivra.presets import IVRAConfig, PolicyPreset, SuiteProtocol, load_policy_preset, load_suite
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol, load_policy_preset, load_suite
 
 BASE_SEED = 7  # OpenVLA's run_libero_eval.py global seed
 
@@ -105,11 +105,75 @@ class RunSpec:
 
     @property
     def label(self) -> str:
-        """Readable run name prefix, e.g. ``goal-openvla-ivra``."""
-        return f"{self.suite.name}-{self.preset.name}{'-ivra' if self.ivra.enabled else ''}"
+        """E.g. ``goal openvla`` or ``goal openvla+IVRA``."""
+        return config_label(self.suite.name, self.preset.name, self.ivra)
+
+    @property
+    def run_prefix(self) -> str:
+        """The label as a run-name prefix, e.g. ``goal-openvla-ivra``."""
+        return self.label.replace("+IVRA", "-ivra").replace(" ", "-")
 
     def episode_keys(self) -> list[EpisodeKey]:
         return [EpisodeKey(self.suite.benchmark, t, i) for t in self.tasks for i in range(self.trials)]
+
+
+def config_label(suite_name: str, model: str, ivra: IVRAConfig) -> str:
+    """The one readable name of a configuration, e.g. ``goal openvla`` or ``goal openvla+IVRA``."""
+    return f"{suite_name} {model}{'+IVRA' if ivra.enabled else ''}"
+
+
+def policy_text(model: str, ivra: IVRAConfig) -> str:
+    """The policy with its IVRA settings, e.g. ``openvla + IVRA (layers 20, P0, lambda 0.3, dino:-2, clip)``."""
+    if not ivra.enabled:
+        return model
+    parts = [f"layers {','.join(str(x) for x in ivra.layers)}", ivra.position, f"lambda {ivra.lam}"]
+    if ivra.source:
+        parts.append(ivra.source)
+    parts.append("clip" if ivra.clip_negative else "no clip")
+    return f"{model} + IVRA ({', '.join(parts)})"
+
+
+@dataclass(frozen=True)
+class StoredSpec:
+    """A stored run's spec (what ``RunSpec.to_dict`` wrote), read back typed.
+
+    Every reader of stored runs (reports, baselines, nightly, replay, the CLI) goes through this
+    view rather than string keys, so the stored layout is spelled out in one place.
+    """
+
+    suite_name: str
+    benchmark: str
+    protocol: Protocol
+    max_steps: int
+    seed: int
+    model: str
+    kind: str
+    checkpoint: str | None
+    model_settings: dict[str, Any]
+    ivra: IVRAConfig
+    tasks: tuple[int, ...]
+    trials: int
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "StoredSpec":
+        try:
+            policy = d["policy"]
+            return cls(
+                suite_name=d["suite_name"], benchmark=d["suite"], protocol=Protocol.from_dict(d["protocol"]),
+                max_steps=int(d["max_steps"]), seed=int(d["seed"]), model=policy["model"], kind=policy["kind"],
+                checkpoint=policy.get("checkpoint"), model_settings=dict(policy.get("model_settings", {})),
+                ivra=IVRAConfig.from_dict(policy["ivra"]), tasks=tuple(d["tasks"]), trials=int(d["trials"]),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"a stored run spec is not in this version's layout ({type(e).__name__}: {e})") from None
+
+    @property
+    def label(self) -> str:
+        return config_label(self.suite_name, self.model, self.ivra)
+
+    @property
+    def policy_text(self) -> str:
+        return policy_text(self.model, self.ivra)
 
 
 def resolve_checkpoint(value: str | None) -> str | None:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from libero_ivra.errors import UserError
-from libero_ivra.spec import EpisodeKey
+from libero_ivra.spec import EpisodeKey, StoredSpec
 
 SCHEMA = "libero-ivra"
 SCHEMA_VERSION = 1
@@ -110,6 +110,11 @@ class RunRow:
     fingerprint: dict[str, Any]
     started_at: float
     ended_at: float | None
+
+    @property
+    def stored_spec(self) -> StoredSpec:
+        """The spec, typed."""
+        return StoredSpec.from_dict(self.spec)
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ def add_run(store: Store, run_spec: RunSpec, outcome: Outcome, *, fp: dict | Non
             frame: Callable[[EpisodeKey], str] = lambda k: f"frame-{k.task_id}-{k.trial}",
             video: Callable[[EpisodeKey], str | None] = lambda k: None, name: str | None = None) -> str:
     """Store a finished run of ``run_spec`` whose episode ``key`` succeeds when ``outcome(key)``."""
-    run = name or f"{run_spec.label}-{next(_names)}"
+    run = name or f"{run_spec.run_prefix}-{next(_names)}"
     store.create_run(run, run_spec.to_dict(), run_spec.spec_hash, run_spec.policy_hash, run_spec.protocol_hash,
                      fp or FINGERPRINT)
     for key in run_spec.episode_keys():

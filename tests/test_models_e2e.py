@@ -14,7 +14,7 @@ def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, ste
               "--trials", "1", "--max-steps", str(steps), "--out", str(out), "--device", "cpu"]
     main(common + ["--no-ivra"])
     main(common + ["--ivra"])
-    assert capsys.readouterr().out.count("IVRA on") == 1  # the per-task table of the second run
+    assert capsys.readouterr().out.count(" + IVRA (layers") == 1  # the per-task table of the second run
     with Store.open(out / STORE_NAME) as store:
         runs = store.runs()
         assert len(runs) == 2

@@ -49,7 +49,7 @@ def _baseline_night(cfg):
 def test_config_defaults_and_validation(tmp_path):
     cfg = _config(tmp_path)
     assert cfg.ivra == (False, True) and cfg.report == tmp_path / "store" / "report"
-    assert [s.label for s in cfg.specs()] == ["goal-random", "goal-random-ivra"]
+    assert [s.label for s in cfg.specs()] == ["goal random", "goal random+IVRA"]
     bad = tmp_path / "bad.toml"
     bad.write_text('suites = ["goal"]\nmodels = ["random"]\nnights = 3\n')
     with pytest.raises(UserError, match="unknown keys nights"):

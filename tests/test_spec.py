@@ -27,7 +27,7 @@ def test_ivra_changes_policy_hash_but_not_protocol_hash():
     tuned = build_spec(suite="goal", model="random", tasks=(0,), trials=1, ivra=True, ivra_lambda=0.5)
     assert off.protocol_hash == on.protocol_hash == tuned.protocol_hash
     assert len({off.policy_hash, on.policy_hash, tuned.policy_hash}) == 3
-    assert on.label == "goal-random-ivra"
+    assert on.label == "goal random+IVRA" and on.run_prefix == "goal-random-ivra"
     # Disabled IVRA settings are irrelevant to the outcome, so they do not split runs.
     assert build_spec(suite="goal", model="random", ivra_lambda=0.9).spec_hash == off.spec_hash
 
@@ -63,3 +63,24 @@ def test_checkpoint_resolution(tmp_path):
     for missing in ["./nothing", str(tmp_path / "missing"), "a/b/c", "~/nothing-here"]:
         with pytest.raises(UserError, match="checkpoint path not found"):
             resolve_checkpoint(missing)
+
+
+def test_stored_spec_reads_back_what_run_spec_wrote():
+    from libero_ivra.spec import StoredSpec
+
+    spec = build_spec(suite="goal", model="openvla", tasks=(1, 3), trials=4, checkpoint=None, ivra=True,
+                      ivra_lambda=0.5)
+    stored = StoredSpec.from_dict(spec.to_dict())
+    assert stored.protocol == spec.preset.protocol and stored.ivra == spec.ivra
+    assert (stored.suite_name, stored.benchmark, stored.tasks, stored.trials) == ("goal", "libero_goal", (1, 3), 4)
+    assert stored.label == spec.label == "goal openvla+IVRA"
+    assert stored.policy_text == "openvla + IVRA (layers 20, P0, lambda 0.5, dino:-2, clip)"
+    off = StoredSpec.from_dict(build_spec(suite="goal", model="openvla", tasks=(0,), trials=1).to_dict())
+    assert not off.ivra.enabled and off.policy_text == "openvla" and off.label == "goal openvla"
+
+
+def test_a_stored_spec_of_another_layout_is_a_user_error():
+    from libero_ivra.spec import StoredSpec
+
+    with pytest.raises(UserError, match="not in this version's layout"):
+        StoredSpec.from_dict({"suite_name": "goal"})

@@ -64,8 +64,7 @@ def accept(store_dir: Path, store: Store, runs: list[str]) -> list[Baseline]:
         row = store.get_run(run)
         if not store.finished_keys(run):
             raise UserError(f"run {run!r} has no episodes; it cannot be a baseline")
-        spec = row.spec
-        label = config_label(spec)
+        label = row.stored_spec.label
         b = Baseline(row.spec_hash, run, label, time.time())
         baselines[row.spec_hash] = b
         accepted.append(b)
@@ -80,9 +79,3 @@ def latest_runs(store: Store) -> list[str]:
         if store.finished_keys(row.run):
             latest[row.spec_hash] = row.run
     return list(latest.values())
-
-
-def config_label(spec: dict[str, Any]) -> str:
-    """E.g. ``goal openvla`` or ``goal openvla+IVRA``."""
-    ivra = "+IVRA" if spec["policy"]["ivra"].get("enabled") else ""
-    return f"{spec['suite_name']} {spec['policy']['model']}{ivra}"

@@ -13,7 +13,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from libero_ivra.campaigns.baselines import config_label, load_baselines
+from libero_ivra.campaigns.baselines import load_baselines
 from libero_ivra.errors import UserError
 from libero_ivra.report.history import HistoryPoint, Series
 from libero_ivra.stats import wilson_interval
@@ -68,5 +68,5 @@ def history(store: Store) -> tuple[list[str], list[Series]]:
         s = sum(e.success for e in episodes)
         grouped[row.spec_hash].append(HistoryPoint(position[index], row.run, s, len(episodes),
                                                    wilson_interval(s, len(episodes)), row.run in accepted))
-        labels[row.spec_hash] = config_label(row.spec)
+        labels[row.spec_hash] = row.stored_spec.label
     return names, sorted((Series(labels[h], h, pts) for h, pts in grouped.items()), key=lambda s: s.label)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from libero_ivra.campaigns.baselines import config_label, load_baselines
+from libero_ivra.campaigns.baselines import load_baselines
 from libero_ivra.campaigns.history import history, record_night
 from libero_ivra.errors import UserError
 from libero_ivra.options import ExecutionOptions
@@ -159,7 +159,7 @@ def run_matrix(config: NightlyConfig, execute: Executor) -> list[str]:
 
 
 def _check(store: Store, run: str, baseline: str | None, thresholds: Thresholds) -> ConfigCheck:
-    label = config_label(store.get_run(run).spec)
+    label = store.get_run(run).stored_spec.label
     if baseline is None:
         hint = f"libero-ivra baseline accept {run} --store {store.path.parent}"
         return ConfigCheck(label, run, None, None, Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`"))
@@ -174,8 +174,8 @@ def _ivra_pairs(store: Store, runs: list[str]) -> dict[str, list[tuple[str, str]
     """Tonight's IVRA-off/IVRA-on run pairs, grouped by model."""
     by_config: dict[tuple[str, str, bool], str] = {}
     for run in runs:
-        spec = store.get_run(run).spec
-        by_config[(spec["policy"]["model"], spec["suite_name"], bool(spec["policy"]["ivra"].get("enabled")))] = run
+        spec = store.get_run(run).stored_spec
+        by_config[(spec.model, spec.suite_name, spec.ivra.enabled)] = run
     pairs: dict[str, list[tuple[str, str]]] = {}
     for (model, suite, on), run in by_config.items():
         if not on and (model, suite, True) in by_config:

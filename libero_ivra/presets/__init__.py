@@ -106,6 +106,11 @@ class Protocol:
             "env_seed": self.env_seed,
         }
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Protocol":
+        """The inverse of ``to_dict`` (a stored run's protocol)."""
+        return cls(**{**d, "cameras": tuple(d["cameras"]), "wait_action": tuple(d["wait_action"])})
+
 
 @dataclass(frozen=True)
 class PolicyPreset:

@@ -16,7 +16,8 @@ from libero_ivra.errors import UserError
 from libero_ivra.fingerprint import FieldChange, fingerprint_changes
 from libero_ivra.report.drift import drift_warnings, frame_mismatches
 from libero_ivra.report.published import published_rate
-from libero_ivra.spec import EpisodeKey
+from libero_ivra.presets import IVRAConfig
+from libero_ivra.spec import EpisodeKey, policy_text
 from libero_ivra.stats import (
     PairedTable,
     mcnemar_exact,
@@ -87,7 +88,7 @@ class RunInfo:
     model: str
     kind: str
     checkpoint: str | None
-    ivra: dict[str, Any]
+    ivra: IVRAConfig
     max_steps: int
     spec_hash: str
     policy_hash: str
@@ -100,31 +101,22 @@ class RunInfo:
 
     @classmethod
     def of(cls, row: RunRow, episodes: list[EpisodeRow]) -> "RunInfo":
-        spec, policy = row.spec, row.spec["policy"]
+        spec = row.stored_spec
         return cls(
-            run=row.run, suite_name=spec["suite_name"], benchmark=spec["suite"], model=policy["model"],
-            kind=policy["kind"], checkpoint=policy.get("checkpoint"), ivra=policy["ivra"], max_steps=spec["max_steps"],
-            spec_hash=row.spec_hash, policy_hash=row.policy_hash, protocol_hash=row.protocol_hash,
-            fingerprint=row.fingerprint, started_at=row.started_at, ended_at=row.ended_at,
-            episodes=len(episodes), errors=sum(e.error is not None for e in episodes),
+            run=row.run, suite_name=spec.suite_name, benchmark=spec.benchmark, model=spec.model, kind=spec.kind,
+            checkpoint=spec.checkpoint, ivra=spec.ivra, max_steps=spec.max_steps, spec_hash=row.spec_hash,
+            policy_hash=row.policy_hash, protocol_hash=row.protocol_hash, fingerprint=row.fingerprint,
+            started_at=row.started_at, ended_at=row.ended_at, episodes=len(episodes),
+            errors=sum(e.error is not None for e in episodes),
         )
 
     @property
     def ivra_enabled(self) -> bool:
-        return bool(self.ivra.get("enabled"))
+        return self.ivra.enabled
 
     @property
     def policy_text(self) -> str:
-        """E.g. ``openvla`` or ``openvla + IVRA (layers 20, P0, lambda 0.3, dino:-2, clip)``."""
-        if not self.ivra_enabled:
-            return self.model
-        v = self.ivra
-        parts = [f"layers {','.join(str(x) for x in v.get('layers', []))}", str(v.get("position")),
-                 f"lambda {v.get('lam')}"]
-        if v.get("source"):
-            parts.append(str(v["source"]))
-        parts.append("clip" if v.get("clip_negative") else "no clip")
-        return f"{self.model} + IVRA ({', '.join(parts)})"
+        return policy_text(self.model, self.ivra)
 
     @property
     def published(self) -> float | None:
@@ -133,7 +125,8 @@ class RunInfo:
     def to_dict(self) -> dict[str, Any]:
         return {
             "run": self.run, "suite_name": self.suite_name, "suite": self.benchmark, "model": self.model,
-            "kind": self.kind, "checkpoint": self.checkpoint, "ivra": self.ivra, "policy": self.policy_text,
+            "kind": self.kind, "checkpoint": self.checkpoint,
+            "ivra": self.ivra.to_dict() if self.ivra.enabled else {"enabled": False}, "policy": self.policy_text,
             "max_steps": self.max_steps, "spec_hash": self.spec_hash, "policy_hash": self.policy_hash,
             "protocol_hash": self.protocol_hash, "fingerprint": self.fingerprint, "started_at": self.started_at,
             "ended_at": self.ended_at, "episodes": self.episodes, "errors": self.errors,

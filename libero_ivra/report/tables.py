@@ -38,6 +38,8 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
     meta = store.get_run(run)
     return {
         "run": run,
+        "label": meta.stored_spec.label,
+        "policy": meta.stored_spec.policy_text,
         "spec": meta.spec,
         "spec_hash": meta.spec_hash,
         "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
@@ -54,9 +56,7 @@ def _pct(x: float | None) -> str:
 
 
 def _task_table(summary: dict[str, Any], instructions: dict[int, str] | None = None) -> Table:
-    spec = summary["spec"]
-    ivra = spec["policy"]["ivra"]
-    title = f"{summary['run']}  ({spec['policy']['model']}, IVRA {'on' if ivra.get('enabled') else 'off'})"
+    title = f"{summary['run']}  ({summary['policy']})"
     table = Table(title=title)
     for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
                          ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):

@@ -75,7 +75,7 @@ def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
 
 
 def new_run_name(spec: RunSpec) -> str:
-    return f"{spec.label}-{spec.spec_hash[:8]}-{uuid.uuid4().hex[:6]}"
+    return f"{spec.run_prefix}-{spec.spec_hash[:8]}-{uuid.uuid4().hex[:6]}"
 
 
 def video_folder(run: str) -> str:
