@@ -318,11 +318,13 @@ def show(
     task: int = typer.Option(..., help="Task id."),
     trial: int = typer.Option(..., help="Trial (initial-state index)."),
     out: Path = typer.Option(Path("runs"), help="Output folder holding results.sqlite."),
-    suite: Optional[str] = typer.Option(None, help="Benchmark name, when the run spans several suites."),
+    suite: Optional[str] = typer.Option(None, help="Suite (goal) or its benchmark name (libero_goal), when the "
+                                                   "run spans several suites."),
     frames: bool = typer.Option(False, "--frames", help="Replay the stored actions and write a strip of frames."),
     n_frames: int = typer.Option(8, "--n-frames", help="Frames in the strip."),
 ) -> None:
     """Print one episode's record; with --frames, replay it deterministically and save a frame strip."""
+    from libero_ivra.presets import benchmark_name
     from libero_ivra.replay import replay, write_strip
     from libero_ivra.spec import EpisodeKey
     from libero_ivra.store import STORE_NAME, Store
@@ -330,7 +332,7 @@ def show(
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)
         stored = meta.stored_spec
-        key = EpisodeKey(suite or stored.benchmark, task, trial)
+        key = EpisodeKey(benchmark_name(suite) if suite else stored.benchmark, task, trial)
         rows = [r for r in store.episodes(run_name) if r.key == key]
         if not rows:
             raise UserError(f"run {run_name!r} has no episode {key.suite} task {task} trial {trial}")

@@ -29,3 +29,12 @@ def test_layer_does_not_import_torch(module):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", f"{module} pulls in {done.stdout.strip()}"
+
+
+def test_package_exposes_the_entry_points_lazily():
+    code = ("import sys, libero_ivra; assert 'torch' not in sys.modules; "
+            "from libero_ivra import build_spec, execute, build_policy, ExecutionOptions, Store, compare; "
+            "print(execute.__module__, build_policy.__module__)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["libero_ivra.run.runner", "libero_ivra.policies"]

@@ -20,3 +20,7 @@ def test_show_prints_the_record_and_replays_frames(tmp_path, capsys):
     assert "same initial frame" in out  # the replay starts from the stored initial state
     strip = Image.open(next((tmp_path / "frames").glob("*.png")))
     assert strip.size == (4 * 256, 256 + 36)
+    # The suite may be named as on every other command (goal) or by its benchmark name.
+    for suite in ("goal", "libero_goal"):
+        main(["show", run, "--task", "1", "--trial", "0", "--out", str(tmp_path), "--suite", suite])
+        assert "outcome: failure" in capsys.readouterr().out

@@ -1,8 +1,8 @@
 """The policy contract the episode loop talks to.
 
-The loop knows nothing about models. A policy declares which cameras it needs and at what
-size; the environment layer renders exactly those (oriented as the policy preset says) and
-hands them over as ``{camera_name: HxWx3 uint8}``. Each env slot is reset at the start of
+The loop knows nothing about models. The policy preset's protocol decides which cameras are
+rendered, at what size and orientation; a policy is built from that protocol (its ``cameras``
+and ``image_size`` echo it) and receives exactly those frames as ``{camera_name: HxWx3 uint8}``. Each env slot is reset at the start of
 an episode with a seed derived from the episode key; ``act`` receives the observations of
 all slots that need an action this step and returns one 7-D action per slot.
 """
@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import abc
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-Frames = Mapping[str, np.ndarray]
+from libero_ivra.frames import Frames
 
 ACTION_DIM = 7
 
@@ -23,9 +23,9 @@ ACTION_DIM = 7
 class Policy(abc.ABC):
     """One policy configuration, serving a batch of env slots."""
 
-    #: robosuite camera names the policy consumes, e.g. ("agentview",).
+    #: robosuite camera names the policy consumes, from its protocol, e.g. ("agentview",).
     cameras: tuple[str, ...] = ("agentview",)
-    #: square render size in pixels.
+    #: square render size in pixels, from its protocol.
     image_size: int = 256
 
     @abc.abstractmethod

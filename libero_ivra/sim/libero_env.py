@@ -17,10 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from libero_ivra.frames import Frames
 from libero_ivra.presets import Protocol
 from libero_ivra.sim.rendering import configure_headless
-
-Frames = dict[str, np.ndarray]
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """OpenVLA-7B (LIBERO fine-tunes): our implementation loading the released checkpoints.
 
 - ``OpenVLA``: the model (timm ViTs + transformers Llama), batched greedy decoding.
-- ``OpenVLAProcessor``: prompt, tokenizer and per-backbone image normalization.
+- ``OpenVLAProcessor``: prompt, tokenizer and per-backbone image normalization (``processing``);
+  ``observation``: the LIBERO image pipeline before it (JPEG round trip, Lanczos resize, crop).
 - ``OpenVLAPolicy`` / ``build_policy``: the LIBERO policy (observation pipeline, gripper, IVRA).
 - ``make_tiny_checkpoint``: a small random checkpoint in the official layout.
 """

@@ -13,7 +13,7 @@ import torch
 from libero_ivra.affinity import AffinityView, capture_block, ivra_layer
 from libero_ivra.presets import IVRAConfig
 from libero_ivra.policies.openvla.policy import OpenVLAPolicy
-from libero_ivra.policies.openvla.preprocess import libero_preprocess
+from libero_ivra.policies.openvla.observation import libero_preprocess
 
 
 @torch.no_grad()

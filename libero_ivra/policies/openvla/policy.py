@@ -20,7 +20,7 @@ from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
-from libero_ivra.policies.openvla.preprocess import libero_preprocess
+from libero_ivra.policies.openvla.observation import libero_preprocess
 from libero_ivra.policies.openvla.processing import OpenVLAProcessor
 
 _MODEL_SETTINGS = ("center_crop",)
