@@ -148,18 +148,16 @@ def ivra_layer(config, n_layers: int) -> tuple[int, bool]:
 
 def observation_at(policy, protocol, key, step: int) -> tuple[dict, str]:
     """The frames a policy sees at policy step ``step`` of episode ``key`` (the policy drives the
-    first ``step`` steps, with whatever IVRA setting it was built with), and the instruction."""
-    from libero_ivra.sim.libero_env import LiberoTaskEnv
+    first ``step`` steps, with whatever IVRA setting it was built with), and the instruction.
 
-    env = LiberoTaskEnv(key.suite, key.task_id, protocol)
-    try:
-        frames = env.start(key.trial)
-        for _ in range(protocol.wait_steps):
-            frames, _ = env.step(np.asarray(protocol.wait_action))
+    The simulator runs in a worker process, as in a run: EGL never shares a process with the model.
+    """
+    from libero_ivra.run.single import SingleEpisode
+
+    with SingleEpisode(protocol) as episode:
+        started = episode.start(key)
+        frames, instruction = started.frames, started.instruction
         policy.reset(0, key.seed())
         for _ in range(step):
-            action = policy.act([0], [frames], [env.instruction])[0]
-            frames, _ = env.step(action)
-        return frames, env.instruction
-    finally:
-        env.close()
+            frames = episode.step(policy.act([0], [frames], [instruction])[0]).frames
+    return frames, instruction

@@ -347,9 +347,6 @@ def show(
         return
     if n_frames < 1:
         raise UserError(f"--n-frames must be at least 1, got {n_frames}")
-    from libero_ivra.sim.rendering import check_egl
-
-    check_egl()
     result = replay(stored.protocol, key, actions, n_frames=n_frames)
     path = write_strip(result.frames, out / "frames" / f"{run_name}-{key.suite}-t{task}-i{trial}.png",
                        f"{run_name}  {key.suite} task {task} trial {trial}: {outcome} after {row.steps} steps")
@@ -385,7 +382,6 @@ def affinity(
 
     from libero_ivra.affinity import draw_figure, grid_points, observation_at
     from libero_ivra.policies import MODEL_KINDS, build_policy
-    from libero_ivra.sim.rendering import check_egl
     from libero_ivra.spec import build_spec
 
     spec = build_spec(suite=suite, model=model, tasks=(task,), trials=trial + 1, checkpoint=checkpoint, ivra=True,
@@ -398,7 +394,6 @@ def affinity(
     from libero_ivra.run.runner import check_out_dir
 
     check_out_dir(out_dir)
-    check_egl()
     from libero_ivra.options import ExecutionOptions
 
     ivra_off = dataclasses.replace(spec, ivra=dataclasses.replace(spec.ivra, enabled=False))

@@ -1,8 +1,8 @@
 """Deterministic replay of a stored episode, and a strip of its frames.
 
-An episode is fully determined by its key and its stored actions: the env is re-seeded and
-reset to the same fixed initial state, the settle phase is repeated, and the actions are
-applied in order. This is how a failed trial can be looked at after the fact.
+An episode is fully determined by its key and its stored actions: a simulator worker starts it
+exactly as a run does (same reset, initial state and settle phase) and the actions are applied
+in order. This is how a failed trial can be looked at after the fact.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from libero_ivra.presets import Protocol
-from libero_ivra.sim.libero_env import LiberoTaskEnv, frame_digest
+from libero_ivra.run.single import SingleEpisode
 from libero_ivra.spec import EpisodeKey
 
 
@@ -28,25 +28,19 @@ class Replay:
 def replay(protocol: Protocol, key: EpisodeKey, actions: np.ndarray, n_frames: int = 8) -> Replay:
     """Re-run an episode and keep ``n_frames`` evenly spaced frames (the first and last included)."""
     keep = set(np.linspace(0, len(actions), num=min(n_frames, len(actions) + 1)).round().astype(int).tolist())
-    env = LiberoTaskEnv(key.suite, key.task_id, protocol)
     camera = protocol.cameras[0]
     frames, done_at = [], None
-    try:
-        obs = env.start(key.trial)
-        first = frame_digest(obs)
-        for _ in range(protocol.wait_steps):
-            obs, _ = env.step(np.asarray(protocol.wait_action))
+    with SingleEpisode(protocol) as episode:
+        started = episode.start(key)
         if 0 in keep:
-            frames.append((0, obs[camera]))
+            frames.append((0, started.frames[camera]))
         for step, action in enumerate(actions, start=1):
-            obs, done = env.step(action)
-            if done and done_at is None:
+            result = episode.step(action)
+            if result.done and done_at is None:
                 done_at = step
             if step in keep:
-                frames.append((step, obs[camera]))
-    finally:
-        env.close()
-    return Replay(frames, done_at, first)
+                frames.append((step, result.frames[camera]))
+    return Replay(frames, done_at, started.first_frame_hash)
 
 
 def write_strip(frames: list[tuple[int, np.ndarray]], path: Path, title: str) -> Path:

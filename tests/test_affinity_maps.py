@@ -65,3 +65,23 @@ def test_affinity_command_with_a_tiny_checkpoint(tmp_path):
           "--point", "150,120", "--checkpoint", str(ckpt), "--device", "cpu", "--out", str(fig)])
     # One view, one point: a row of four 3.2-inch panels plus the title band, at 100 dpi.
     assert Image.open(fig).size == (1280, 380)
+
+
+def test_observation_comes_from_a_simulator_worker_not_the_model_process():
+    """The model's process never loads MuJoCo or opens an EGL context; the frames equal a run's."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from libero_ivra.affinity import observation_at\n"
+        "from libero_ivra.policies.plumbing import ZeroPolicy\n"
+        "from libero_ivra.presets import load_policy_preset\n"
+        "from libero_ivra.spec import EpisodeKey\n"
+        "protocol = load_policy_preset('zero').protocol\n"
+        "frames, text = observation_at(ZeroPolicy(protocol), protocol, EpisodeKey('libero_goal', 0, 0), 2)\n"
+        "print(frames['agentview'].shape, 'mujoco' in sys.modules, 'robosuite' in sys.modules, bool(text))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split("\n")[-2] == "(256, 256, 3) False False True"
