@@ -37,9 +37,11 @@ import torch
 from libero_ivra.errors import UserError
 from libero_ivra.presets import load_policy_preset, load_suite
 from libero_ivra.policies.openvla import OpenVLA, OpenVLAProcessor, make_tiny_checkpoint
-from libero_ivra.policies.openvla.loading import load_config, load_from_folder, resolve_checkpoint
+from libero_ivra.policies import hub
+from libero_ivra.policies.openvla import HUB_PATTERNS
+from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import numerics_attention
-from libero_ivra.policies.openvla.preprocess import libero_preprocess
+from libero_ivra.policies.openvla.observation import libero_preprocess
 
 SUITE = "goal"
 FIXTURE = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "openvla_preprocess" / "preprocess.npz"
@@ -121,7 +123,8 @@ def main(argv: list[str] | None = None) -> None:
         folder, local = make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="openvla_tiny_"))), True
     else:
         preset = load_policy_preset("openvla")
-        folder, local = resolve_checkpoint(args.checkpoint or preset.checkpoint_for(load_suite(SUITE)))
+        checkpoint = hub.resolve(args.checkpoint or preset.checkpoint_for(load_suite(SUITE)), HUB_PATTERNS)
+        folder, local = checkpoint.folder, checkpoint.local
     frames, instructions = (rendered_frames if args.frames == "render" else fixture_frames)(args.samples)
     model = load_from_folder(folder, load_config(folder, local), device=device, dtype=dtype)
     processor = OpenVLAProcessor.from_pretrained(folder)

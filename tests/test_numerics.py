@@ -17,11 +17,11 @@ from libero_ivra.policies import build_policy
 from libero_ivra.policies.flower import make_tiny_checkpoint as make_tiny_flower
 from libero_ivra.policies.openvla import OpenVLA, OpenVLAProcessor
 from libero_ivra.policies.openvla import make_tiny_checkpoint as make_tiny_openvla
-from libero_ivra.presets import load_policy_preset, load_suite
+from libero_ivra.options import ExecutionOptions
+from libero_ivra.presets import load_policy_preset
 from libero_ivra.report.compare import compare_runs
-from libero_ivra.run.runner import STORE_NAME
 from libero_ivra.spec import build_spec
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 # Three prompts of different lengths, so a batch is padded and each sample sits at another offset.
 INSTRUCTIONS = [
@@ -31,6 +31,11 @@ INSTRUCTIONS = [
 ]
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def model_policy(model: str, checkpoint, numerics: str):
+    spec = build_spec(suite="goal", model=model, tasks=(0,), trials=1, checkpoint=str(checkpoint), numerics=numerics)
+    return build_policy(spec, ExecutionOptions(device="cpu"))
 
 
 # ------------------------------------------------------------------------------------ OpenVLA
@@ -110,9 +115,8 @@ def test_openvla_strict_attention_is_eager_on_cpu(openvla):
 
 
 @pytest.mark.parametrize("numerics, attention", [("strict", "eager"), ("fast", "sdpa")])
-def test_openvla_policy_takes_the_preset_numerics(openvla_dir, numerics, attention):
-    preset = load_policy_preset("openvla").with_numerics(numerics)
-    policy = build_policy(preset, suite=load_suite("goal"), checkpoint=str(openvla_dir), ivra=preset.ivra, device="cpu")
+def test_openvla_policy_takes_the_spec_numerics(openvla_dir, numerics, attention):
+    policy = model_policy("openvla", openvla_dir, numerics)
     try:
         assert policy.model.numerics == numerics
         assert policy.model.language_model.config._attn_implementation == attention
@@ -129,8 +133,7 @@ def flower_dir(tmp_path_factory):
 
 
 def flower_batched_and_alone(flower_dir, numerics: str) -> tuple[np.ndarray, np.ndarray]:
-    preset = load_policy_preset("flower").with_numerics(numerics)
-    policy = build_policy(preset, suite=load_suite("goal"), checkpoint=str(flower_dir), ivra=preset.ivra, device="cpu")
+    policy = model_policy("flower", flower_dir, numerics)
     rng = np.random.default_rng(0)
     frames = [{c: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for c in policy.cameras} for _ in INSTRUCTIONS]
     slots = list(range(len(INSTRUCTIONS)))
