@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from typer.exceptions import Abort, Exit, TyperException
@@ -51,22 +55,67 @@ Video = Annotated[int, typer.Option("--video", help="Save the first N episodes o
 Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
 
 
-def _ivra_overrides(layer: str | None, lam: float | None, position: str | None, source: str | None,
-                    clip: bool | None) -> dict:
+@dataclass(frozen=True)
+class _OptionGroup:
+    """Command-line options that travel together and reach a command as one object."""
+
+    name: str  # the keyword the command receives the built object as
+    params: tuple[inspect.Parameter, ...]
+    build: Callable[..., Any]
+
+    @classmethod
+    def of(cls, name: str, build: Callable[..., Any], **options: tuple[Any, Any]) -> "_OptionGroup":
+        params = tuple(inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, annotation=kind, default=default)
+                       for k, (kind, default) in options.items())
+        return cls(name, params, build)
+
+
+def _with(*groups: _OptionGroup):
+    """Give a command every option of ``groups``; it receives each group built, as one keyword argument.
+
+    Every command that runs episodes takes the same execution options this way, and every command
+    that configures IVRA the same overrides: one declaration, no copies to drift apart.
+    """
+    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
+        signature = inspect.signature(fn, eval_str=True)
+        own = [p for p in signature.parameters.values() if p.name not in {g.name for g in groups}]
+
+        @functools.wraps(fn)
+        def command(**kwargs: Any) -> Any:
+            for g in groups:
+                kwargs[g.name] = g.build(**{p.name: kwargs.pop(p.name) for p in g.params})
+            return fn(**kwargs)
+
+        params = own + [p for g in groups for p in g.params]
+        command.__signature__ = signature.replace(parameters=params)
+        command.__annotations__ = {p.name: p.annotation for p in params}
+        return command
+    return wrap
+
+
+def _ivra_overrides(ivra_layer: str | None, ivra_lambda: float | None, ivra_position: str | None,
+                    ivra_source: str | None, ivra_clip: bool | None) -> dict[str, Any]:
     """The IVRA settings given on the command line, as ``build_spec`` keywords."""
-    return dict(ivra_layers=_parse_ints(layer, "--ivra-layer"), ivra_lambda=lam, ivra_position=position,
-                ivra_source=source, ivra_clip=clip)
+    return dict(ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
+                ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
 
 
-def _execution(device: str, workers: str, batch_size: int | None, backend: str, ray_address: str | None,
-               ray_actors: int | None, video: int):
+def _execution(**options: Any):
     from libero_ivra.options import ExecutionOptions
 
-    return ExecutionOptions(device=device, workers=workers, batch_size=batch_size, backend=backend,
-                            ray_address=ray_address, ray_actors=ray_actors, video=video)
+    return ExecutionOptions(**options)
+
+
+IVRA_OVERRIDES = _OptionGroup.of(
+    "ivra_overrides", _ivra_overrides, ivra_layer=(IvraLayer, None), ivra_lambda=(IvraLambda, None),
+    ivra_position=(IvraPosition, None), ivra_source=(IvraSource, None), ivra_clip=(IvraClip, None))
+EXECUTION = _OptionGroup.of(
+    "options", _execution, device=(Device, "auto"), workers=(Workers, "1"), batch_size=(BatchSize, None),
+    backend=(Backend, "local"), ray_address=(RayAddress, None), ray_actors=(RayActors, None), video=(Video, 0))
 
 
 @app.command()
+@_with(IVRA_OVERRIDES, EXECUTION)
 def run(
     suite: str = typer.Option(..., help="Suite name (spatial, object, goal, long, 90, ...) or a suite TOML file."),
     model: str = typer.Option(..., help="Policy preset (openvla, flower, zero, random) or a preset TOML file."),
@@ -76,19 +125,9 @@ def run(
     out: Path = typer.Option(Path("runs"), help="Output folder; results go to OUT/results.sqlite."),
     checkpoint: Checkpoint = None,
     ivra: bool = typer.Option(False, "--ivra/--no-ivra", help="Apply IVRA at inference."),
-    ivra_layer: IvraLayer = None,
-    ivra_lambda: IvraLambda = None,
-    ivra_position: IvraPosition = None,
-    ivra_source: IvraSource = None,
-    ivra_clip: IvraClip = None,
-    device: Device = "auto",
-    workers: Workers = "1",
-    batch_size: BatchSize = None,
-    backend: Backend = "local",
-    ray_address: RayAddress = None,
-    ray_actors: RayActors = None,
-    video: Video = 0,
     fresh: Fresh = False,
+    ivra_overrides: dict = None,
+    options: Any = None,
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
     from libero_ivra.report.tables import print_run_table
@@ -97,10 +136,8 @@ def run(
     from libero_ivra.spec import build_spec
     from libero_ivra.store import STORE_NAME
 
-    options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
     spec = build_spec(suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials,
-                      max_steps=max_steps, checkpoint=checkpoint, ivra=ivra,
-                      **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
+                      max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, **ivra_overrides)
     with RunProgress(console) as progress:
         run_name, todo = execute(spec, out, options, fresh=fresh, on_start=progress.start,
                                  on_episode=progress.advance)
@@ -188,6 +225,7 @@ def _ab_executor(options, fresh: bool):
 
 
 @app.command()
+@_with(IVRA_OVERRIDES, EXECUTION)
 def compare(
     suite: Optional[str] = typer.Option(None, help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
     model: Optional[str] = typer.Option(None, help="Policy preset run with IVRA off (A) and on (B)."),
@@ -196,20 +234,10 @@ def compare(
     trials: Trials = None,
     max_steps: MaxSteps = None,
     checkpoint: Checkpoint = None,
-    ivra_layer: IvraLayer = None,
-    ivra_lambda: IvraLambda = None,
-    ivra_position: IvraPosition = None,
-    ivra_source: IvraSource = None,
-    ivra_clip: IvraClip = None,
-    device: Device = "auto",
-    workers: Workers = "1",
-    batch_size: BatchSize = None,
-    backend: Backend = "local",
-    ray_address: RayAddress = None,
-    ray_actors: RayActors = None,
-    video: Video = 0,
     fresh: Fresh = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
+    ivra_overrides: dict = None,
+    options: Any = None,
 ) -> None:
     """Paired A/B comparison (IVRA off vs on on the same episodes), or of two stored runs with --runs."""
     from libero_ivra.campaigns.ab import ab_specs, run_ab
@@ -223,10 +251,8 @@ def compare(
     if runs:
         pairs = [runs]
     elif suite and model:
-        options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
-                         trials=trials, max_steps=max_steps, checkpoint=checkpoint,
-                         **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
+                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, **ivra_overrides)
         pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh))
     else:
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
@@ -358,6 +384,7 @@ def show(
 
 
 @app.command()
+@_with(IVRA_OVERRIDES)
 def affinity(
     model: str = typer.Option(..., help="openvla or flower (or a preset of either)."),
     suite: str = typer.Option(..., help="Suite name."),
@@ -368,13 +395,9 @@ def affinity(
     grid: bool = typer.Option(False, "--grid", help="Contact sheet over a 3x3 lattice of points instead of one point."),
     view: Optional[str] = typer.Option(None, help="Camera to show (FLOWER has two; default: all the model uses)."),
     checkpoint: Checkpoint = None,
-    ivra_layer: IvraLayer = None,
-    ivra_lambda: IvraLambda = None,
-    ivra_position: IvraPosition = None,
-    ivra_source: IvraSource = None,
-    ivra_clip: IvraClip = None,
     device: Device = "auto",
     out: Path = typer.Option(Path("affinity.png"), help="PNG file to write."),
+    ivra_overrides: dict = None,
 ) -> None:
     """Draw the affinity maps IVRA uses and what it does to the visual tokens, for one frame."""
     import dataclasses
@@ -385,7 +408,7 @@ def affinity(
     from libero_ivra.spec import build_spec
 
     spec = build_spec(suite=suite, model=model, tasks=(task,), trials=trial + 1, checkpoint=checkpoint, ivra=True,
-                      **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
+                      **ivra_overrides)
     if spec.preset.kind not in MODEL_KINDS:
         raise UserError(f"affinity maps need a model with a vision encoder ({', '.join(MODEL_KINDS)}), got {model!r}")
     if step < 0:
