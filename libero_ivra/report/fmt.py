@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from libero_ivra.report.compare import PairComparison, PairedResult, RunInfo, TaskResult
+from libero_ivra.report.verdict import ConfigCheck
 
 
 def pct(x: float | None) -> str:
@@ -76,3 +77,17 @@ def run_rows(info: RunInfo) -> list[tuple[str, str]]:
             ("spec hash", info.spec_hash[:16]), ("policy hash", info.policy_hash[:16]),
             ("protocol hash", info.protocol_hash[:16])]
     return rows + [(name, fingerprint_value(info.fingerprint, path)) for name, path in FINGERPRINT_ROWS]
+
+
+VERDICT_HEADER = ["configuration", "baseline run", "tonight's run", "baseline", "tonight", "delta (pts)", "b", "c",
+                  "one-sided p (worse)", "verdict"]
+
+
+def verdict_row(c: ConfigCheck) -> list[str]:
+    """One nightly configuration's cells under ``VERDICT_HEADER``."""
+    if c.comparison is None:
+        return [c.label, "-", c.run, "-", "-", "-", "-", "-", "-", c.verdict.text]
+    p = c.comparison.pooled
+    return [c.label, c.baseline or "-", c.run, f"{pct(p.rate_a)} ({p.table.successes_a}/{p.table.n})",
+            f"{pct(p.rate_b)} ({p.table.successes_b}/{p.table.n})", pts(p.table.delta),
+            str(p.table.a_only), str(p.table.b_only), pvalue(p.p_worse), c.verdict.text]

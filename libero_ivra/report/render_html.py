@@ -148,18 +148,8 @@ def nightly_html(r: NightlyReport, link: VideoLink) -> str:
         body.append(_figure(success_plot(groups, "baseline", "tonight", "baseline vs tonight"), "baseline vs tonight",
                             "Bars: success of the accepted baseline and of tonight's run on shared episodes; "
                             "whiskers: Wilson 95% intervals."))
-    rows, classes = [], []
-    for c in r.checks:
-        classes.append(c.verdict.status.replace(" ", "") if c.comparison else "nobaseline")
-        if c.comparison is None:
-            rows.append([c.label, "-", c.run, "-", "-", "-", "-", "-", "-", c.verdict.text])
-            continue
-        p = c.comparison.pooled
-        rows.append([c.label, c.baseline or "-", c.run, f"{fmt.pct(p.rate_a)} ({p.table.successes_a}/{p.table.n})",
-                     f"{fmt.pct(p.rate_b)} ({p.table.successes_b}/{p.table.n})", fmt.pts(p.table.delta),
-                     str(p.table.a_only), str(p.table.b_only), fmt.pvalue(p.p_worse), c.verdict.text])
-    body.append(_table(["configuration", "baseline run", "tonight's run", "baseline", "tonight", "delta (pts)", "b",
-                        "c", "one-sided p (worse)", "verdict"], rows, classes))
+    classes = [c.verdict.status.replace(" ", "") if c.comparison else "nobaseline" for c in r.checks]
+    body.append(_table(fmt.VERDICT_HEADER, [fmt.verdict_row(c) for c in r.checks], classes))
     for comparison in r.ivra_effect:
         body.append(f"<h2>IVRA effect tonight: {_e(comparison.label_a)} vs {_e(comparison.label_b)}</h2>")
         body += comparison_body(comparison, link, heading=3)

@@ -74,17 +74,7 @@ def nightly_markdown(r: NightlyReport) -> str:
             f"Each configuration is compared with its accepted baseline on the shared episodes. Regression: "
             f"{r.thresholds.describe()}. Unchanged rows show the 95% interval of the difference "
             f"({DELTA_INTERVAL}).", "", "History: [history.html](history.html)", "", "## Verdicts", ""]
-    rows = []
-    for c in r.checks:
-        if c.comparison is None:
-            rows.append([c.label, "-", c.run, "-", "-", "-", "-", "-", "-", c.verdict.text])
-            continue
-        p = c.comparison.pooled
-        rows.append([c.label, c.baseline or "-", c.run, f"{fmt.pct(p.rate_a)} ({p.table.successes_a}/{p.table.n})",
-                     f"{fmt.pct(p.rate_b)} ({p.table.successes_b}/{p.table.n})", fmt.pts(p.table.delta),
-                     str(p.table.a_only), str(p.table.b_only), fmt.pvalue(p.p_worse), c.verdict.text])
-    out += _table(["configuration", "baseline run", "tonight's run", "baseline", "tonight", "delta (pts)", "b", "c",
-                   "one-sided p (worse)", "verdict"], rows)
+    out += _table(fmt.VERDICT_HEADER, [fmt.verdict_row(c) for c in r.checks])
     for comparison in r.ivra_effect:
         out += [f"## IVRA effect tonight: {comparison.label_a} vs {comparison.label_b}", ""]
         out += comparison_body(comparison, heading="###")
