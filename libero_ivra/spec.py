@@ -20,7 +20,7 @@ from typing import Any
 
 from libero_ivra.errors import UserError
 from libero_ivra.policies.hub import is_hub_id
-from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol, load_policy_preset, load_suite
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 BASE_SEED = 7  # OpenVLA's run_libero_eval.py global seed
 
@@ -43,7 +43,7 @@ def _hash(obj: Any) -> str:
 
 @dataclass(frozen=True)
 class RunSpec:
-    suite: SuiteProtocol
+    suite: Suite
     preset: PolicyPreset
     checkpoint: str | None
     ivra: IVRAConfig

@@ -14,7 +14,7 @@ import torch
 from tokenizers import Tokenizer
 
 from libero_ivra.errors import UserError
-from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import ChunkingPolicy, Frames
 from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
@@ -102,7 +102,7 @@ class FLOWERPolicy(ChunkingPolicy):
 
 
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
+    preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> FLOWERPolicy:
     """FLOWER for a suite from a resolved checkpoint folder."""
     model, report = load_flower(checkpoint.folder, device=device)

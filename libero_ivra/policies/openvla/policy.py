@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import Frames, Policy
 from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
@@ -75,7 +75,7 @@ class OpenVLAPolicy(Policy):
 
 
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
+    preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> OpenVLAPolicy:
     """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU."""
     unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
