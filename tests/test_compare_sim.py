@@ -9,8 +9,9 @@ from libero_ivra.store import STORE_NAME, Store
 
 
 def test_compare_runs_the_paired_ab_and_reports(tmp_path):
+    # compare takes the execution options of run (here a video and an explicit batch).
     main(["compare", "--suite", "goal", "--model", "random", "--tasks", "0", "--trials", "1", "--max-steps", "2",
-          "--out", str(tmp_path)])
+          "--out", str(tmp_path), "--video", "1", "--batch-size", "1"])
     doc = json.loads((tmp_path / "report" / "report.json").read_text())
     assert doc["kind"] == "compare" and doc["overall"]["episodes"] == 1
     assert doc["warnings"] == []  # same environment, and both sides saw the same first frame
@@ -20,3 +21,4 @@ def test_compare_runs_the_paired_ab_and_reports(tmp_path):
         assert store.get_run(a).protocol_hash == store.get_run(b).protocol_hash
     assert ea.key == eb.key and ea.seed == eb.seed and ea.first_frame_hash and ea.first_frame_hash == eb.first_frame_hash
     assert (tmp_path / "report" / "report.html").read_text().count("data:image/png;base64,") == 2
+    assert ea.video_path and eb.video_path and (tmp_path / ea.video_path).stat().st_size > 0

@@ -149,3 +149,15 @@ def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, cap
     assert history.count("<tr>") == 1 + 6 and "data:image/png;base64," in history
     cli.main(["report", str(store)])  # re-render from the stored runs
     assert json.loads((report / "report.json").read_text())["exit_code"] == 1
+
+
+def test_config_takes_the_execution_options_of_run(tmp_path):
+    path = tmp_path / "n.toml"
+    path.write_text('suites = ["goal"]\nmodels = ["random"]\nworkers = "auto"\nbatch_size = 4\nvideo = 1\n')
+    cfg = load_config(path)
+    assert (cfg.execution.workers, cfg.execution.batch_size, cfg.execution.video) == ("auto", 4, 1)
+    for bad, message in (('workers = 0', "'workers' must be a positive integer"), ('backend = "slurm"', "backend must be one of"),
+                         ('batch_size = "x"', "'batch_size' must be an integer")):
+        path.write_text(f'suites = ["goal"]\nmodels = ["random"]\n{bad}\n')
+        with pytest.raises(UserError, match=message):
+            load_config(path)
