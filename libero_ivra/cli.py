@@ -239,6 +239,7 @@ def compare(
     trials: Trials = None,
     max_steps: MaxSteps = None,
     checkpoint: Checkpoint = None,
+    numerics: Numerics = None,
     fresh: Fresh = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
     ivra_overrides: dict = None,
@@ -257,7 +258,8 @@ def compare(
         pairs = [runs]
     elif suite and model:
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
-                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, **ivra_overrides)
+                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
+                         **ivra_overrides)
         pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh))
     else:
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")

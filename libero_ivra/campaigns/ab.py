@@ -4,21 +4,21 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from libero_ivra.spec import RunSpec, build_spec
 
 
 def ab_specs(suites: list[str], model: str, *, tasks: tuple[int, ...] | None, trials: int | None,
-             max_steps: int | None, checkpoint: str | None, ivra_layers: tuple[int, ...] | None = None,
-             ivra_lambda: float | None = None, ivra_position: str | None = None, ivra_source: str | None = None,
-             ivra_clip: bool | None = None) -> list[tuple[RunSpec, RunSpec]]:
-    """One (IVRA off, IVRA on) spec pair per suite; the IVRA overrides apply to B only."""
+             max_steps: int | None, checkpoint: str | None, numerics: str | None = None,
+             **ivra_overrides: Any) -> list[tuple[RunSpec, RunSpec]]:
+    """One (IVRA off, IVRA on) spec pair per suite; the IVRA overrides (``build_spec``'s ``ivra_*``) apply to B only."""
     pairs = []
     for suite in suites:
-        common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint)
+        common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint,
+                      numerics=numerics)
         a = build_spec(**common, ivra=False)
-        b = build_spec(**common, ivra=True, ivra_layers=ivra_layers, ivra_lambda=ivra_lambda,
-                       ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+        b = build_spec(**common, ivra=True, **ivra_overrides)
         pairs.append((a, b))
     return pairs
 
