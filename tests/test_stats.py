@@ -1,11 +1,17 @@
 """Statistics against hand-computed and published values."""
 
+import math
+
 import pytest
 
+from libero_ivra.errors import UserError
 from libero_ivra.stats import (
     PairedTable,
     mcnemar_exact,
     mcnemar_exact_greater,
+    mcnemar_power,
+    mcnemar_sample_size,
+    min_detectable_difference,
     paired_difference_interval,
     wilson_interval,
 )
@@ -72,3 +78,71 @@ def test_newcombe_interval_bounds():
     assert high == 1.0 and 0.6 < low < 1.0
     low, high = paired_difference_interval(PairedTable(20, 0, 0, 0))
     assert low < 0 < high
+
+
+# Planning: the exact McNemar power against an independent computation.
+
+def _enumerated_power(n: int, p11: float, p10: float, p01: float, alpha: float, two_sided: bool = True) -> float:
+    """Sum of the multinomial probabilities of every paired table (n11, n10, n01, n00) the test rejects."""
+    p00 = 1 - p11 - p10 - p01
+    total = 0.0
+    for n10 in range(n + 1):
+        for n01 in range(n + 1 - n10):
+            p = mcnemar_exact(n10, n01) if two_sided else mcnemar_exact_greater(n01, n10)
+            if p > alpha:
+                continue
+            rest = n - n10 - n01
+            for n11 in range(rest + 1):
+                ways = math.comb(n, n10) * math.comb(n - n10, n01) * math.comb(rest, n11)
+                total += ways * p11**n11 * p10**n10 * p01**n01 * p00 ** (rest - n11)
+    return total
+
+
+@pytest.mark.parametrize("n, p11, p10, p01", [(12, 0.5, 0.1, 0.3), (20, 0.6, 0.05, 0.2), (25, 0.3, 0.2, 0.25),
+                                              (18, 0.0, 0.0, 0.4)])
+@pytest.mark.parametrize("two_sided", [True, False])
+def test_power_matches_enumeration_over_paired_tables(n, p11, p10, p01, two_sided):
+    expected = _enumerated_power(n, p11, p10, p01, 0.05, two_sided)
+    assert expected > 0.01  # each case has real power to compare
+    assert mcnemar_power(n, p10 + p01, p01 - p10, 0.05, two_sided=two_sided) == pytest.approx(expected, rel=1e-9)
+
+
+def test_power_does_not_depend_on_how_concordant_pairs_split():
+    # only the discordant pairs enter the test: moving mass between n11 and n00 leaves power alone
+    assert _enumerated_power(15, 0.1, 0.1, 0.3, 0.05) == pytest.approx(_enumerated_power(15, 0.5, 0.1, 0.3, 0.05))
+
+
+def test_sample_size_is_the_first_n_reaching_the_power():
+    n = mcnemar_sample_size(0.2, 0.3, alpha=0.05, power=0.8)
+    assert _enumerated_power(n, 0.4, 0.05, 0.25, 0.05) >= 0.8
+    assert all(_enumerated_power(m, 0.4, 0.05, 0.25, 0.05) < 0.8 for m in range(1, n))
+
+
+def test_sample_size_for_one_point():
+    # the paper's typical gain: ~1 point at 8% discordant pairs needs thousands of paired episodes
+    n = mcnemar_sample_size(0.01, 0.08)
+    assert mcnemar_power(n, 0.08, 0.01) >= 0.8 > mcnemar_power(n - 1, 0.08, 0.01)
+    assert 6000 < n < 7000  # Connor's normal approximation: 6277
+    assert mcnemar_sample_size(0.01, 0.08, two_sided=False) < n
+
+
+def test_min_detectable_difference_inverts_the_power():
+    mdd = min_detectable_difference(500, 0.1)
+    assert mcnemar_power(500, 0.1, mdd) >= 0.8 > mcnemar_power(500, 0.1, mdd - 2e-5)
+    assert min_detectable_difference(500, 0.1, two_sided=False) < mdd
+    assert min_detectable_difference(2000, 0.1) < mdd  # more episodes detect less
+    assert min_detectable_difference(20, 0.05) is None  # one discordant pair expected: nothing is detectable
+    assert min_detectable_difference(0, 0.1) is None and min_detectable_difference(100, 0.0) is None
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: mcnemar_power(10, 0.05, 0.1), "needs a discordance rate of at least 0.1"),
+    (lambda: mcnemar_power(10, 0.0, 0.0), "discordance rate must lie in"),
+    (lambda: mcnemar_sample_size(0.0, 0.1), "must not be 0"),
+    (lambda: mcnemar_sample_size(0.01, 0.1, power=1.0), "power must lie in"),
+    (lambda: mcnemar_sample_size(0.01, 0.1, alpha=0.0), "alpha must lie in"),
+    (lambda: mcnemar_sample_size(0.0001, 1.0), "needs more than 100000 paired episodes"),
+])
+def test_planning_refuses_impossible_inputs(call, message):
+    with pytest.raises(UserError, match=message):
+        call()
