@@ -51,6 +51,21 @@ Video = Annotated[int, typer.Option("--video", help="Save the first N episodes o
 Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
 
 
+def _parse_floats(value: str | None, what: str) -> tuple[float, ...] | None:
+    if value is None or value.strip() == "":
+        return None
+    try:
+        return tuple(float(v) for v in value.split(",") if v.strip() != "")
+    except ValueError:
+        raise UserError(f"{what} must be a comma-separated list of numbers, got {value!r}") from None
+
+
+def _parse_names(value: str | None) -> tuple[str, ...] | None:
+    if value is None or value.strip() == "":
+        return None
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
 def _ivra_overrides(layer: str | None, lam: float | None, position: str | None, source: str | None,
                     clip: bool | None) -> dict:
     """The IVRA settings given on the command line, as ``build_spec`` keywords."""
@@ -235,6 +250,103 @@ def compare(
         comparison = compare_pairs(store, pairs)
     html = write_comparison(out / "report", store_path, comparison)
     print_comparison(console, comparison, html)
+
+
+@app.command()
+def sweep(
+    suite: str = typer.Option(..., help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
+    model: str = typer.Option(..., help="Policy preset; its IVRA settings fill the axes left out."),
+    ivra_layer: Annotated[Optional[str], typer.Option(
+        "--ivra-layer", "--ivra-layers-from",
+        help="Grid: first IVRA layer(s), e.g. 11,19,20 (each a stack of --ivra-layer-count layers).")] = None,
+    ivra_layer_count: Annotated[Optional[str], typer.Option(
+        "--ivra-layer-count", help="Grid: consecutive layers stacked from each first layer, e.g. 1,2,3.")] = None,
+    ivra_lambda: Annotated[Optional[str], typer.Option("--ivra-lambda", help="Grid: lambdas, e.g. 0.3,0.7,1.0.")] = None,
+    ivra_position: Annotated[Optional[str], typer.Option(
+        "--ivra-position", help="Grid: positions, e.g. P0,P2.")] = None,
+    ivra_source: IvraSource = None,
+    ivra_clip: IvraClip = None,
+    tasks: Tasks = None,
+    trials: Trials = None,
+    max_steps: MaxSteps = None,
+    checkpoint: Checkpoint = None,
+    device: Device = "auto",
+    workers: Workers = "1",
+    batch_size: BatchSize = None,
+    backend: Backend = "local",
+    ray_address: RayAddress = None,
+    ray_actors: RayActors = None,
+    video: Video = 0,
+    fresh: Fresh = False,
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
+) -> None:
+    """Sweep IVRA settings: one baseline (IVRA off) and one paired run per grid point; a heatmap per suite."""
+    from libero_ivra.campaigns.sweep import SweepGrid, run_sweep, sweep_specs
+    from libero_ivra.report.sweep import sweep as sweep_report
+    from libero_ivra.report.terminal import print_sweep
+    from libero_ivra.report.writer import write_sweep
+    from libero_ivra.store import STORE_NAME, Store
+
+    options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
+    grid = SweepGrid(first_layers=_parse_ints(ivra_layer, "--ivra-layer"),
+                     layer_counts=_parse_ints(ivra_layer_count, "--ivra-layer-count"),
+                     lambdas=_parse_floats(ivra_lambda, "--ivra-lambda"), positions=_parse_names(ivra_position))
+    plans = sweep_specs(list(_parse_names(suite) or ()), model, grid, tasks=_parse_ints(tasks, "--tasks"),
+                        trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
+                        ivra_clip=ivra_clip)
+    for plan in plans:
+        console.print(f"{plan.baseline.suite.name}: {len(plan.baseline.episode_keys())} episodes x "
+                      f"({len(plan.cells)} cells + 1 baseline) = {plan.episodes} episodes", highlight=False)
+    runs = run_sweep(plans, out, _ab_executor(options, fresh=fresh))
+    store_path = out / STORE_NAME
+    with Store.open(store_path) as store:
+        result = sweep_report(store, runs)
+    print_sweep(console, result, write_sweep(out / "sweep", store_path, result))
+
+
+@app.command()
+def plan(
+    effect: float = typer.Option(..., help="Paired difference to detect, in points (e.g. 1.0)."),
+    discordance: Optional[float] = typer.Option(
+        None, help="Rate of discordant pairs (episodes where A and B disagree), e.g. 0.08."),
+    from_runs: Optional[tuple[str, str]] = typer.Option(
+        None, "--from", help="Measure the discordance on two stored runs A B instead."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite (with --from)."),
+    suite: Optional[str] = typer.Option(
+        None, help="Suite(s) to express the plan in (default: the runs' suite, else the standard suites)."),
+    alpha: float = typer.Option(0.05, help="Significance level of the two-sided exact McNemar test."),
+    power: float = typer.Option(0.8, help="Power to reach."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """How many paired episodes an exact McNemar test needs to detect an effect, in LIBERO terms."""
+    from libero_ivra.planning import make_plan
+    from libero_ivra.presets import STANDARD_SUITES
+    from libero_ivra.report.terminal import print_plan
+
+    if (discordance is None) == (from_runs is None):
+        raise UserError("give either --discordance RATE or --from RUN_A RUN_B")
+    suites = list(_parse_names(suite) or STANDARD_SUITES)
+    source = "given"
+    if from_runs is not None:
+        from libero_ivra.report.compare import compare_runs
+        from libero_ivra.store import Store, store_path
+
+        with Store.open(store_path(out)) as store:
+            pair = compare_runs(store, *from_runs)
+        pooled = pair.pooled.table
+        discordant = pooled.a_only + pooled.b_only
+        if discordant == 0:
+            raise UserError(f"runs {from_runs[0]!r} and {from_runs[1]!r} never disagree on their {pooled.n} shared "
+                            "episodes: give --discordance instead")
+        discordance = discordant / pooled.n
+        source = f"{discordant} of {pooled.n} shared episodes of {from_runs[0]} and {from_runs[1]}"
+        if suite is None:
+            suites = [pair.suite_name]
+    result = make_plan(effect, discordance, alpha, power, suites, source)
+    if as_json:
+        print(json.dumps(result.to_dict(), indent=2))
+    else:
+        print_plan(console, result)
 
 
 @app.command()

@@ -66,3 +66,12 @@ def fake_executor(outcome: Outcome, fp: dict | None = None,
         with open_store(out) as store:
             return add_run(store, run_spec, outcome, fp=fp, frame=frame)
     return run
+
+
+def add_sweep(store: Store, cells: list[tuple[dict, Outcome]], baseline: Outcome, suite: str = "goal",
+              tasks: tuple[int, ...] = (0, 1), trials: int = 10) -> tuple[str, list[str]]:
+    """A planted sweep of the openvla preset: the baseline run and one run per ``(IVRA keywords, outcome)``."""
+    common = dict(suite=suite, model="openvla", checkpoint="org/tiny", tasks=tasks, trials=trials, max_steps=20)
+    base = add_run(store, build_spec(**common, ivra=False), baseline)
+    runs = [add_run(store, build_spec(**common, ivra=True, **ivra), outcome) for ivra, outcome in cells]
+    return base, runs

@@ -12,8 +12,8 @@ from libero_ivra.errors import UserError
 from libero_ivra.report.compare import compare, compare_runs
 from libero_ivra.campaigns.reports import rerender
 from libero_ivra.report.writer import REPORT_FILES, write_comparison
-from libero_ivra.store import STORE_NAME
-from libero_ivra.stats import mcnemar_exact
+from libero_ivra.store import STORE_NAME, Store
+from libero_ivra.stats import mcnemar_exact, mcnemar_power, min_detectable_difference
 
 
 def _planted(tmp_path):
@@ -135,3 +135,27 @@ def test_cli_refusal_is_one_line_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["compare", "--out", str(tmp_path)])
     assert exc.value.code == 2
+
+
+def test_every_report_states_the_detectable_difference(tmp_path, capsys):
+    store, a, b = _planted(tmp_path)  # 20 pairs, 12 discordant
+    bigger = [add_run(store, spec(suite="spatial", trials=50), lambda k: k.trial < 30),
+              add_run(store, spec(suite="spatial", trials=50, ivra=True), lambda k: 3 <= k.trial < 35)]
+    store.close()
+    main(["compare", "--runs", a, b, "--out", str(tmp_path)])
+    small = min_detectable_difference(20, 12 / 20)
+    assert small is not None and mcnemar_power(20, 0.6, small) >= 0.8
+    terminal = capsys.readouterr().out
+    assert "Detectable (pts)" in terminal and f"{100 * small:.1f}" in terminal and "80% power" in terminal
+    doc = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert doc["suites"][0]["detectable_difference"] == pytest.approx(small)
+    assert doc["alpha"] == 0.05 and "80% power" in doc["tests"]["detectable"]
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "| delta 95% CI | detectable (pts) |" in md and f"| {100 * small:.1f} |" in md
+    assert f"<td>{100 * small:.1f}</td>" in (tmp_path / "report" / "report.html").read_text()
+
+    with Store.open(tmp_path / STORE_NAME) as s:
+        c = compare(s, [(a, b), tuple(bigger)])
+    large = min_detectable_difference(100, 16 / 100)  # 2 tasks x 50 trials, b = 6 and c = 10
+    assert c.pairs[1].detectable == pytest.approx(large) and large < small
+    assert c.overall_detectable == pytest.approx(min_detectable_difference(120, 28 / 120))

@@ -20,6 +20,9 @@ TORCH_FREE = [
     "libero_ivra.report.compare",
     "libero_ivra.report.writer",
     "libero_ivra.report.tables",
+    "libero_ivra.report.sweep",
+    "libero_ivra.campaigns.sweep",
+    "libero_ivra.planning",
 ]
 
 

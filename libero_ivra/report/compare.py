@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from libero_ivra.errors import UserError
@@ -21,6 +22,7 @@ from libero_ivra.stats import (
     PairedTable,
     mcnemar_exact,
     mcnemar_exact_greater,
+    min_detectable_difference,
     paired_difference_interval,
     wilson_interval,
 )
@@ -32,6 +34,23 @@ PAIRED_TEST = (
 )
 DELTA_INTERVAL = "Newcombe hybrid score interval for the difference of paired proportions (method 10, 1998)"
 RATE_INTERVAL = "Wilson score interval"
+ALPHA = 0.05  # the comparison reports' significance level
+PLANNING_POWER = 0.8
+DETECTABLE = (
+    "Detectable (pts): the smallest paired difference this many episodes detect with 80% power, by the "
+    "two-sided exact McNemar test at alpha {alpha:g}, at the measured rate of discordant pairs ('-': none "
+    "reaches that power)"
+)
+
+
+def detectable_difference(episodes: int, discordance: float, alpha: float = ALPHA) -> float | None:
+    """The smallest paired difference (a fraction) ``episodes`` detect at ``alpha`` with 80% power."""
+    return min_detectable_difference(episodes, discordance, alpha, PLANNING_POWER)
+
+
+def table_detectable(table: PairedTable, alpha: float = ALPHA) -> float | None:
+    """``detectable_difference`` at the table's own size and discordance (None without discordant pairs)."""
+    return detectable_difference(table.n, (table.a_only + table.b_only) / table.n, alpha) if table.n else None
 
 
 @dataclass(frozen=True)
@@ -161,10 +180,16 @@ class PairComparison:
     only_b: int
     fingerprint_changes: list[FieldChange]
     frame_mismatches: list[EpisodeKey]
+    alpha: float = ALPHA
 
     @property
     def suite_name(self) -> str:
         return self.a.suite_name
+
+    @cached_property
+    def detectable(self) -> float | None:
+        """The smallest paired difference the pooled sample detects (see ``DETECTABLE``)."""
+        return table_detectable(self.pooled.table, self.alpha)
 
     def warnings(self, label_a: str, label_b: str) -> list[str]:
         return drift_warnings(f"{label_b} ({self.b.run})", f"{label_a} ({self.a.run})", self.fingerprint_changes,
@@ -173,7 +198,8 @@ class PairComparison:
     def to_dict(self) -> dict[str, Any]:
         return {
             "suite_name": self.suite_name, "run_a": self.a.run, "run_b": self.b.run,
-            "pooled": self.pooled.to_dict(), "episodes_only_in_a": self.only_a, "episodes_only_in_b": self.only_b,
+            "pooled": self.pooled.to_dict(), "detectable_difference": self.detectable,
+            "episodes_only_in_a": self.only_a, "episodes_only_in_b": self.only_b,
             "published_a": self.a.published, "published_b": self.b.published,
             "fingerprint_changes": [{"field": c.field, "a": c.before, "b": c.after} for c in self.fingerprint_changes],
             "first_frame_mismatches": [[k.suite, k.task_id, k.trial] for k in self.frame_mismatches],
@@ -190,6 +216,11 @@ class Comparison:
     label_b: str
     pairs: list[PairComparison]
     overall: PairedResult
+    alpha: float = ALPHA
+
+    @cached_property
+    def overall_detectable(self) -> float | None:
+        return table_detectable(self.overall.table, self.alpha)
 
     def warnings(self) -> list[str]:
         return [w for p in self.pairs for w in p.warnings(self.label_a, self.label_b)]
@@ -197,8 +228,9 @@ class Comparison:
     def to_dict(self) -> dict[str, Any]:
         return {
             "label_a": self.label_a, "label_b": self.label_b,
-            "tests": {"rate_interval": RATE_INTERVAL, "delta_interval": DELTA_INTERVAL, "paired_test": PAIRED_TEST},
-            "overall": self.overall.to_dict(), "suites": [p.to_dict() for p in self.pairs],
+            "tests": {"rate_interval": RATE_INTERVAL, "delta_interval": DELTA_INTERVAL, "paired_test": PAIRED_TEST,
+                      "detectable": DETECTABLE.format(alpha=self.alpha)},
+            "alpha": self.alpha, "overall": self.overall.to_dict(), "overall_detectable_difference": self.overall_detectable, "suites": [p.to_dict() for p in self.pairs],
             "runs": {r.run: r.to_dict() for p in self.pairs for r in (p.a, p.b)},
         }
 

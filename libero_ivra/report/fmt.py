@@ -23,6 +23,11 @@ def pts_ci(interval: tuple[float, float]) -> str:
     return f"{100 * interval[0]:+.1f} to {100 * interval[1]:+.1f}"
 
 
+def detectable(x: float | None) -> str:
+    """A detectable difference in points (always positive), or ``-`` when nothing is detectable."""
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
 def pvalue(p: float) -> str:
     return "1" if p >= 0.99995 else f"{p:.4f}" if p >= 1e-4 else f"{p:.1e}"
 
@@ -49,6 +54,14 @@ def result_cells(r: PairedResult) -> list[str]:
 
 RESULT_HEADERS = ["episodes", "A success", "A 95% CI", "B success", "B 95% CI", "delta (pts)", "delta 95% CI",
                   "b", "c", "McNemar p"]
+_DELTA_CI = RESULT_HEADERS.index("delta 95% CI") + 1
+SUMMARY_HEADERS = [*RESULT_HEADERS[:_DELTA_CI], "detectable (pts)", *RESULT_HEADERS[_DELTA_CI:]]
+
+
+def summary_cells(r: PairedResult, detectable_diff: float | None) -> list[str]:
+    """``result_cells`` with the detectable difference beside the delta (pooled rows)."""
+    cells = result_cells(r)
+    return [*cells[:_DELTA_CI], detectable(detectable_diff), *cells[_DELTA_CI:]]
 
 FINGERPRINT_ROWS = (
     ("mujoco", ("versions", "mujoco")), ("robosuite", ("versions", "robosuite")),

@@ -7,9 +7,11 @@ import io
 from dataclasses import dataclass
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 - after choosing the backend
+from matplotlib.patches import Rectangle  # noqa: E402
 
 from libero_ivra.report.history import Series  # noqa: E402
 from libero_ivra.report.published import PUBLISHED_NOTE  # noqa: E402
@@ -102,4 +104,43 @@ def history_plot(nights: list[str], series: list[Series]) -> str:
     ax.set_title("success per configuration across nights (ringed: accepted baseline)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _data_uri(fig)
+
+
+@dataclass(frozen=True)
+class HeatCell:
+    """One heatmap cell: the paired delta and its interval (fractions), the raw and Holm p-values."""
+
+    delta: float
+    ci: tuple[float, float]
+    p_value: float
+    p_holm: float
+    best: bool = False
+
+
+def heatmap(rows: list[str], columns: list[str], cells: dict[tuple[str, str], HeatCell], title: str,
+            row_label: str, column_label: str) -> str:
+    """Paired delta per cell (points) on a diverging scale centred on 0, annotated with the interval and
+    the p-values; the best cell is outlined. Cells missing from ``cells`` stay blank."""
+    values = np.full((len(rows), len(columns)), np.nan)
+    for (r, c), cell in cells.items():
+        values[rows.index(r), columns.index(c)] = 100 * cell.delta
+    finite = np.abs(values[np.isfinite(values)])
+    scale = max(1.0, float(finite.max()) if finite.size else 1.0)
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.9 * len(columns) + 2.2), max(2.2, 0.95 * len(rows) + 1.4)))
+    image = ax.imshow(values, cmap="RdBu", vmin=-scale, vmax=scale, aspect="auto")
+    for (r, c), cell in cells.items():
+        i, j = rows.index(r), columns.index(c)
+        dark = abs(100 * cell.delta) > 0.6 * scale
+        ax.text(j, i, f"{'best ' if cell.best else ''}{100 * cell.delta:+.1f}\n[{100 * cell.ci[0]:+.1f}, {100 * cell.ci[1]:+.1f}]\n"
+                      f"p {cell.p_value:.2g}, Holm {cell.p_holm:.2g}",
+                ha="center", va="center", fontsize=7.5, color="white" if dark else "black")
+        if cell.best:
+            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="black", linewidth=3))
+    ax.set_xticks(range(len(columns)), columns, fontsize=8)
+    ax.set_yticks(range(len(rows)), rows, fontsize=8)
+    ax.set_xlabel(column_label, fontsize=9)
+    ax.set_ylabel(row_label, fontsize=9)
+    ax.set_title(title, fontsize=10)
+    fig.colorbar(image, ax=ax, label="delta (points)", shrink=0.85)
     return _data_uri(fig)

@@ -9,10 +9,19 @@ import html
 from collections.abc import Callable
 
 from libero_ivra.report import fmt
-from libero_ivra.report.compare import DELTA_INTERVAL, PAIRED_TEST, RATE_INTERVAL, Comparison, PairComparison
+from libero_ivra.report.compare import (
+    DELTA_INTERVAL,
+    DETECTABLE,
+    PAIRED_TEST,
+    RATE_INTERVAL,
+    Comparison,
+    PairComparison,
+)
 from libero_ivra.report.history import Series
-from libero_ivra.report.plots import SuccessGroup, delta_plot, history_plot, success_plot
+from libero_ivra.report.plots import HeatCell, SuccessGroup, delta_plot, heatmap, history_plot, success_plot
 from libero_ivra.report.published import PUBLISHED_NOTE
+from libero_ivra.report.render_md import sweep_detectable, sweep_method
+from libero_ivra.report.sweep import MULTIPLE_COMPARISONS, SuiteSweep, Sweep
 from libero_ivra.report.verdict import NightlyReport
 
 VideoLink = Callable[[str], str]  # stored video path -> href relative to the report
@@ -31,6 +40,7 @@ td.text { text-align: left; font-family: ui-monospace, monospace; font-size: 0.8
 .regressed { background: #fde2e1; font-weight: 600; } .improved { background: #e3f6e8; }
 .unchanged { background: #f6f7f8; } .nobaseline { background: #fff8d6; }
 .published { color: #6b7178; font-style: italic; }
+.best { background: #e3f6e8; font-weight: 600; } .note { background: #eef4fb; padding: 0.5rem 0.8rem; }
 img { max-width: 100%; } figure { margin: 0.5rem 0 1rem; } figcaption { font-size: 0.8rem; color: #555; }
 details { margin: 0.4rem 0; } .videos a { margin-right: 0.4rem; }
 """
@@ -66,11 +76,12 @@ def _warnings(lines: list[str]) -> list[str]:
     return [f'<div class="warn"><strong>WARNING</strong> {_e(w)}</div>' for w in lines]
 
 
-def _method(label_a: str, label_b: str) -> str:
+def _method(label_a: str, label_b: str, alpha: float) -> str:
     return (f'<p class="method">A = {_e(label_a)}, B = {_e(label_b)}, paired on identical episode keys (same '
             f"initial state and seed). Success intervals: {_e(RATE_INTERVAL)}, 95%. Delta = B - A in percentage "
             f"points; its interval: {_e(DELTA_INTERVAL)}, 95%. b = episodes A solved and B failed, c = the reverse. "
-            f"Test: {_e(PAIRED_TEST)}. Diamonds and the last columns are {PUBLISHED_NOTE}.</p>")
+            f"Test: {_e(PAIRED_TEST)}. {_e(DETECTABLE.format(alpha=alpha))}. Diamonds and the last columns are "
+            f"{PUBLISHED_NOTE}.</p>")
 
 
 def _videos(pair: PairComparison, link: VideoLink) -> dict[int, str]:
@@ -113,14 +124,14 @@ def comparison_body(c: Comparison, link: VideoLink, heading: int = 2) -> list[st
     if len(c.pairs) > 1:
         o = c.overall
         groups.append(SuccessGroup("all suites", o.rate_a or 0.0, o.ci_a, o.rate_b or 0.0, o.ci_b))
-    rows = [[p.suite_name, *fmt.result_cells(p.pooled), fmt.published(p.a.published), fmt.published(p.b.published)]
-            for p in c.pairs]
+    rows = [[p.suite_name, *fmt.summary_cells(p.pooled, p.detectable), fmt.published(p.a.published),
+             fmt.published(p.b.published)] for p in c.pairs]
     if len(c.pairs) > 1:
-        rows.append(["all suites", *fmt.result_cells(c.overall), "", ""])
-    out = [_method(c.label_a, c.label_b), f"<{h}>Per suite</{h}>",
+        rows.append(["all suites", *fmt.summary_cells(c.overall, c.overall_detectable), "", ""])
+    out = [_method(c.label_a, c.label_b, c.alpha), f"<{h}>Per suite</{h}>",
            _figure(success_plot(groups, c.label_a, c.label_b, "success per suite"), "success per suite",
                    "Bars: measured success of A and B; whiskers: Wilson 95% intervals."),
-           _table(["suite", *fmt.RESULT_HEADERS, f"A {PUBLISHED_NOTE}", f"B {PUBLISHED_NOTE}"], rows)]
+           _table(["suite", *fmt.SUMMARY_HEADERS, f"A {PUBLISHED_NOTE}", f"B {PUBLISHED_NOTE}"], rows)]
     for pair in c.pairs:
         out += _pair_section(pair, c.label_a, c.label_b, link, h2)
     return out
@@ -181,4 +192,37 @@ def history_html(nights: list[str], series: list[Series], store: str) -> str:
     rows = [[s.label, nights[p.night], p.run, f"{fmt.pct(p.rate)} ({p.successes}/{p.episodes})", fmt.ci(p.ci),
              "accepted baseline" if p.baseline else ""] for s in series for p in s.points]
     body.append(_table(["configuration", "night", "run", "success", "95% CI", ""], rows))
+    return _page(title, body)
+
+
+def _sweep_suite(s: SuiteSweep) -> list[str]:
+    base = s.cells[0].pair.pooled
+    best = s.best
+    cells = {(c.layers, c.setting): HeatCell(c.pair.pooled.table.delta, c.pair.pooled.delta_ci,
+                                             c.pair.pooled.p_value, c.p_holm, c is best) for c in s.cells}
+    rows = [[c.layers, c.setting, str(c.pair.pooled.table.n),
+             f"{fmt.pct(c.pair.pooled.rate_b)} ({c.pair.pooled.table.successes_b})", fmt.pts(c.pair.pooled.table.delta),
+             fmt.pts_ci(c.pair.pooled.delta_ci), str(c.pair.pooled.table.a_only), str(c.pair.pooled.table.b_only),
+             fmt.pvalue(c.pair.pooled.p_value), fmt.pvalue(c.p_holm), c.pair.b.run] for c in s.cells]
+    best_text = f"{best.layers}, {best.setting} (outlined)" if best else "none (no interval excludes 0)"
+    return [f"<h2>{_e(s.suite_name)}</h2>",
+            f"<p>Baseline <code>{_e(s.baseline.run)}</code>: {fmt.pct(base.rate_a)} ({base.table.successes_a}/"
+            f"{base.table.n}). Detectable difference: <strong>{_e(sweep_detectable(s))}</strong>. "
+            f"Best cell: {_e(best_text)}.</p>",
+            _figure(heatmap(s.rows, s.columns, cells, f"{s.suite_name}: IVRA minus baseline",
+                            "IVRA layers", "position, lambda"), f"{s.suite_name} sweep heatmap",
+                    "Colour and first line: paired delta in points; brackets: Newcombe 95% interval; exact McNemar "
+                    "p and Holm-adjusted p across the suite's cells."),
+            _table(["layers", "setting", "episodes", "IVRA success", "delta (pts)", "delta 95% CI", "b", "c",
+                    "McNemar p", "Holm p", "run"], rows, ["best" if c is best else "" for c in s.cells]),
+            f"<details><summary>baseline run and fingerprint ({_e(s.suite_name)})</summary>",
+            _table(["", "baseline"], [[n, v] for n, v in fmt.run_rows(s.baseline)]), "</details>"]
+
+
+def sweep_html(s: Sweep) -> str:
+    title = f"IVRA sweep: {s.model}"
+    body = [f"<h1>{_e(title)}</h1>", *_warnings(s.warnings()), f'<p class="method">{_e(sweep_method(s))}</p>',
+            f'<p class="note"><strong>Multiple comparisons.</strong> {_e(MULTIPLE_COMPARISONS)}</p>']
+    for suite in s.suites:
+        body += _sweep_suite(suite)
     return _page(title, body)

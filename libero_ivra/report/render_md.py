@@ -1,10 +1,18 @@
-"""Markdown reports: a paired comparison and a nightly regression report."""
+"""Markdown reports: a paired comparison, a nightly regression report and an IVRA sweep."""
 
 from __future__ import annotations
 
 from libero_ivra.report import fmt
-from libero_ivra.report.compare import DELTA_INTERVAL, PAIRED_TEST, RATE_INTERVAL, Comparison, PairComparison
+from libero_ivra.report.compare import (
+    DELTA_INTERVAL,
+    DETECTABLE,
+    PAIRED_TEST,
+    RATE_INTERVAL,
+    Comparison,
+    PairComparison,
+)
 from libero_ivra.report.published import PUBLISHED_NOTE
+from libero_ivra.report.sweep import MULTIPLE_COMPARISONS, SuiteSweep, Sweep, SweepCell
 from libero_ivra.report.verdict import NightlyReport
 
 
@@ -19,21 +27,22 @@ def _warnings(lines: list[str]) -> list[str]:
     return [f"> **WARNING** {w}" for w in lines] + ([""] if lines else [])
 
 
-def _method(label_a: str, label_b: str) -> list[str]:
+def _method(label_a: str, label_b: str, alpha: float) -> list[str]:
     return [
         f"A = {label_a}, B = {label_b}, paired on identical episode keys (same initial state and seed).",
         f"Success intervals: {RATE_INTERVAL}, 95%. Delta = B - A in percentage points; its interval: "
-        f"{DELTA_INTERVAL}, 95%. b = episodes A solved and B failed, c = the reverse. Test: {PAIRED_TEST}.",
+        f"{DELTA_INTERVAL}, 95%. b = episodes A solved and B failed, c = the reverse. Test: {PAIRED_TEST}. "
+        f"{DETECTABLE.format(alpha=alpha)}.",
         "",
     ]
 
 
 def _summary(comparison: Comparison) -> list[str]:
-    rows = [[p.suite_name, *fmt.result_cells(p.pooled), fmt.published(p.a.published), fmt.published(p.b.published)]
-            for p in comparison.pairs]
+    rows = [[p.suite_name, *fmt.summary_cells(p.pooled, p.detectable), fmt.published(p.a.published),
+             fmt.published(p.b.published)] for p in comparison.pairs]
     if len(comparison.pairs) > 1:
-        rows.append(["all suites", *fmt.result_cells(comparison.overall), "", ""])
-    headers = ["suite", *fmt.RESULT_HEADERS, f"A {PUBLISHED_NOTE}", f"B {PUBLISHED_NOTE}"]
+        rows.append(["all suites", *fmt.summary_cells(comparison.overall, comparison.overall_detectable), "", ""])
+    headers = ["suite", *fmt.SUMMARY_HEADERS, f"A {PUBLISHED_NOTE}", f"B {PUBLISHED_NOTE}"]
     return _table(headers, rows)
 
 
@@ -52,7 +61,7 @@ def _runs(pair: PairComparison, label_a: str, label_b: str) -> list[str]:
 
 
 def comparison_body(c: Comparison, heading: str = "##") -> list[str]:
-    out = _method(c.label_a, c.label_b) + [f"{heading} Per suite", ""] + _summary(c)
+    out = _method(c.label_a, c.label_b, c.alpha) + [f"{heading} Per suite", ""] + _summary(c)
     for pair in c.pairs:
         out += _tasks(pair, heading + "#")
     out += [f"{heading} Runs", ""]
@@ -96,4 +105,51 @@ def nightly_markdown(r: NightlyReport) -> str:
                 ["task", *fmt.RESULT_HEADERS],
                 [[str(t.task_id), *fmt.result_cells(t.result)] for t in fmt.sorted_tasks(c.comparison)])
             out += _runs(c.comparison, "baseline", "tonight")
+    return "\n".join(out)
+
+
+def sweep_method(s: Sweep) -> str:
+    return (f"Each cell pairs one IVRA setting (B) with the suite's baseline, {s.model} without IVRA (A), on "
+            f"identical episode keys. Delta = B - A in points with the {DELTA_INTERVAL}, 95%; p: {PAIRED_TEST}; "
+            f"Holm: p-values adjusted across the suite's cells. The best cell (largest delta) is marked only when "
+            f"its interval excludes 0. Detectable difference: the smallest paired difference a cell's episodes "
+            f"detect with 80% power by the two-sided exact McNemar test at alpha {s.alpha:g}, at the rate of "
+            f"discordant pairs pooled over the suite's cells.")
+
+
+def sweep_detectable(s: SuiteSweep) -> str:
+    if s.detectable is None:
+        return "none at 80% power (too few discordant pairs)"
+    return f"{fmt.detectable(s.detectable)} points"
+
+
+def sweep_cell_text(cell: SweepCell, best: bool) -> str:
+    r = cell.pair.pooled
+    return f"{'**best** ' if best else ''}{fmt.pts(r.table.delta)} ({fmt.pts_ci(r.delta_ci)}; Holm p {fmt.pvalue(cell.p_holm)})"
+
+
+def _sweep_suite(s: SuiteSweep) -> list[str]:
+    base = s.cells[0].pair.pooled
+    best = s.best
+    out = [f"## {s.suite_name}", "",
+           f"Baseline {s.baseline.run}: {fmt.pct(base.rate_a)} ({base.table.successes_a}/{base.table.n}). "
+           f"Detectable difference: {sweep_detectable(s)}. "
+           f"Best cell: {f'{best.layers}, {best.setting}' if best else 'none (no interval excludes 0)'}.", ""]
+    grid = [[row] + [sweep_cell_text(c, c is best) if (c := s.cell(row, col)) else "-" for col in s.columns]
+            for row in s.rows]
+    out += _table(["layers", *s.columns], grid)
+    rows = [[c.layers, c.setting, str(c.pair.pooled.table.n), f"{fmt.pct(c.pair.pooled.rate_b)} "
+             f"({c.pair.pooled.table.successes_b})", fmt.pts(c.pair.pooled.table.delta),
+             fmt.pts_ci(c.pair.pooled.delta_ci), str(c.pair.pooled.table.a_only), str(c.pair.pooled.table.b_only),
+             fmt.pvalue(c.pair.pooled.p_value), fmt.pvalue(c.p_holm), c.pair.b.run] for c in s.cells]
+    out += _table(["layers", "setting", "episodes", "IVRA success", "delta (pts)", "delta 95% CI", "b", "c",
+                   "McNemar p", "Holm p", "run"], rows)
+    return out
+
+
+def sweep_markdown(s: Sweep) -> str:
+    out = [f"# IVRA sweep: {s.model}", ""] + _warnings(s.warnings())
+    out += [sweep_method(s), "", f"**Multiple comparisons.** {MULTIPLE_COMPARISONS}", ""]
+    for suite in s.suites:
+        out += _sweep_suite(suite)
     return "\n".join(out)

@@ -1,4 +1,5 @@
-"""Report folders: ``report.md``, ``report.json`` and ``report.html`` (plus ``history.html`` for nightly).
+"""Report folders: ``report.md``, ``report.json`` and ``report.html`` (plus ``history.html`` for nightly),
+for paired comparisons, nightly runs and IVRA sweeps.
 
 ``report.json`` records where its figures come from (the store and the run pairs), so the
 folder can be rebuilt from the stored episodes at any time (``campaigns.reports.rerender``).
@@ -16,8 +17,9 @@ from urllib.parse import quote
 from libero_ivra.errors import UserError
 from libero_ivra.report.compare import Comparison
 from libero_ivra.report.history import Series
-from libero_ivra.report.render_html import VideoLink, comparison_html, history_html, nightly_html
-from libero_ivra.report.render_md import comparison_markdown, nightly_markdown
+from libero_ivra.report.render_html import VideoLink, comparison_html, history_html, nightly_html, sweep_html
+from libero_ivra.report.render_md import comparison_markdown, nightly_markdown, sweep_markdown
+from libero_ivra.report.sweep import Sweep
 from libero_ivra.report.verdict import NightlyReport
 
 REPORT_FILES = ("report.md", "report.json", "report.html")
@@ -72,5 +74,17 @@ def write_nightly(report_dir: Path, report: NightlyReport, nights: list[str], se
         "report.json": _json("nightly", source, report.to_dict(), report.warnings()),
         "report.html": nightly_html(report, _video_link(store_dir, report_dir)),
         "history.html": history_html(nights, series, report.store),
+    })
+    return report_dir / "report.html"
+
+
+def write_sweep(report_dir: Path, store_path: Path, sweep: Sweep) -> Path:
+    """Write the three report files of an IVRA sweep; returns the HTML path."""
+    source = {"store": str(store_path.resolve()), "alpha": sweep.alpha,
+              "suites": [[s.baseline.run, [c.pair.b.run for c in s.cells]] for s in sweep.suites]}
+    _write(report_dir, {
+        "report.md": sweep_markdown(sweep),
+        "report.json": _json("sweep", source, sweep.to_dict(), sweep.warnings()),
+        "report.html": sweep_html(sweep),
     })
     return report_dir / "report.html"

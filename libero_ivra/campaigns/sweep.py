@@ -1,0 +1,84 @@
+"""An IVRA sweep: one baseline (IVRA off) and one run per grid point, paired on the same episode keys.
+
+The grid is the product of its axes: the first IVRA layer, the number of consecutive layers
+stacked from it (the paper's "number of layers" ablation), the position and lambda. An axis
+left out keeps the preset's value. Every run goes through the normal ``execute``, so an
+interrupted sweep resumes where it stopped, under any execution layout.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from libero_ivra.errors import UserError
+from libero_ivra.spec import RunSpec, build_spec
+
+
+@dataclass(frozen=True)
+class SweepGrid:
+    """The axes of a sweep; None keeps the preset's value."""
+
+    first_layers: tuple[int, ...] | None = None
+    layer_counts: tuple[int, ...] | None = None
+    lambdas: tuple[float, ...] | None = None
+    positions: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        for name, values in (("--ivra-layer", self.first_layers), ("--ivra-layer-count", self.layer_counts),
+                             ("--ivra-lambda", self.lambdas), ("--ivra-position", self.positions)):
+            if values is None:
+                continue
+            if not values:
+                raise UserError(f"{name} needs at least one value")
+            if len(set(values)) != len(values):
+                raise UserError(f"{name} repeats a value: {','.join(str(v) for v in values)}")
+        if any(c < 1 for c in self.layer_counts or ()):
+            raise UserError(f"--ivra-layer-count values must be at least 1, got {min(self.layer_counts)}")
+        if any(f < 0 for f in self.first_layers or ()):
+            raise UserError(f"--ivra-layer values must be 0 or more, got {min(self.first_layers)}")
+
+    def points(self, preset_layers: tuple[int, ...]) -> list[dict]:
+        """The grid points as ``build_spec`` IVRA keywords (layers as consecutive stacks)."""
+        firsts = self.first_layers or (min(preset_layers),)
+        counts = self.layer_counts or ((len(preset_layers),) if self.first_layers is None else (1,))
+        stacks = [tuple(range(f, f + c)) for f in firsts for c in counts]
+        return [dict(ivra_layers=layers, ivra_position=position, ivra_lambda=lam)
+                for layers, position, lam in itertools.product(stacks, self.positions or (None,),
+                                                                self.lambdas or (None,))]
+
+
+@dataclass(frozen=True)
+class SuiteSweepPlan:
+    """The runs of one suite: the baseline and one spec per grid point, on the same episode keys."""
+
+    baseline: RunSpec
+    cells: tuple[RunSpec, ...]
+
+    @property
+    def episodes(self) -> int:
+        return len(self.baseline.episode_keys()) * (1 + len(self.cells))
+
+
+def sweep_specs(suites: list[str], model: str, grid: SweepGrid, *, tasks: tuple[int, ...] | None,
+                trials: int | None, max_steps: int | None, checkpoint: str | None,
+                ivra_source: str | None = None, ivra_clip: bool | None = None) -> list[SuiteSweepPlan]:
+    """One plan per suite; ``ivra_source`` and ``ivra_clip`` apply to every grid point."""
+    plans = []
+    for suite in suites:
+        common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint)
+        baseline = build_spec(**common, ivra=False)
+        cells = tuple(build_spec(**common, ivra=True, ivra_source=ivra_source, ivra_clip=ivra_clip, **point)
+                      for point in grid.points(baseline.preset.ivra.layers))
+        plans.append(SuiteSweepPlan(baseline, cells))
+    if not plans:
+        raise UserError("name at least one suite to sweep")
+    return plans
+
+
+def run_sweep(plans: list[SuiteSweepPlan], out: Path,
+              execute: Callable[[RunSpec, Path], str]) -> list[tuple[str, list[str]]]:
+    """Run (or resume) each suite's baseline once, then every grid point; returns the run names."""
+    return [(execute(plan.baseline, out), [execute(cell, out) for cell in plan.cells]) for plan in plans]

@@ -1,0 +1,38 @@
+"""One tiny real sweep through the simulator: a baseline and a 2-cell grid on 1 task x 2 trials, resumed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from libero_ivra.cli import main
+from libero_ivra.store import STORE_NAME, Store
+
+QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
+
+
+def test_sweep_runs_a_paired_grid_and_resumes(tmp_path, capsys):
+    args = ["sweep", "--suite", "goal", "--model", str(QUICK_RANDOM), "--tasks", "0", "--trials", "2",
+            "--max-steps", "3", "--ivra-lambda", "0.2,0.4", "--out", str(tmp_path)]
+    main(args)
+    assert "2 episodes x (2 cells + 1 baseline) = 6 episodes" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "sweep" / "report.json").read_text())
+    assert doc["kind"] == "sweep" and doc["warnings"] == []
+    ((baseline, cells),) = doc["source"]["suites"]
+    (suite,) = doc["suites"]
+    assert [c["ivra"]["lam"] for c in suite["cells"]] == [0.2, 0.4]
+    assert all(c["episodes"] == 2 for c in suite["cells"])
+    with Store.open(tmp_path / STORE_NAME) as store:
+        assert len(store.run_names()) == 3  # the baseline ran once
+        base = {e.key: e for e in store.episodes(baseline)}
+        for cell in cells:
+            eps = store.episodes(cell)
+            assert {e.key for e in eps} == set(base)
+            assert all(e.seed == base[e.key].seed and e.first_frame_hash == base[e.key].first_frame_hash
+                       for e in eps)
+    assert (tmp_path / "sweep" / "report.html").read_text().count("data:image/png;base64,") == 1
+
+    main(args)  # everything is stored: the sweep resumes its runs and only rewrites the report
+    assert json.loads((tmp_path / "sweep" / "report.json").read_text())["source"]["suites"] == [[baseline, cells]]
+    with Store.open(tmp_path / STORE_NAME) as store:
+        assert len(store.run_names()) == 3
