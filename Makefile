@@ -16,7 +16,7 @@ RUN_ARGS = --suite $(SUITE) --model $(MODEL) --out $(OUT) \
 	$(if $(MAX_STEPS),--max-steps $(MAX_STEPS)) $(if $(DEVICE),--device $(DEVICE)) \
 	$(if $(WORKERS),--workers $(WORKERS)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
-.PHONY: venv test libero bench demo nightly chromium clean
+.PHONY: venv test libero sweep bench demo nightly chromium clean
 
 venv: $(STAMP)
 
@@ -39,6 +39,17 @@ test: $(STAMP) chromium
 
 libero: $(STAMP)
 	$(BIN)/libero-ivra run $(RUN_ARGS)
+
+# make sweep SUITE=goal MODEL=openvla [SWEEP="--ivra-layer 19,20,21 --ivra-lambda 0.3,0.7"] [TRIALS= TASKS= ...]
+# The default grid (3 lambdas x 2 positions) suits every model; cost: tasks x trials x (cells + 1) episodes.
+SWEEP ?= --ivra-lambda 0.1,0.3,0.5 --ivra-position P0,P2
+SWEEP_ARGS = --suite $(SUITE) --model $(MODEL) --out $(OUT) $(SWEEP) \
+	$(if $(TRIALS),--trials $(TRIALS)) $(if $(TASKS),--tasks $(TASKS)) \
+	$(if $(MAX_STEPS),--max-steps $(MAX_STEPS)) $(if $(DEVICE),--device $(DEVICE)) \
+	$(if $(WORKERS),--workers $(WORKERS)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+
+sweep: $(STAMP)
+	$(BIN)/libero-ivra sweep $(SWEEP_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_ivra.py
