@@ -9,12 +9,13 @@ from pathlib import Path
 
 import pytest
 from PIL import Image, ImageStat
-from planted_stores import add_run, fake_executor, open_store, spec
+from planted_stores import add_run, add_sweep, fake_executor, open_store, spec
 
 from libero_ivra.campaigns.baselines import accept, latest_runs
 from libero_ivra.campaigns.nightly import load_config, night, write_night
 from libero_ivra.report.compare import compare
-from libero_ivra.report.writer import write_comparison
+from libero_ivra.report.sweep import sweep
+from libero_ivra.report.writer import write_comparison, write_sweep
 from libero_ivra.store import STORE_NAME
 
 CHROMIUM = "/usr/bin/chromium"
@@ -114,3 +115,28 @@ def test_nightly_and_history_html_render(tmp_path):
     shot = tmp_path / "history.png"
     _run_chromium(tmp_path, history, f"--screenshot={shot}", "--window-size=1100,700")
     assert ImageStat.Stat(Image.open(shot).convert("L")).stddev[0] > 10
+
+
+def test_sweep_html_renders_a_heatmap_per_suite(tmp_path):
+    store = open_store(tmp_path / "runs")
+    suites = []
+    for suite, gain in (("goal", 10), ("spatial", 3)):
+        cells = [(dict(ivra_lambda=lam, ivra_layers=(layer,)), lambda k, g=gain * (layer - 18): k.trial < 5 + g % 6)
+                 for layer in (19, 20) for lam in (0.3, 0.7)]
+        suites.append(add_sweep(store, cells, lambda k: k.trial < 5, suite=suite, trials=12))
+    html_path = write_sweep(tmp_path / "runs" / "sweep", tmp_path / "runs" / STORE_NAME, sweep(store, suites))
+    store.close()
+    html = html_path.read_text()
+    _assert_self_contained(html, set())
+    for text in ("Holm", "Newcombe", "McNemar", "Multiple comparisons", "Detectable difference"):
+        assert text in html, text
+
+    dom = _run_chromium(tmp_path, html_path, "--dump-dom").stdout
+    images = re.findall(r'<img src="(data:image/png;base64,[^"]+)"', dom)
+    assert len(images) == 2 and all(len(uri) > 5000 for uri in images)  # one heatmap per suite
+    shot = tmp_path / "sweep.png"
+    _run_chromium(tmp_path, html_path, f"--screenshot={shot}", "--window-size=1100,1400")
+    image = Image.open(shot).convert("RGB")
+    assert ImageStat.Stat(image.convert("L")).stddev[0] > 20
+    # the diverging colour scale: blue cells (gains) are drawn
+    assert any(b > r + 60 for _, (r, g, b) in image.getcolors(maxcolors=1 << 20))
