@@ -14,13 +14,13 @@ import numpy as np
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import Frames, Policy
 from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
-from libero_ivra.policies.openvla.preprocess import libero_preprocess
+from libero_ivra.policies.openvla.observation import libero_preprocess
 from libero_ivra.policies.openvla.processing import OpenVLAProcessor
 
 _MODEL_SETTINGS = ("center_crop",)
@@ -75,7 +75,7 @@ class OpenVLAPolicy(Policy):
 
 
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
+    preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> OpenVLAPolicy:
     """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU."""
     unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
