@@ -23,7 +23,7 @@ MULTIPLE_COMPARISONS = (
 )
 
 
-def stack_text(layers: list[int]) -> str:
+def stack_text(layers: tuple[int, ...]) -> str:
     """``20`` or ``20-22`` for a stack of consecutive layers."""
     return str(layers[0]) if len(layers) == 1 else f"{layers[0]}-{layers[-1]}"
 
@@ -37,15 +37,15 @@ class SweepCell:
 
     @property
     def layers(self) -> str:
-        return stack_text(self.pair.b.ivra["layers"])
+        return stack_text(self.pair.b.ivra.layers)
 
     @property
     def setting(self) -> str:
         """Position and lambda, e.g. ``P0, lambda 0.3``."""
-        return f"{self.pair.b.ivra['position']}, lambda {self.pair.b.ivra['lam']:g}"
+        return f"{self.pair.b.ivra.position}, lambda {self.pair.b.ivra.lam:g}"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"run": self.pair.b.run, "ivra": self.pair.b.ivra, "layers": self.layers, "setting": self.setting,
+        return {"run": self.pair.b.run, "ivra": self.pair.b.ivra.to_dict(), "layers": self.layers, "setting": self.setting,
                 **self.pair.pooled.to_dict(), "p_holm": self.p_holm,
                 "episodes_only_in_baseline": self.pair.only_a, "episodes_only_in_cell": self.pair.only_b}
 
