@@ -288,7 +288,8 @@ def sweep(
         help="Grid: first IVRA layer(s), e.g. 11,19,20 (each a stack of --ivra-layer-count layers).")] = None,
     ivra_layer_count: Annotated[Optional[str], typer.Option(
         "--ivra-layer-count", help="Grid: consecutive layers stacked from each first layer, e.g. 1,2,3.")] = None,
-    ivra_lambda: Annotated[Optional[str], typer.Option("--ivra-lambda", help="Grid: lambdas, e.g. 0.3,0.7,1.0.")] = None,
+    ivra_lambda: Annotated[Optional[str], typer.Option(
+        "--ivra-lambda", help="Grid: lambdas, e.g. 0.3,0.7,1.0.")] = None,
     ivra_position: Annotated[Optional[str], typer.Option(
         "--ivra-position", help="Grid: positions, e.g. P0,P2.")] = None,
     ivra_source: IvraSource = None,

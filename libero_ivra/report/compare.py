@@ -223,7 +223,8 @@ class Comparison:
             "label_a": self.label_a, "label_b": self.label_b,
             "tests": {"rate_interval": RATE_INTERVAL, "delta_interval": DELTA_INTERVAL, "paired_test": PAIRED_TEST,
                       "detectable": DETECTABLE.format(alpha=self.alpha)},
-            "alpha": self.alpha, "overall": self.overall.to_dict(), "overall_detectable_difference": self.overall_detectable, "suites": [p.to_dict() for p in self.pairs],
+            "alpha": self.alpha, "overall": self.overall.to_dict(),
+            "overall_detectable_difference": self.overall_detectable, "suites": [p.to_dict() for p in self.pairs],
             "runs": {r.run: r.to_dict() for p in self.pairs for r in (p.a, p.b)},
         }
 

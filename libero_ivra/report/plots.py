@@ -132,8 +132,8 @@ def heatmap(rows: list[str], columns: list[str], cells: dict[tuple[str, str], He
     for (r, c), cell in cells.items():
         i, j = rows.index(r), columns.index(c)
         dark = abs(100 * cell.delta) > 0.6 * scale
-        ax.text(j, i, f"{'best ' if cell.best else ''}{100 * cell.delta:+.1f}\n[{100 * cell.ci[0]:+.1f}, {100 * cell.ci[1]:+.1f}]\n"
-                      f"p {cell.p_value:.2g}, Holm {cell.p_holm:.2g}",
+        ax.text(j, i, f"{'best ' if cell.best else ''}{100 * cell.delta:+.1f}\n"
+                      f"[{100 * cell.ci[0]:+.1f}, {100 * cell.ci[1]:+.1f}]\np {cell.p_value:.2g}, Holm {cell.p_holm:.2g}",
                 ha="center", va="center", fontsize=7.5, color="white" if dark else "black")
         if cell.best:
             ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="black", linewidth=3))

@@ -115,7 +115,8 @@ def sweep_detectable(s: SuiteSweep) -> str:
 
 def sweep_cell_text(cell: SweepCell, best: bool) -> str:
     r = cell.pair.pooled
-    return f"{'**best** ' if best else ''}{fmt.pts(r.table.delta)} ({fmt.pts_ci(r.delta_ci)}; Holm p {fmt.pvalue(cell.p_holm)})"
+    mark = "**best** " if best else ""
+    return f"{mark}{fmt.pts(r.table.delta)} ({fmt.pts_ci(r.delta_ci)}; Holm p {fmt.pvalue(cell.p_holm)})"
 
 
 def _sweep_suite(s: SuiteSweep) -> list[str]:

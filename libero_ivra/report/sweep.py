@@ -45,8 +45,8 @@ class SweepCell:
         return f"{self.pair.b.ivra.position}, lambda {self.pair.b.ivra.lam:g}"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"run": self.pair.b.run, "ivra": self.pair.b.ivra.to_dict(), "layers": self.layers, "setting": self.setting,
-                **self.pair.pooled.to_dict(), "p_holm": self.p_holm,
+        return {"run": self.pair.b.run, "ivra": self.pair.b.ivra.to_dict(), "layers": self.layers,
+                "setting": self.setting, **self.pair.pooled.to_dict(), "p_holm": self.p_holm,
                 "episodes_only_in_baseline": self.pair.only_a, "episodes_only_in_cell": self.pair.only_b}
 
 
