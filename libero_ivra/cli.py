@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from typer.exceptions import Abort, Exit, TyperException
@@ -27,50 +31,136 @@ def _parse_ints(value: str | None, what: str) -> tuple[int, ...] | None:
         raise UserError(f"{what} must be a comma-separated list of integers, got {value!r}") from None
 
 
+def _parse_floats(value: str | None, what: str) -> tuple[float, ...] | None:
+    if value is None or value.strip() == "":
+        return None
+    try:
+        return tuple(float(v) for v in value.split(",") if v.strip() != "")
+    except ValueError:
+        raise UserError(f"{what} must be a comma-separated list of numbers, got {value!r}") from None
+
+
+def _parse_names(value: str | None) -> tuple[str, ...] | None:
+    if value is None or value.strip() == "":
+        return None
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
+# Options shared by every command that runs episodes or builds an IVRA configuration: each is
+# declared once here, so their names, defaults and help texts cannot drift apart.
+Tasks = Annotated[Optional[str], typer.Option(help="Comma-separated task ids (default: all).")]
+Trials = Annotated[Optional[int], typer.Option(help="Trials per task (default: the suite's 50).")]
+MaxSteps = Annotated[Optional[int], typer.Option("--max-steps", help="Policy-step limit (default: the protocol's).")]
+Checkpoint = Annotated[Optional[str], typer.Option(help="Local checkpoint folder or hub id (default: the preset's).")]
+IvraLayer = Annotated[Optional[str], typer.Option("--ivra-layer", help="IVRA's LLM layer(s), e.g. 20 or 19,20.")]
+IvraLambda = Annotated[Optional[float], typer.Option("--ivra-lambda", help="IVRA's mixing weight in [0, 1].")]
+IvraPosition = Annotated[Optional[str], typer.Option("--ivra-position", help="IVRA's position: P0..P4 or output.")]
+IvraSource = Annotated[Optional[str], typer.Option("--ivra-source", help="IVRA's affinity features, e.g. dino:-2.")]
+IvraClip = Annotated[Optional[bool], typer.Option("--ivra-clip/--no-ivra-clip", help="Clip negative affinities.")]
+Numerics = Annotated[Optional[str], typer.Option(
+    "--numerics", help="strict (one sample per forward, batch-invariant, as the reference; the preset default) "
+                       "or fast (one batched forward per step).")]
+Device = Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")]
+Workers = Annotated[str, typer.Option(help="Simulator processes (N or auto: one per usable core), per actor with Ray.")]
+BatchSize = Annotated[Optional[int], typer.Option(
+    "--batch-size", help="Env slots per batched policy call (default: one per worker).")]
+Backend = Annotated[str, typer.Option(help="local, or ray (shards episodes over Ray actors, one GPU each).")]
+RayAddress = Annotated[Optional[str], typer.Option(
+    "--ray-address", help="Existing Ray cluster (host:port, ray://host:port, auto); default: start a local one.")]
+RayActors = Annotated[Optional[int], typer.Option(
+    "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs).")]
+Video = Annotated[int, typer.Option("--video", help="Save the first N episodes of each task as MP4 under OUT/videos/.")]
+Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
+
+
+@dataclass(frozen=True)
+class _OptionGroup:
+    """Command-line options that travel together and reach a command as one object."""
+
+    name: str  # the keyword the command receives the built object as
+    params: tuple[inspect.Parameter, ...]
+    build: Callable[..., Any]
+
+    @classmethod
+    def of(cls, name: str, build: Callable[..., Any], **options: tuple[Any, Any]) -> "_OptionGroup":
+        params = tuple(inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, annotation=kind, default=default)
+                       for k, (kind, default) in options.items())
+        return cls(name, params, build)
+
+
+def _with(*groups: _OptionGroup):
+    """Give a command every option of ``groups``; it receives each group built, as one keyword argument.
+
+    Every command that runs episodes takes the same execution options this way, and every command
+    that configures IVRA the same overrides: one declaration, no copies to drift apart.
+    """
+    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
+        signature = inspect.signature(fn, eval_str=True)
+        own = [p for p in signature.parameters.values() if p.name not in {g.name for g in groups}]
+
+        @functools.wraps(fn)
+        def command(**kwargs: Any) -> Any:
+            for g in groups:
+                kwargs[g.name] = g.build(**{p.name: kwargs.pop(p.name) for p in g.params})
+            return fn(**kwargs)
+
+        params = own + [p for g in groups for p in g.params]
+        command.__signature__ = signature.replace(parameters=params)
+        command.__annotations__ = {p.name: p.annotation for p in params}
+        return command
+    return wrap
+
+
+def _ivra_overrides(ivra_layer: str | None, ivra_lambda: float | None, ivra_position: str | None,
+                    ivra_source: str | None, ivra_clip: bool | None) -> dict[str, Any]:
+    """The IVRA settings given on the command line, as ``build_spec`` keywords."""
+    return dict(ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
+                ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+
+
+def _execution(**options: Any):
+    from libero_ivra.options import ExecutionOptions
+
+    return ExecutionOptions(**options)
+
+
+IVRA_OVERRIDES = _OptionGroup.of(
+    "ivra_overrides", _ivra_overrides, ivra_layer=(IvraLayer, None), ivra_lambda=(IvraLambda, None),
+    ivra_position=(IvraPosition, None), ivra_source=(IvraSource, None), ivra_clip=(IvraClip, None))
+EXECUTION = _OptionGroup.of(
+    "options", _execution, device=(Device, "auto"), workers=(Workers, "1"), batch_size=(BatchSize, None),
+    backend=(Backend, "local"), ray_address=(RayAddress, None), ray_actors=(RayActors, None), video=(Video, 0))
+
+
 @app.command()
+@_with(IVRA_OVERRIDES, EXECUTION)
 def run(
     suite: str = typer.Option(..., help="Suite name (spatial, object, goal, long, 90, ...) or a suite TOML file."),
     model: str = typer.Option(..., help="Policy preset (openvla, flower, zero, random) or a preset TOML file."),
-    tasks: Optional[str] = typer.Option(None, help="Comma-separated task ids (default: all)."),
-    trials: Optional[int] = typer.Option(None, help="Trials per task (default: the suite's 50)."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Policy-step limit (default: the protocol's)."),
+    tasks: Tasks = None,
+    trials: Trials = None,
+    max_steps: MaxSteps = None,
     out: Path = typer.Option(Path("runs"), help="Output folder; results go to OUT/results.sqlite."),
-    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
+    checkpoint: Checkpoint = None,
     ivra: bool = typer.Option(False, "--ivra/--no-ivra", help="Apply IVRA at inference."),
-    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="LLM layer(s), e.g. 20 or 19,20."),
-    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="Mixing weight in [0, 1]."),
-    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="P0, P1, P2, P3, P4 or output."),
-    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features, e.g. dino:-2."),
-    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
-    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
-    workers: str = typer.Option("1", help="Simulator processes (N or auto: one per usable core), per actor with Ray."),
-    batch_size: Optional[int] = typer.Option(
-        None, "--batch-size", help="Env slots per batched policy call (default: one per worker)."),
-    backend: str = typer.Option("local", help="local, or ray (shards episodes over Ray actors, one GPU each)."),
-    ray_address: Optional[str] = typer.Option(
-        None, "--ray-address", help="Existing Ray cluster (host:port, ray://host:port, auto); default: start a local one."),
-    ray_actors: Optional[int] = typer.Option(
-        None, "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs)."),
-    video: int = typer.Option(0, "--video", help="Save the first N episodes of each task as MP4 under OUT/videos/."),
-    fresh: bool = typer.Option(False, "--fresh", help="Start a new run instead of resuming."),
+    numerics: Numerics = None,
+    fresh: Fresh = False,
+    ivra_overrides: dict = None,
+    options: Any = None,
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
     from libero_ivra.report.tables import print_run_table
     from libero_ivra.run.progress import RunProgress
-    from libero_ivra.run.runner import STORE_NAME, execute
+    from libero_ivra.run.runner import execute
     from libero_ivra.spec import build_spec
+    from libero_ivra.store import STORE_NAME
 
-    spec = build_spec(
-        suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials, max_steps=max_steps,
-        checkpoint=checkpoint, ivra=ivra, ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"),
-        ivra_lambda=ivra_lambda, ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip,
-    )
+    spec = build_spec(suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials,
+                      max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
+                      **ivra_overrides)
     with RunProgress(console) as progress:
-        run_name, todo = execute(
-            spec, out, fresh=fresh, device=device, workers=workers, batch_size=batch_size, backend=backend,
-            ray_address=ray_address, ray_actors=ray_actors, video=video,
-            on_start=progress.start, on_episode=progress.advance,
-        )
+        run_name, todo = execute(spec, out, options, fresh=fresh, on_start=progress.start,
+                                 on_episode=progress.advance)
     print_run_table(console, out / STORE_NAME, run_name, spec)
 
 
@@ -114,11 +204,9 @@ def results(
 ) -> None:
     """Per-task and per-suite success of every run in a results store."""
     from libero_ivra.report.tables import print_results, results_summary
-    from libero_ivra.run.runner import STORE_NAME
-    from libero_ivra.store import Store
+    from libero_ivra.store import Store, store_path
 
-    path = out / STORE_NAME if out.is_dir() else out
-    with Store.open(path) as store:
+    with Store.open(store_path(out)) as store:
         summary = results_summary(store)
     if as_json:
         print(json.dumps(summary, indent=2))
@@ -139,52 +227,45 @@ def make_tiny(
 
     if model not in MODEL_KINDS:
         raise UserError(f"make-tiny knows {', '.join(MODEL_KINDS)}, got {model!r}")
-    maker = getattr(importlib.import_module(f"libero_ivra.policies.{model}"), "make_tiny_checkpoint", None)
-    if maker is None:
-        raise UserError(f"model {model!r} is not implemented yet")
-    maker(out, seed=seed)
+    importlib.import_module(f"libero_ivra.policies.{model}").make_tiny_checkpoint(out, seed=seed)
     console.print(f"wrote a tiny random {model} checkpoint to {out}")
 
 
-def _ab_executor(device: str, workers: int | str, fresh: bool):
+def _ab_executor(options, fresh: bool):
     """An executor for the A/B and nightly matrices: one progress bar per run, then the run's name."""
     from libero_ivra.run.progress import RunProgress
     from libero_ivra.run.runner import execute
 
     def run_one(spec, out: Path) -> str:
         with RunProgress(console) as progress:
-            name, _ = execute(spec, out, fresh=fresh, device=device, workers=workers,
-                              on_start=progress.start, on_episode=progress.advance)
+            name, _ = execute(spec, out, options, fresh=fresh, on_start=progress.start, on_episode=progress.advance)
         return name
 
     return run_one
 
 
 @app.command()
+@_with(IVRA_OVERRIDES, EXECUTION)
 def compare(
     suite: Optional[str] = typer.Option(None, help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
     model: Optional[str] = typer.Option(None, help="Policy preset run with IVRA off (A) and on (B)."),
     runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead."),
-    tasks: Optional[str] = typer.Option(None, help="Comma-separated task ids (default: all)."),
-    trials: Optional[int] = typer.Option(None, help="Trials per task (default: the suite's 50)."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Policy-step limit (default: the protocol's)."),
-    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
-    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="B's LLM layer(s), e.g. 20 or 19,20."),
-    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="B's mixing weight in [0, 1]."),
-    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="B's position: P0..P4 or output."),
-    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="B's affinity features, e.g. dino:-2."),
-    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="B clips negative affinities."),
-    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
-    workers: str = typer.Option("1", help="Simulator processes (N or auto), one env slot each."),
+    tasks: Tasks = None,
+    trials: Trials = None,
+    max_steps: MaxSteps = None,
+    checkpoint: Checkpoint = None,
+    numerics: Numerics = None,
+    fresh: Fresh = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
+    ivra_overrides: dict = None,
+    options: Any = None,
 ) -> None:
     """Paired A/B comparison (IVRA off vs on on the same episodes), or of two stored runs with --runs."""
-    from libero_ivra.report.ab import ab_specs, run_ab
+    from libero_ivra.campaigns.ab import ab_specs, run_ab
     from libero_ivra.report.compare import compare as compare_pairs
     from libero_ivra.report.terminal import print_comparison
     from libero_ivra.report.writer import write_comparison
-    from libero_ivra.run.runner import STORE_NAME
-    from libero_ivra.store import Store
+    from libero_ivra.store import STORE_NAME, Store
 
     if runs and (suite or model):
         raise UserError("give either --runs A B or --suite and --model, not both")
@@ -192,10 +273,9 @@ def compare(
         pairs = [runs]
     elif suite and model:
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
-                         trials=trials, max_steps=max_steps, checkpoint=checkpoint,
-                         ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
-                         ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
-        pairs = run_ab(specs, out, _ab_executor(device, workers, fresh=False))
+                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
+                         **ivra_overrides)
+        pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh))
     else:
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
     store_path = out / STORE_NAME
@@ -206,11 +286,103 @@ def compare(
 
 
 @app.command()
+@_with(EXECUTION)
+def sweep(
+    suite: str = typer.Option(..., help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
+    model: str = typer.Option(..., help="Policy preset; its IVRA settings fill the axes left out."),
+    ivra_layer: Annotated[Optional[str], typer.Option(
+        "--ivra-layer", "--ivra-layers-from",
+        help="Grid: first IVRA layer(s), e.g. 11,19,20 (each a stack of --ivra-layer-count layers).")] = None,
+    ivra_layer_count: Annotated[Optional[str], typer.Option(
+        "--ivra-layer-count", help="Grid: consecutive layers stacked from each first layer, e.g. 1,2,3.")] = None,
+    ivra_lambda: Annotated[Optional[str], typer.Option(
+        "--ivra-lambda", help="Grid: lambdas, e.g. 0.3,0.7,1.0.")] = None,
+    ivra_position: Annotated[Optional[str], typer.Option(
+        "--ivra-position", help="Grid: positions, e.g. P0,P2.")] = None,
+    ivra_source: IvraSource = None,
+    ivra_clip: IvraClip = None,
+    tasks: Tasks = None,
+    trials: Trials = None,
+    max_steps: MaxSteps = None,
+    checkpoint: Checkpoint = None,
+    fresh: Fresh = False,
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
+    options: Any = None,
+) -> None:
+    """Sweep IVRA settings: one baseline (IVRA off) and one paired run per grid point; a heatmap per suite."""
+    from libero_ivra.campaigns.sweep import SweepGrid, run_sweep, sweep_specs
+    from libero_ivra.report.sweep import sweep as sweep_report
+    from libero_ivra.report.terminal import print_sweep
+    from libero_ivra.report.writer import write_sweep
+    from libero_ivra.store import STORE_NAME, Store
+
+    grid = SweepGrid(first_layers=_parse_ints(ivra_layer, "--ivra-layer"),
+                     layer_counts=_parse_ints(ivra_layer_count, "--ivra-layer-count"),
+                     lambdas=_parse_floats(ivra_lambda, "--ivra-lambda"), positions=_parse_names(ivra_position))
+    plans = sweep_specs(list(_parse_names(suite) or ()), model, grid, tasks=_parse_ints(tasks, "--tasks"),
+                        trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
+                        ivra_clip=ivra_clip)
+    for plan in plans:
+        console.print(f"{plan.baseline.suite.name}: {len(plan.baseline.episode_keys())} episodes x "
+                      f"({len(plan.cells)} cells + 1 baseline) = {plan.episodes} episodes", highlight=False)
+    runs = run_sweep(plans, out, _ab_executor(options, fresh=fresh))
+    store_path = out / STORE_NAME
+    with Store.open(store_path) as store:
+        result = sweep_report(store, runs)
+    print_sweep(console, result, write_sweep(out / "sweep", store_path, result))
+
+
+@app.command()
+def plan(
+    effect: float = typer.Option(..., help="Paired difference to detect, in points (e.g. 1.0)."),
+    discordance: Optional[float] = typer.Option(
+        None, help="Rate of discordant pairs (episodes where A and B disagree), e.g. 0.08."),
+    from_runs: Optional[tuple[str, str]] = typer.Option(
+        None, "--from", help="Measure the discordance on two stored runs A B instead."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite (with --from)."),
+    suite: Optional[str] = typer.Option(
+        None, help="Suite(s) to express the plan in (default: the runs' suite, else the standard suites)."),
+    alpha: float = typer.Option(0.05, help="Significance level of the two-sided exact McNemar test."),
+    power: float = typer.Option(0.8, help="Power to reach."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """How many paired episodes an exact McNemar test needs to detect an effect, in LIBERO terms."""
+    from libero_ivra.planning import make_plan
+    from libero_ivra.presets import STANDARD_SUITES
+    from libero_ivra.report.terminal import print_plan
+
+    if (discordance is None) == (from_runs is None):
+        raise UserError("give either --discordance RATE or --from RUN_A RUN_B")
+    suites = list(_parse_names(suite) or STANDARD_SUITES)
+    source = "given"
+    if from_runs is not None:
+        from libero_ivra.report.compare import compare_runs
+        from libero_ivra.store import Store, store_path
+
+        with Store.open(store_path(out)) as store:
+            pair = compare_runs(store, *from_runs)
+        pooled = pair.pooled.table
+        discordant = pooled.a_only + pooled.b_only
+        if discordant == 0:
+            raise UserError(f"runs {from_runs[0]!r} and {from_runs[1]!r} never disagree on their {pooled.n} shared "
+                            "episodes: give --discordance instead")
+        discordance = discordant / pooled.n
+        source = f"{discordant} of {pooled.n} shared episodes of {from_runs[0]} and {from_runs[1]}"
+        if suite is None:
+            suites = [pair.suite_name]
+    result = make_plan(effect, discordance, alpha, power, suites, source)
+    if as_json:
+        print(json.dumps(result.to_dict(), indent=2))
+    else:
+        print_plan(console, result)
+
+
+@app.command()
 def report(
     folder: Path = typer.Argument(..., help="A report folder (holding report.json) or the folder above it."),
 ) -> None:
     """Re-render a comparison or nightly report from the stored runs its report.json names."""
-    from libero_ivra.report.writer import rerender
+    from libero_ivra.campaigns.reports import rerender
 
     target = folder / "report" if not (folder / "report.json").exists() and (folder / "report").is_dir() else folder
     console.print(f"re-rendered {rerender(target)}", highlight=False)
@@ -223,13 +395,12 @@ def nightly(
                                                     "~/.cache/libero-ivra/nightly)."),
 ) -> None:
     """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression."""
-    from libero_ivra.report.nightly import load_config, night
+    from libero_ivra.campaigns.nightly import load_config, night, write_night
     from libero_ivra.report.terminal import print_nightly
-    from libero_ivra.report.writer import write_nightly
 
     cfg = load_config(config, store)
-    result = night(cfg, _ab_executor(cfg.device, cfg.workers, fresh=True))
-    print_nightly(console, result, write_nightly(cfg.report, result))
+    result = night(cfg, _ab_executor(cfg.execution, fresh=True))
+    print_nightly(console, result, write_night(cfg.report, result))
     sys.exit(result.exit_code)  # a return value would be dropped by main()'s standalone_mode=False
 
 
@@ -238,7 +409,7 @@ app.add_typer(baseline_app, name="baseline")
 
 
 def _nightly_store(store: Path | None, config: Path | None) -> Path:
-    from libero_ivra.report.nightly import DEFAULT_STORE, load_config
+    from libero_ivra.campaigns.nightly import DEFAULT_STORE, load_config
 
     if store is not None:
         return store.expanduser().resolve()
@@ -253,9 +424,8 @@ def baseline_accept(
     config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
 ) -> None:
     """Make runs the accepted baselines of their configurations."""
-    from libero_ivra.baseline import accept, latest_runs
-    from libero_ivra.run.runner import STORE_NAME
-    from libero_ivra.store import Store
+    from libero_ivra.campaigns.baselines import accept, latest_runs
+    from libero_ivra.store import STORE_NAME, Store
 
     folder = _nightly_store(store, config)
     with Store.open(folder / STORE_NAME) as db:
@@ -272,7 +442,7 @@ def baseline_list(
     config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
 ) -> None:
     """The accepted baseline of each configuration."""
-    from libero_ivra.baseline import load_baselines
+    from libero_ivra.campaigns.baselines import load_baselines
     from libero_ivra.report.fmt import when
 
     baselines = load_baselines(_nightly_store(store, config))
@@ -288,19 +458,21 @@ def show(
     task: int = typer.Option(..., help="Task id."),
     trial: int = typer.Option(..., help="Trial (initial-state index)."),
     out: Path = typer.Option(Path("runs"), help="Output folder holding results.sqlite."),
-    suite: Optional[str] = typer.Option(None, help="Benchmark name, when the run spans several suites."),
+    suite: Optional[str] = typer.Option(None, help="Suite (goal) or its benchmark name (libero_goal), when the "
+                                                   "run spans several suites."),
     frames: bool = typer.Option(False, "--frames", help="Replay the stored actions and write a strip of frames."),
     n_frames: int = typer.Option(8, "--n-frames", help="Frames in the strip."),
 ) -> None:
     """Print one episode's record; with --frames, replay it deterministically and save a frame strip."""
-    from libero_ivra.replay import protocol_from_spec, replay, write_strip
-    from libero_ivra.run.runner import STORE_NAME
+    from libero_ivra.presets import benchmark_name
+    from libero_ivra.replay import replay, write_strip
     from libero_ivra.spec import EpisodeKey
-    from libero_ivra.store import Store
+    from libero_ivra.store import STORE_NAME, Store
 
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)
-        key = EpisodeKey(suite or meta.spec["suite"], task, trial)
+        stored = meta.stored_spec
+        key = EpisodeKey(benchmark_name(suite) if suite else stored.benchmark, task, trial)
         rows = [r for r in store.episodes(run_name) if r.key == key]
         if not rows:
             raise UserError(f"run {run_name!r} has no episode {key.suite} task {task} trial {trial}")
@@ -315,10 +487,7 @@ def show(
         return
     if n_frames < 1:
         raise UserError(f"--n-frames must be at least 1, got {n_frames}")
-    from libero_ivra.sim.rendering import check_egl
-
-    check_egl()
-    result = replay(protocol_from_spec(meta.spec), key, actions, n_frames=n_frames)
+    result = replay(stored.protocol, key, actions, n_frames=n_frames)
     path = write_strip(result.frames, out / "frames" / f"{run_name}-{key.suite}-t{task}-i{trial}.png",
                        f"{run_name}  {key.suite} task {task} trial {trial}: {outcome} after {row.steps} steps")
     replayed = "success" if result.done_at is not None else "no success"
@@ -329,6 +498,7 @@ def show(
 
 
 @app.command()
+@_with(IVRA_OVERRIDES)
 def affinity(
     model: str = typer.Option(..., help="openvla or flower (or a preset of either)."),
     suite: str = typer.Option(..., help="Suite name."),
@@ -338,14 +508,10 @@ def affinity(
     point: Optional[str] = typer.Option(None, help="Reference point X,Y in pixels of the model's input image (default: centre)."),
     grid: bool = typer.Option(False, "--grid", help="Contact sheet over a 3x3 lattice of points instead of one point."),
     view: Optional[str] = typer.Option(None, help="Camera to show (FLOWER has two; default: all the model uses)."),
-    checkpoint: Optional[str] = typer.Option(None, help="Local checkpoint folder or hub id (default: the preset's)."),
-    ivra_layer: Optional[str] = typer.Option(None, "--ivra-layer", help="LLM layer(s) of IVRA."),
-    ivra_lambda: Optional[float] = typer.Option(None, "--ivra-lambda", help="Mixing weight in [0, 1]."),
-    ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="P0, P1, P2, P3, P4 or output."),
-    ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features."),
-    ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
-    device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
+    checkpoint: Checkpoint = None,
+    device: Device = "auto",
     out: Path = typer.Option(Path("affinity.png"), help="PNG file to write."),
+    ivra_overrides: dict = None,
 ) -> None:
     """Draw the affinity maps IVRA uses and what it does to the visual tokens, for one frame."""
     import dataclasses
@@ -353,12 +519,10 @@ def affinity(
 
     from libero_ivra.affinity import draw_figure, grid_points, observation_at
     from libero_ivra.policies import MODEL_KINDS, build_policy
-    from libero_ivra.sim.rendering import check_egl
     from libero_ivra.spec import build_spec
 
     spec = build_spec(suite=suite, model=model, tasks=(task,), trials=trial + 1, checkpoint=checkpoint, ivra=True,
-                      ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
-                      ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+                      **ivra_overrides)
     if spec.preset.kind not in MODEL_KINDS:
         raise UserError(f"affinity maps need a model with a vision encoder ({', '.join(MODEL_KINDS)}), got {model!r}")
     if step < 0:
@@ -367,9 +531,10 @@ def affinity(
     from libero_ivra.run.runner import check_out_dir
 
     check_out_dir(out_dir)
-    check_egl()
-    policy = build_policy(spec.preset, suite=spec.suite, checkpoint=spec.checkpoint,
-                          ivra=dataclasses.replace(spec.ivra, enabled=False), device=device)
+    from libero_ivra.options import ExecutionOptions
+
+    ivra_off = dataclasses.replace(spec, ivra=dataclasses.replace(spec.ivra, enabled=False))
+    policy = build_policy(ivra_off, ExecutionOptions(device=device))
     try:
         (key,) = [k for k in spec.episode_keys() if k.trial == trial]
         frames, instruction = observation_at(policy, spec.preset.protocol, key, step)

@@ -3,8 +3,7 @@
 import pytest
 
 from libero_ivra.cli import main
-from libero_ivra.run.runner import STORE_NAME
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 
 @pytest.mark.parametrize("model, steps", [("openvla", 3), ("flower", 12)])
@@ -15,7 +14,7 @@ def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, ste
               "--trials", "1", "--max-steps", str(steps), "--out", str(out), "--device", "cpu"]
     main(common + ["--no-ivra"])
     main(common + ["--ivra"])
-    assert capsys.readouterr().out.count("IVRA on") == 1  # the per-task table of the second run
+    assert capsys.readouterr().out.count(" + IVRA (layers") == 1  # the per-task table of the second run
     with Store.open(out / STORE_NAME) as store:
         runs = store.runs()
         assert len(runs) == 2

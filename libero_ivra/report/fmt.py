@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from libero_ivra.report.compare import PairComparison, PairedResult, RunInfo, TaskResult
+from libero_ivra.report.verdict import ConfigCheck
 
 
 def pct(x: float | None) -> str:
@@ -21,6 +22,11 @@ def pts(x: float) -> str:
 
 def pts_ci(interval: tuple[float, float]) -> str:
     return f"{100 * interval[0]:+.1f} to {100 * interval[1]:+.1f}"
+
+
+def detectable(x: float | None) -> str:
+    """A detectable difference in points (always positive), or ``-`` when nothing is detectable."""
+    return "-" if x is None else f"{100 * x:.1f}"
 
 
 def pvalue(p: float) -> str:
@@ -49,6 +55,14 @@ def result_cells(r: PairedResult) -> list[str]:
 
 RESULT_HEADERS = ["episodes", "A success", "A 95% CI", "B success", "B 95% CI", "delta (pts)", "delta 95% CI",
                   "b", "c", "McNemar p"]
+_DELTA_CI = RESULT_HEADERS.index("delta 95% CI") + 1
+SUMMARY_HEADERS = [*RESULT_HEADERS[:_DELTA_CI], "detectable (pts)", *RESULT_HEADERS[_DELTA_CI:]]
+
+
+def summary_cells(r: PairedResult, detectable_diff: float | None) -> list[str]:
+    """``result_cells`` with the detectable difference beside the delta (pooled rows)."""
+    cells = result_cells(r)
+    return [*cells[:_DELTA_CI], detectable(detectable_diff), *cells[_DELTA_CI:]]
 
 FINGERPRINT_ROWS = (
     ("mujoco", ("versions", "mujoco")), ("robosuite", ("versions", "robosuite")),
@@ -70,9 +84,24 @@ def fingerprint_value(fp: dict, path: tuple[str, ...]) -> str:
 def run_rows(info: RunInfo) -> list[tuple[str, str]]:
     """What identifies a run: configuration, hashes, times and the environment fingerprint."""
     rows = [("run", info.run), ("policy", info.policy_text), ("checkpoint", info.checkpoint or "-"),
+            ("numerics", info.numerics or "-"),
             ("suite", f"{info.suite_name} ({info.benchmark})"), ("max steps", str(info.max_steps)),
             ("episodes", f"{info.episodes} ({info.errors} with errors)"),
             ("started", when(info.started_at)), ("ended", when(info.ended_at)),
             ("spec hash", info.spec_hash[:16]), ("policy hash", info.policy_hash[:16]),
             ("protocol hash", info.protocol_hash[:16]), ("scene and simulator", info.settings)]
     return rows + [(name, fingerprint_value(info.fingerprint, path)) for name, path in FINGERPRINT_ROWS]
+
+
+VERDICT_HEADER = ["configuration", "baseline run", "tonight's run", "baseline", "tonight", "delta (pts)", "b", "c",
+                  "one-sided p (worse)", "verdict"]
+
+
+def verdict_row(c: ConfigCheck) -> list[str]:
+    """One nightly configuration's cells under ``VERDICT_HEADER``."""
+    if c.comparison is None:
+        return [c.label, "-", c.run, "-", "-", "-", "-", "-", "-", c.verdict.text]
+    p = c.comparison.pooled
+    return [c.label, c.baseline or "-", c.run, f"{pct(p.rate_a)} ({p.table.successes_a}/{p.table.n})",
+            f"{pct(p.rate_b)} ({p.table.successes_b}/{p.table.n})", pts(p.table.delta),
+            str(p.table.a_only), str(p.table.b_only), pvalue(p.p_worse), c.verdict.text]

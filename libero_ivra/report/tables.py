@@ -9,7 +9,6 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from libero_ivra.presets import protocol_settings, settings_text
 from libero_ivra.spec import RunSpec
 from libero_ivra.stats import wilson_interval
 from libero_ivra.store import EpisodeRow, Store
@@ -39,9 +38,13 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
     meta = store.get_run(run)
     return {
         "run": run,
+        "label": meta.stored_spec.label,
+        "policy": meta.stored_spec.policy_text,
+        "numerics": meta.stored_spec.numerics,
         "spec": meta.spec,
         "spec_hash": meta.spec_hash,
-        "settings": protocol_settings(meta.spec["protocol"]),
+        "settings": meta.stored_spec.protocol.settings,
+        "settings_text": meta.stored_spec.protocol.settings_text,
         "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
         "tasks": [{"suite": s, "task_id": t, **_summarise(rs)} for (s, t), rs in sorted(by_task.items())],
     }
@@ -56,10 +59,9 @@ def _pct(x: float | None) -> str:
 
 
 def _task_table(summary: dict[str, Any], instructions: dict[int, str] | None = None) -> Table:
-    spec = summary["spec"]
-    ivra = spec["policy"]["ivra"]
-    title = f"{summary['run']}  ({spec['policy']['model']}, IVRA {'on' if ivra.get('enabled') else 'off'})"
-    table = Table(title=title, caption=settings_text(spec["protocol"]))
+    numerics = f", {summary['numerics']} numerics" if summary["numerics"] else ""
+    title = f"{summary['run']}  ({summary['policy']}{numerics})"
+    table = Table(title=title, caption=summary["settings_text"])
     for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
                          ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
         table.add_column(col, justify=justify)

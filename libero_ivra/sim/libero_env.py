@@ -17,12 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from libero_ivra.frames import Frames
 from libero_ivra.presets import Protocol
 from libero_ivra.sim.layouts import place_rng, replay_resets
 from libero_ivra.sim.rendering import configure_headless
 from libero_ivra.sim.simulator import simulator_models
-
-Frames = dict[str, np.ndarray]
 
 
 @dataclass(frozen=True)
