@@ -42,6 +42,11 @@ def run(
     ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="P0, P1, P2, P3, P4 or output."),
     ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="Affinity features, e.g. dino:-2."),
     ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="Clip negative affinities."),
+    ivra_spans: Optional[str] = typer.Option(
+        None, "--ivra-spans", help="Tokens mixed per image: patches, or released (FLOWER's released IVRA code)."),
+    flow_embedding_source: Optional[str] = typer.Option(
+        None, "--flow-embedding-source",
+        help="FLOWER <Flow> embedding: base Florence-2 weights (folder, file or hub id), or checkpoint."),
     device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
     workers: str = typer.Option("1", help="Simulator processes (N or auto: one per usable core), per actor with Ray."),
     batch_size: Optional[int] = typer.Option(
@@ -64,6 +69,7 @@ def run(
         suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials, max_steps=max_steps,
         checkpoint=checkpoint, ivra=ivra, ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"),
         ivra_lambda=ivra_lambda, ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip,
+        ivra_spans=ivra_spans, flow_embedding_source=flow_embedding_source,
     )
     with RunProgress(console) as progress:
         run_name, todo = execute(
@@ -174,6 +180,7 @@ def compare(
     ivra_position: Optional[str] = typer.Option(None, "--ivra-position", help="B's position: P0..P4 or output."),
     ivra_source: Optional[str] = typer.Option(None, "--ivra-source", help="B's affinity features, e.g. dino:-2."),
     ivra_clip: Optional[bool] = typer.Option(None, "--ivra-clip/--no-ivra-clip", help="B clips negative affinities."),
+    ivra_spans: Optional[str] = typer.Option(None, "--ivra-spans", help="B's mixed tokens: patches or released."),
     device: str = typer.Option("auto", help="auto, cpu, cuda or cuda:N."),
     workers: str = typer.Option("1", help="Simulator processes (N or auto), one env slot each."),
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
@@ -194,7 +201,8 @@ def compare(
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
                          trials=trials, max_steps=max_steps, checkpoint=checkpoint,
                          ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
-                         ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+                         ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip,
+                         ivra_spans=ivra_spans)
         pairs = run_ab(specs, out, _ab_executor(device, workers, fresh=False))
     else:
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")

@@ -14,14 +14,22 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError
+from libero_ivra.hub import Unavailable, locate_weights
 from libero_ivra.presets import IVRAConfig, PolicyPreset, SuiteProtocol, load_policy_preset, load_suite
 
+log = logging.getLogger(__name__)
+
 BASE_SEED = 7  # OpenVLA's run_libero_eval.py global seed
+#: FLOWER's ``<Flow>`` embedding: the mean of the base Florence-2 embedding table (a weights
+#: source), or ``checkpoint`` for the stand-in computed from the checkpoint's own table.
+FLOW_EMBEDDING_SETTING = "flow_embedding_source"
+FLOW_EMBEDDING_STAND_IN = "checkpoint"
 
 
 @dataclass(frozen=True, order=True)
@@ -129,6 +137,33 @@ def resolve_checkpoint(value: str | None) -> str | None:
     return value
 
 
+def resolve_flow_embedding_source(value: str) -> str:
+    """The located base table (its stable identity), or the checkpoint stand-in with a warning.
+
+    Resolved when the spec is built, so the policy hash and the run record name the table
+    actually used. A source that cannot be had falls back to the stand-in; a local path that
+    exists but holds no weights is an error.
+    """
+    if value in ("", FLOW_EMBEDDING_STAND_IN):
+        return FLOW_EMBEDDING_STAND_IN
+    try:
+        return locate_weights(value).identity
+    except Unavailable as e:
+        log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
+        return FLOW_EMBEDDING_STAND_IN
+
+
+def _model_settings(preset: PolicyPreset, flow_embedding_source: str | None) -> PolicyPreset:
+    settings = dict(preset.model)
+    if flow_embedding_source is not None:
+        if preset.kind != "flower":
+            raise UserError(f"--flow-embedding-source applies to FLOWER only, not to {preset.kind!r}")
+        settings[FLOW_EMBEDDING_SETTING] = flow_embedding_source
+    if FLOW_EMBEDDING_SETTING in settings:
+        settings[FLOW_EMBEDDING_SETTING] = resolve_flow_embedding_source(str(settings[FLOW_EMBEDDING_SETTING]))
+    return replace(preset, model=settings)
+
+
 def build_spec(
     *,
     suite: str,
@@ -143,11 +178,13 @@ def build_spec(
     ivra_position: str | None = None,
     ivra_source: str | None = None,
     ivra_clip: bool | None = None,
+    ivra_spans: str | None = None,
+    flow_embedding_source: str | None = None,
     seed: int = BASE_SEED,
 ) -> RunSpec:
     """Build and validate a run spec from names and command-line overrides."""
     suite_p = load_suite(suite)
-    preset = load_policy_preset(model)
+    preset = _model_settings(load_policy_preset(model), flow_embedding_source)
     overrides = {
         "enabled": ivra,
         "layers": ivra_layers,
@@ -155,6 +192,7 @@ def build_spec(
         "position": ivra_position,
         "source": ivra_source,
         "clip_negative": ivra_clip,
+        "spans": ivra_spans,
     }
     try:
         ivra_cfg = replace(preset.ivra, **{k: v for k, v in overrides.items() if v is not None})

@@ -1,6 +1,11 @@
-"""Shared test set-up: headless EGL before anything imports MuJoCo or robosuite."""
+"""Shared test set-up: headless EGL before anything imports MuJoCo or robosuite; the Hugging
+Face hub offline (read when huggingface_hub is imported), so no test waits on the network."""
+
+import os
 
 import pytest
+
+os.environ["HF_HUB_OFFLINE"] = "1"
 
 from libero_ivra.sim.rendering import configure_headless
 

@@ -99,7 +99,8 @@ def test_batch_equals_single_given_the_same_noise(policy):
     for s, seed in enumerate((5, 6)):
         policy.reset_slot(s, seed)
         singles.append(policy.predict_chunks([s], obs[s : s + 1], INSTRUCTIONS[s : s + 1])[0])
-    np.testing.assert_allclose(batched, np.stack(singles), rtol=0, atol=1e-5)
+    # float32 reductions over padded vs unpadded keys, through 4 Euler steps
+    np.testing.assert_allclose(batched, np.stack(singles), rtol=0, atol=2e-5)
     assert batched.shape == (2, 10, 7) and batched.dtype == np.float64
 
 

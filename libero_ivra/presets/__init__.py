@@ -18,6 +18,10 @@ from libero_ivra.errors import UserError
 
 
 POSITIONS = ("P0", "P1", "P2", "P3", "P4", "output")
+#: Which tokens of each image IVRA mixes: ``patches`` (the image's patch tokens only) or
+#: ``released`` (FLOWER's released IVRA overlay: ``[v*N, (v+1)*N)`` with N patches per view,
+#: i.e. each view's pooled token included and the spans shifted; only FLOWER has that layout).
+SPANS = ("patches", "released")
 
 
 @dataclass(frozen=True)
@@ -31,6 +35,7 @@ class IVRAConfig:
     source: which vision-encoder features build the affinity (model specific, e.g. "dino:-2").
     clip_negative: clip negative cosines to 0 before normalising rows (the paper); the
         released FLOWER code does not clip.
+    spans: which tokens of each image are mixed (see SPANS).
     """
 
     enabled: bool = False
@@ -39,11 +44,14 @@ class IVRAConfig:
     lam: float = 0.3
     source: str = ""
     clip_negative: bool = True
+    spans: str = "patches"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(int(x) for x in self.layers))
         if self.position not in POSITIONS:
             raise ValueError(f"IVRA position must be one of {', '.join(POSITIONS)}, got {self.position!r}")
+        if self.spans not in SPANS:
+            raise ValueError(f"IVRA spans must be one of {', '.join(SPANS)}, got {self.spans!r}")
         if not 0.0 <= float(self.lam) <= 1.0:
             raise ValueError(f"IVRA lambda must lie in [0, 1], got {self.lam}")
         if not self.layers:
@@ -59,7 +67,7 @@ class IVRAConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "IVRAConfig":
-        known = {k: d[k] for k in ("enabled", "layers", "position", "lam", "source", "clip_negative") if k in d}
+        known = {k: d[k] for k in ("enabled", "layers", "position", "lam", "source", "clip_negative", "spans") if k in d}
         unknown = set(d) - set(known)
         if unknown:
             raise ValueError(f"unknown IVRA settings: {', '.join(sorted(unknown))}")

@@ -11,14 +11,15 @@ from libero_ivra.spec import RunSpec, build_spec
 def ab_specs(suites: list[str], model: str, *, tasks: tuple[int, ...] | None, trials: int | None,
              max_steps: int | None, checkpoint: str | None, ivra_layers: tuple[int, ...] | None = None,
              ivra_lambda: float | None = None, ivra_position: str | None = None, ivra_source: str | None = None,
-             ivra_clip: bool | None = None) -> list[tuple[RunSpec, RunSpec]]:
+             ivra_clip: bool | None = None, ivra_spans: str | None = None) -> list[tuple[RunSpec, RunSpec]]:
     """One (IVRA off, IVRA on) spec pair per suite; the IVRA overrides apply to B only."""
     pairs = []
     for suite in suites:
         common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint)
         a = build_spec(**common, ivra=False)
         b = build_spec(**common, ivra=True, ivra_layers=ivra_layers, ivra_lambda=ivra_lambda,
-                       ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+                       ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip,
+                       ivra_spans=ivra_spans)
         pairs.append((a, b))
     return pairs
 

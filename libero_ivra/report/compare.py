@@ -115,7 +115,7 @@ class RunInfo:
 
     @property
     def policy_text(self) -> str:
-        """E.g. ``openvla`` or ``openvla + IVRA (layers 20, P0, lambda 0.3, dino:-2, clip)``."""
+        """E.g. ``openvla`` or ``openvla + IVRA (layers 20, P0, lambda 0.3, dino:-2, clip, patches spans)``."""
         if not self.ivra_enabled:
             return self.model
         v = self.ivra
@@ -124,6 +124,8 @@ class RunInfo:
         if v.get("source"):
             parts.append(str(v["source"]))
         parts.append("clip" if v.get("clip_negative") else "no clip")
+        if v.get("spans"):
+            parts.append(f"{v['spans']} spans")
         return f"{self.model} + IVRA ({', '.join(parts)})"
 
     @property

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,6 +139,45 @@ def read_hydra_config(path: Path) -> dict[str, Any]:
     return data
 
 
+_INTERPOLATION = re.compile(r"\$\{([^${}]*)\}")
+_ABSOLUTE_KEY = re.compile(r"[A-Za-z_][\w-]*(\.[A-Za-z_][\w-]*)*")
+
+
+def resolve_interpolations(root: Mapping[str, Any], value: Any, key: str, _seen: tuple[str, ...] = ()) -> Any:
+    """Resolve Hydra/OmegaConf ``${a.b}`` references to other keys of the same config.
+
+    A value that is exactly one reference takes the referenced value (with its type); a
+    reference inside a longer string is substituted as text. Resolvers (``${oc.env:X}``,
+    ``${now:...}``), relative references and references to missing keys cannot be resolved
+    without Hydra and are refused with the key that holds them.
+    """
+    if isinstance(value, list):
+        return [resolve_interpolations(root, v, key, _seen) for v in value]
+    if isinstance(value, dict):
+        return {k: resolve_interpolations(root, v, f"{key}.{k}", _seen) for k, v in value.items()}
+    if not isinstance(value, str) or "${" not in value:
+        return value
+
+    def lookup(ref: str) -> Any:
+        if not _ABSOLUTE_KEY.fullmatch(ref) or ref in _seen:
+            raise UserError(f"FLOWER config: {key} = {value!r} uses a Hydra interpolation that cannot be resolved here; "
+                            "write the value itself into the config")
+        node: Any = root
+        for part in ref.split("."):
+            if not isinstance(node, Mapping) or part not in node:
+                raise UserError(f"FLOWER config: {key} = {value!r} refers to {ref!r}, which the config does not define")
+            node = node[part]
+        return resolve_interpolations(root, node, ref, (*_seen, ref))
+
+    whole = _INTERPOLATION.fullmatch(value)
+    if whole:
+        return lookup(whole.group(1))
+    if "${" in _INTERPOLATION.sub("", value):
+        raise UserError(f"FLOWER config: {key} = {value!r} uses a Hydra interpolation that cannot be resolved here; "
+                        "write the value itself into the config")
+    return _INTERPOLATION.sub(lambda m: str(lookup(m.group(1))), value)
+
+
 def image_transform(hydra: Mapping[str, Any]) -> tuple[ImageTransform, bool]:
     """The val transform from ``datamodule.transforms.val``; returns (transform, found).
 
@@ -147,7 +187,7 @@ def image_transform(hydra: Mapping[str, Any]) -> tuple[ImageTransform, bool]:
     val = ((hydra.get("datamodule") or {}).get("transforms") or {}).get("val") or {}
     found = {}
     for camera in ("rgb_static", "rgb_gripper"):
-        steps = val.get(camera)
+        steps = resolve_interpolations(hydra, val.get(camera), f"datamodule.transforms.val.{camera}")
         if not steps:
             continue
         size, mean, std = REFERENCE_IMAGE_SIZE, CLIP_MEAN, CLIP_STD
@@ -208,11 +248,20 @@ def flower_config(folder: Path, hydra: Mapping[str, Any], shapes: Mapping[str, t
 
     Returns (config, transform_found). ``shapes`` must be keyed by native names (see keymap.py).
     """
-    model = hydra.get("model", hydra)
+    section = hydra.get("model", hydra)
+    prefix = "model." if "model" in hydra else ""
+
+    def get(key: str, default: Any, kind: Any = None) -> Any:
+        value = resolve_interpolations(hydra, section.get(key, default), prefix + key)
+        try:
+            return value if kind is None else kind(value)
+        except (TypeError, ValueError):
+            raise UserError(f"FLOWER config: {prefix + key} = {value!r} is not a valid {kind.__name__}") from None
+
     for flag, want in REQUIRED_FLAGS.items():
-        if flag in model and bool(model[flag]) != want:
-            raise UserError(f"FLOWER config sets {flag}={model[flag]}; only {flag}={want} (the released LIBERO setup) is supported")
-    vision, text = florence_sizes(folder, str(model.get("vlm_path", "microsoft/Florence-2-large")))
+        if flag in section and bool(get(flag, want)) != want:
+            raise UserError(f"FLOWER config sets {flag}={get(flag, want)}; only {flag}={want} (the released LIBERO setup) is supported")
+    vision, text = florence_sizes(folder, str(get("vlm_path", "microsoft/Florence-2-large")))
     try:
         rows, _ = shapes["vlm.encoder.embed_tokens.weight"]
         positions, _ = shapes["vlm.encoder.embed_positions.weight"]
@@ -231,15 +280,15 @@ def flower_config(folder: Path, hydra: Mapping[str, Any], shapes: Mapping[str, t
     cfg = FlowerConfig(
         vision=vision,
         text=text,
-        dit_dim=int(model.get("dit_dim", 1024)),
-        n_heads=int(model.get("n_heads", 16)),
-        n_layers=int(model.get("n_layers", 18)),
-        act_window_size=int(model.get("act_window_size", 10)),
-        action_dim=int(model.get("action_dim", 7)),
-        sampling_steps=int(model.get("num_sampling_steps", 4)),
-        rope_theta=float(model.get("rope_theta", 32.0)),
-        query_seq_len=int(model.get("query_seq_len", 100)),
-        use_second_view=bool(model.get("use_second_view", True)),
+        dit_dim=get("dit_dim", 1024, int),
+        n_heads=get("n_heads", 16, int),
+        n_layers=get("n_layers", 18, int),
+        act_window_size=get("act_window_size", 10, int),
+        action_dim=get("action_dim", 7, int),
+        sampling_steps=get("num_sampling_steps", 4, int),
+        rope_theta=get("rope_theta", 32.0, float),
+        query_seq_len=get("query_seq_len", 100, int),
+        use_second_view=get("use_second_view", True, bool),
         transform=transform,
     )
     if cfg.action_dim != 7:

@@ -1,17 +1,24 @@
 """Explicit key map from FLOWER's released state-dict names to this package's module tree.
 
-Released names are ``FLOWERVLA.state_dict()`` names (flower.md 2.1, fixture README "State-dict
-names"): Florence-2 remote-code naming under ``vlm.`` and FLOWER's head at the top level. Two
-older spellings occur and are normalised first, as FLOWER's own ``_load_pretrained_weights``
-does: ``vlm.language_encoder.*`` for ``vlm.language_model.model.encoder.*`` and
-``mlp.c_fc1/c_fc2/c_proj`` for ``mlp.fc1/fc2/proj``; an ``agent.`` prefix is stripped.
+The canonical names are ``FLOWERVLA.state_dict()`` names (naming ``module``; flower.md 2.1,
+fixture README "State-dict names"): Florence-2 remote-code naming under ``vlm.`` and FLOWER's
+head at the top level. Two other spellings occur and are normalised first (an ``agent.``
+prefix is stripped too):
+- ``hub``, the mbreuss/flower_libero_* files: ``vlm.language_encoder.*`` for
+  ``vlm.language_model.model.encoder.*``, ``vlm.language_shared.weight`` for
+  ``vlm.language_model.model.shared.weight`` and ``vlm.language_final_logits_bias``;
+- ``legacy``, which FLOWER's own ``_load_pretrained_weights`` also accepts:
+  ``vlm.language_encoder.*`` with ``mlp.c_fc1/c_fc2/c_proj`` for ``mlp.fc1/fc2/proj``, and the
+  shared embedding stored only as the encoder's ``embed_tokens``.
+The shared embedding may be stored twice (``shared`` and the encoder's ``embed_tokens``); the
+two copies must be equal.
 
 DaViT renames follow transformers' ``convert_florence2_original_pytorch_to_hf.py``
 (``convs.i.proj`` -> ``convs.i.conv``, ``conv1.fn.dw`` -> ``conv1``, ``window_attn.norm`` ->
 ``norm1``, ``*.fn.qkv`` -> ``*.qkv``, ``ffn.norm`` -> ``norm2``, ``ffn.fn.net.fc1`` -> ``ffn.fc1``);
 ``image_projection`` is a plain ``[in, out]`` matrix used as ``x @ W`` and is transposed into
-the projector's Linear. The same table, read backwards, writes tiny checkpoints in the released
-naming (tiny.py).
+the projector's Linear. The same table, read backwards, writes tiny checkpoints in any of the
+three namings (tiny.py).
 """
 
 from __future__ import annotations
@@ -22,7 +29,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-NAMINGS = ("released", "legacy")
+from libero_ivra.errors import UserError
+
+NAMINGS = ("module", "hub", "legacy")
 
 _V = "vlm.vision_tower.blocks.{s}.{b}"
 _P = "vlm.multi_modal_projector"
@@ -85,13 +94,18 @@ IGNORED = [
 ]
 _IGNORED = re.compile("|".join(f"(?:{p})" for p in IGNORED))
 
-#: Older spellings -> current released spelling (FLOWER ``_load_pretrained_weights``).
-LEGACY_SPELLINGS = [
-    ("vlm.language_encoder.", "vlm.language_model.model.encoder."),
-    (".mlp.c_fc1.", ".mlp.fc1."),
-    (".mlp.c_fc2.", ".mlp.fc2."),
-    (".mlp.c_proj.", ".mlp.proj."),
-]
+_ENCODER = ("vlm.language_model.model.encoder.", "vlm.language_encoder.")
+#: (``module`` spelling, the naming's spelling) substring pairs per naming.
+SPELLINGS: dict[str, list[tuple[str, str]]] = {
+    "module": [],
+    "hub": [
+        _ENCODER,
+        ("vlm.language_model.model.shared.", "vlm.language_shared."),
+        ("vlm.language_model.final_logits_bias", "vlm.language_final_logits_bias"),
+    ],
+    "legacy": [_ENCODER, (".mlp.fc1.", ".mlp.c_fc1."), (".mlp.fc2.", ".mlp.c_fc2."), (".mlp.proj.", ".mlp.c_proj.")],
+}
+_NORMALISE = sorted({pair for pairs in SPELLINGS.values() for pair in pairs})
 
 
 def _pattern(template: str) -> re.Pattern[str]:
@@ -117,11 +131,18 @@ def _apply(rules: list[tuple[re.Pattern[str], str]], key: str) -> str | None:
 
 
 def normalise_released(key: str) -> str:
-    """Strip ``agent.`` and rewrite the legacy spellings to the current released naming."""
+    """Strip ``agent.`` and rewrite the ``hub`` and ``legacy`` spellings to the ``module`` naming."""
     key = key.removeprefix("agent.")
-    for old, new in LEGACY_SPELLINGS:
-        key = key.replace(old, new)
+    for canonical, other in _NORMALISE:
+        key = key.replace(other, canonical)
     return key
+
+
+def spell(name: str, naming: str) -> str:
+    """A ``module``-naming key in another naming's spelling."""
+    for canonical, other in SPELLINGS[naming]:
+        name = name.replace(canonical, other)
+    return name
 
 
 def native_name(released: str) -> str | None:
@@ -129,14 +150,14 @@ def native_name(released: str) -> str | None:
     return _apply(_FORWARD, released)
 
 
-def released_name(native: str, naming: str = "released") -> str:
-    """The released name of a native key, in the ``released`` or ``legacy`` spelling."""
+def released_name(native: str, naming: str = "module") -> str:
+    """The released name of a native key, in the given naming's spelling."""
     if naming not in NAMINGS:
         raise ValueError(f"naming must be one of {NAMINGS}, got {naming!r}")
     name = _apply(_BACKWARD, native)
     if name is None:
         raise KeyError(f"no released name for {native!r}")
-    return released_legacy(name) if naming == "legacy" else name
+    return spell(name, naming)
 
 
 def is_ignored(released: str) -> bool:
@@ -150,50 +171,51 @@ class Remapped:
     tensors: dict[str, torch.Tensor] = field(default_factory=dict)
     ignored: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
-    aliases_differing: list[str] = field(default_factory=list)
 
 
 def remap(state_dict: Mapping[str, torch.Tensor]) -> Remapped:
-    """Map released keys (either spelling) to native names; transpose where the layouts differ."""
-    normalised = {normalise_released(k): v for k, v in state_dict.items()}
+    """Map released keys (any spelling) to native names; transpose where the layouts differ.
+
+    A tensor stored twice (see ``ALIASES``) must hold the same values in both copies; a
+    mismatch is a ``UserError`` naming both keys as the file spells them.
+    """
+    spelled = {normalise_released(k): k for k in state_dict}
+    if len(spelled) != len(state_dict):
+        raise UserError("FLOWER checkpoint stores the same tensor under two spellings of one name")
+    normalised = {k: state_dict[original] for k, original in spelled.items()}
     out = Remapped()
     for key, value in normalised.items():
         canonical = ALIASES.get(key)
         if canonical is not None and canonical in normalised:
             if not torch.equal(value, normalised[canonical]):
-                out.aliases_differing.append(key)
+                raise UserError(f"FLOWER checkpoint: {spelled[canonical]} and {spelled[key]} should be the same "
+                                "shared embedding but differ; the file is inconsistent")
             continue
         if is_ignored(key):
-            out.ignored.append(key)
+            out.ignored.append(spelled[key])
             continue
         target = native_name(key)
         if target is None:
-            out.unexpected.append(key)
+            out.unexpected.append(spelled[key])
             continue
         out.tensors[target] = value.t().contiguous() if key in TRANSPOSED else value
     return out
 
 
-def to_released(native: Mapping[str, torch.Tensor], naming: str = "released") -> dict[str, torch.Tensor]:
-    """Write native tensors under released names (the inverse of ``remap``)."""
+def to_released(native: Mapping[str, torch.Tensor], naming: str = "module") -> dict[str, torch.Tensor]:
+    """Write native tensors under released names in the given naming (the inverse of ``remap``).
+
+    ``module`` and ``hub`` store both copies of the shared embedding, ``legacy`` only the
+    encoder's.
+    """
     out: dict[str, torch.Tensor] = {}
     for key, value in native.items():
-        name = released_name(key, naming)
-        base = normalise_released(name)
-        aliases = [alias for alias, canonical in ALIASES.items() if canonical == base]
+        name = released_name(key)
+        aliases = [alias for alias, canonical in ALIASES.items() if canonical == name]
         if aliases and naming == "legacy":
-            # The legacy spelling stores the encoder's copy of a shared tensor only.
-            out[released_legacy(aliases[0])] = value
+            out[spell(aliases[0], naming)] = value
             continue
-        out[name] = value.t().contiguous() if base in TRANSPOSED else value
+        out[spell(name, naming)] = value.t().contiguous() if name in TRANSPOSED else value
         for alias in aliases:
-            out[alias] = value
+            out[spell(alias, naming)] = value
     return out
-
-
-def released_legacy(released: str) -> str:
-    """A current released name in the legacy spelling."""
-    for old, new in LEGACY_SPELLINGS:
-        released = released.replace(new, old)
-    return released
-

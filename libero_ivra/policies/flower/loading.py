@@ -25,7 +25,9 @@ from tokenizers.processors import RobertaProcessing
 
 from libero_ivra.errors import UserError
 from libero_ivra.policies.flower import keymap
+from libero_ivra.policies.device import resolve_device
 from libero_ivra.policies.flower.config import PROMPT_MAX_TOKENS, FlowerConfig, flower_config, read_hydra_config
+from libero_ivra.policies.flower.flow_embedding import base_table_mean
 from libero_ivra.policies.flower.modeling import FLOWER
 
 log = logging.getLogger(__name__)
@@ -34,18 +36,24 @@ WEIGHTS = "model.safetensors"
 CONFIG_NAMES = ("config.yaml", "config.json")
 TOKENIZER_REPO = "microsoft/Florence-2-large"
 #: Buffers that are pure functions of the config; computed when a checkpoint lacks them.
-COMPUTED_BUFFERS = ("self_attn.cos", "self_attn.sin", "visual_temporal_embed.pos_idx_to_embed")
+COMPUTED_BUFFERS = ("visual_temporal_embed.pos_idx_to_embed",)
+#: RoPE tables are never recomputed: the released files carry wavelength-1000 tables in the flow
+#: blocks taken from pretraining (0-11) and wavelength 32 in the others (12-17), which no single
+#: ``rope_theta`` reproduces.
+ROPE_BUFFERS = ("self_attn.cos", "self_attn.sin")
 
 
 @dataclass
 class LoadReport:
-    """What loading found: keys ignored on purpose, unknown keys, buffers computed locally."""
+    """What loading found: keys ignored on purpose, unknown keys, buffers computed locally, and
+    where the ``<Flow>`` embedding came from (a base-table file, or ``checkpoint``)."""
 
     folder: Path
     ignored: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
     computed: list[str] = field(default_factory=list)
     transform_from_config: bool = True
+    flow_embedding_source: str = "checkpoint"
 
 
 def _snapshot(repo_id: str, patterns: list[str]) -> Path:
@@ -90,18 +98,30 @@ def _read_weights(folder: Path) -> dict[str, torch.Tensor]:
         return {k: f.get_tensor(k) for k in f.keys()}
 
 
-def load_flower(checkpoint: str, device: str | torch.device = "cpu") -> tuple[FLOWER, LoadReport]:
-    """Build FLOWER from a released checkpoint; every weight the forward needs must be present."""
+def load_flower(
+    checkpoint: str, device: str | torch.device = "cpu", flow_table: Path | None = None
+) -> tuple[FLOWER, LoadReport]:
+    """Build FLOWER from a released checkpoint; every weight the forward needs must be present.
+
+    flow_table: a weights file of the base Florence-2 (see ``flow_embedding.py``) whose token
+    embeddings give ``<Flow>`` as the official evaluation gets it; None takes the stand-in, the
+    mean of the checkpoint's own rows.
+    """
     folder = resolve_checkpoint(checkpoint)
     hydra = read_hydra_config(_config_file(folder))
     mapped = keymap.remap(_read_weights(folder))
     shapes = {k: tuple(v.shape) for k, v in mapped.tensors.items()}
     cfg, transform_found = flower_config(folder, hydra, shapes)
-    with torch.device(device):
+    with torch.device(resolve_device(device)):
         model = FLOWER(cfg)
     report = LoadReport(folder, mapped.ignored, mapped.unexpected, transform_from_config=transform_found)
     _load_tensors(model, mapped, report, checkpoint)
-    model.use_vocabulary_mean_flow_embedding()
+    if flow_table is None:
+        model.use_vocabulary_mean_flow_embedding()
+    else:
+        rows = model.vlm.encoder.embed_tokens.weight.shape[0] - 1  # the table before <Flow> was added
+        model.set_flow_embedding(base_table_mean(flow_table, rows, cfg.context_dim))
+        report.flow_embedding_source = str(flow_table)
     model.eval()
     _log_report(report, cfg)
     return model, report
@@ -115,6 +135,13 @@ def _load_tensors(model: FLOWER, mapped: keymap.Remapped, report: LoadReport, ch
     missing = sorted(set(own) - set(mapped.tensors))
     report.computed = [k for k in missing if k.endswith(COMPUTED_BUFFERS)]
     missing = [k for k in missing if k not in report.computed]
+    rope = [k for k in missing if k.endswith(ROPE_BUFFERS)]
+    if rope:
+        more = f" and {len(rope) - 1} more" if len(rope) > 1 else ""
+        raise UserError(
+            f"FLOWER checkpoint {checkpoint!r} lacks the RoPE table {keymap.released_name(rope[0])}{more}; RoPE tables "
+            "are not recomputed, since the released flow blocks carry different wavelengths (1000 from pretraining, 32 after)"
+        )
     if missing:
         names = ", ".join(keymap.released_name(k) for k in missing[:3])
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
@@ -136,8 +163,10 @@ def _log_report(report: LoadReport, cfg: FlowerConfig) -> None:
     if report.computed:
         log.info("FLOWER checkpoint %s: computed %d buffer(s) absent from the checkpoint", report.folder, len(report.computed))
     if not report.transform_from_config:
-        log.warning("FLOWER checkpoint %s: no datamodule.transforms.val; using Resize(%d) and CLIP normalisation",
-                    report.folder, cfg.transform.size)
+        t = cfg.transform
+        log.warning("FLOWER checkpoint %s: no datamodule.transforms.val; assuming FLOWER's LIBERO val transforms: "
+                    "Resize(%d, antialias=True), /255, Normalize(mean=%s, std=%s)", report.folder, t.size,
+                    list(t.mean), list(t.std))
 
 
 def load_tokenizer(folder: Path) -> Tokenizer:

@@ -18,8 +18,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
-from torchvision.transforms.v2 import functional as TF
 
 from libero_ivra.ivra import IVRAConfig, IVRAInjector, affinity_weights
 from libero_ivra.policies.flower.config import FlowerConfig
@@ -41,6 +41,43 @@ def visual_patch_starts(grid: int, num_views: int) -> list[int]:
     return [v * per_view + 1 for v in range(num_views)]
 
 
+def released_span_starts(grid: int, num_views: int) -> list[int]:
+    """The released IVRA overlay's span starts ``v * g*g``: g = 4, two views: [0, 16].
+
+    Each span is g*g long, so the static one covers its pooled token and patches 1..g*g-1 and
+    the wrist one the last static patch, the wrist pooled token and its first patches
+    (fixture README, "IVRA outputs"). Spans ``released`` reproduce it; ``patches`` is the
+    correction (``visual_patch_starts``).
+    """
+    return [v * grid * grid for v in range(num_views)]
+
+
+SPAN_STARTS = {"patches": visual_patch_starts, "released": released_span_starts}
+
+
+def resized_size(height: int, width: int, size: int) -> tuple[int, int]:
+    """torchvision's ``Resize(size)`` output for an int size: the shorter edge becomes ``size``,
+    the longer ``int(size * long / short)``."""
+    if height <= width:
+        return size, int(size * width / height)
+    return int(size * height / width), size
+
+
+def resize_uint8(images: torch.Tensor, size: int) -> torch.Tensor:
+    """``[N, 3, H, W]`` uint8 through torchvision v1 ``transforms.Resize(size, antialias=True)``.
+
+    What v1 does with a uint8 tensor: nothing when the size already fits; otherwise bilinear
+    antialiased interpolation in float32, rounded half to even, cast back to uint8. (The v2
+    functional resize uses a native uint8 kernel instead, which differs by one level on about
+    a fifth of the values.) The same operations run on every device.
+    """
+    out = resized_size(images.shape[-2], images.shape[-1], size)
+    if out == tuple(images.shape[-2:]):
+        return images
+    resized = F.interpolate(images.float(), size=out, mode="bilinear", align_corners=False, antialias=True)
+    return resized.round().to(torch.uint8)
+
+
 @dataclass
 class Observation:
     """Encoder output of a batch: ``features [B, S, d]``; ``mask [B, S]`` (True = real token) or
@@ -58,7 +95,8 @@ class FLOWER(nn.Module):
     to the freshly loaded microsoft/Florence-2-large, i.e. (transformers >= 4.46, "mean
     resizing") the mean of Florence-2's own token embeddings; it is not in the checkpoint, and
     the saved ``<Flow>`` row is not what the model saw (flower.md Addendum). The loader sets it
-    to the mean of the checkpoint's non-added rows (``use_vocabulary_mean_flow_embedding``).
+    from the base Florence-2 table when one is given (flow_embedding.py), else to the mean of the
+    checkpoint's non-added rows (``use_vocabulary_mean_flow_embedding``).
     """
 
     def __init__(self, config: FlowerConfig) -> None:
@@ -73,10 +111,14 @@ class FLOWER(nn.Module):
     # Setup.
 
     def use_vocabulary_mean_flow_embedding(self) -> None:
-        """``<Flow>`` := mean of the embedding rows before the last (the added ``<Flow>`` row)."""
+        """The stand-in ``<Flow>``: mean of the checkpoint's rows before the added ``<Flow>`` row."""
+        table = self.vlm.encoder.embed_tokens.weight
+        self.set_flow_embedding(table[:-1].float().mean(dim=0))
+
+    def set_flow_embedding(self, value: torch.Tensor) -> None:
+        """``<Flow>`` := ``value`` (e.g. the mean of the base Florence-2 table, flow_embedding.py)."""
         with torch.no_grad():
-            table = self.vlm.encoder.embed_tokens.weight
-            self.flow_embedding.copy_(table[:-1].float().mean(dim=0).to(table.dtype))
+            self.flow_embedding.copy_(value.to(self.flow_embedding.dtype))
 
     def configure_ivra(self, ivra: IVRAConfig) -> None:
         """Install (or, when disabled, remove) IVRA on the encoder layers."""
@@ -89,6 +131,7 @@ class FLOWER(nn.Module):
         self.ivra = dataclasses.replace(ivra, source=source)
         if ivra.enabled:
             self._injector = IVRAInjector(self.vlm.encoder.layers, self.ivra)
+            self.ivra = dataclasses.replace(self.ivra, layers=self._injector.layer_indices)
 
     # Inputs.
 
@@ -96,13 +139,15 @@ class FLOWER(nn.Module):
         """``[..., H, W, 3]`` uint8 RGB -> normalised ``[..., 3, S, S]`` float pixels.
 
         The LIBERO val transforms as FLOWER's LIBERO evaluation applies them: uint8 CHW,
-        ``Resize(S, antialias=True)`` on uint8, /255, ``Normalize(mean, std)``.
+        torchvision v1 ``Resize(S, antialias=True)`` on uint8 (``resize_uint8``), /255,
+        ``Normalize(mean, std)``.
         """
         t = self.config.transform
         lead = images.shape[:-3]
-        chw = images.reshape(-1, *images.shape[-3:]).permute(0, 3, 1, 2)
-        chw = TF.resize(chw, [t.size], antialias=True)
-        pixels = TF.normalize(chw.float() / 255.0, list(t.mean), list(t.std))
+        chw = resize_uint8(images.reshape(-1, *images.shape[-3:]).permute(0, 3, 1, 2), t.size)
+        mean = torch.tensor(t.mean, device=chw.device).view(1, 3, 1, 1)
+        std = torch.tensor(t.std, device=chw.device).view(1, 3, 1, 1)
+        pixels = (chw.float() / 255.0 - mean) / std
         return pixels.reshape(*lead, *pixels.shape[-3:])
 
     def grid(self) -> int:
@@ -139,7 +184,7 @@ class FLOWER(nn.Module):
             return
         b, v = patches.shape[:2]
         weights = affinity_weights(patches, clip_negative=self.ivra.clip_negative)
-        starts = torch.tensor(visual_patch_starts(self.grid(), v), dtype=torch.long).expand(b, v)
+        starts = torch.tensor(SPAN_STARTS[self.ivra.spans](self.grid(), v), dtype=torch.long).expand(b, v)
         with self._injector.visual_tokens(starts, weights):
             yield
 

@@ -8,17 +8,21 @@ per-slot queues); actions go to the env unchanged, clamped to [-1, 1] by the sam
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
 from tokenizers import Tokenizer
 
 from libero_ivra.errors import UserError
+from libero_ivra.hub import Unavailable, locate_weights
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
 from libero_ivra.policies.base import ChunkingPolicy, Frames
+from libero_ivra.policies.device import resolve_device
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
 from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER
+from libero_ivra.spec import FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN, resolve_flow_embedding_source
 
 
 def policy_prompt(instruction: str) -> str:
@@ -100,14 +104,37 @@ class FLOWERPolicy(ChunkingPolicy):
         self._generators.clear()
 
 
+#: Model settings of the preset (``[model]``) this package reads.
+_MODEL_SETTINGS = ("sampling_steps", "chunk", "flow_embedding_source")
+
+
+def flow_table(source: str) -> Path | None:
+    """The base Florence-2 weights file for ``<Flow>`` (a located source), or None for the stand-in.
+
+    The spec resolves the preset's source once (``spec.resolve_flow_embedding_source``); a
+    source that is not yet located is resolved the same way here.
+    """
+    resolved = resolve_flow_embedding_source(source)
+    if resolved == FLOW_EMBEDDING_STAND_IN:
+        return None
+    try:
+        return locate_weights(resolved).path
+    except Unavailable as e:
+        raise UserError(f"<Flow> embedding source {resolved}: {e}") from None
+
+
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str
+    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str | torch.device
 ) -> FLOWERPolicy:
     """FLOWER for a suite: the given checkpoint, else the preset's hub id for the suite."""
+    unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
+    if unknown:
+        raise UserError(f"model preset {preset.name!r}: unknown FLOWER settings {', '.join(unknown)}")
     source = checkpoint or preset.checkpoint_for(suite)
     if not source:
         raise UserError(f"no FLOWER checkpoint for suite {suite.name!r}; pass one explicitly")
-    model, report = load_flower(source, device=device)
+    table = flow_table(str(preset.model.get(FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN)))
+    model, report = load_flower(source, device=resolve_device(device), flow_table=table)
     try:
         model.configure_ivra(ivra)
     except ValueError as e:

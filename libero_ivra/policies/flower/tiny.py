@@ -1,11 +1,13 @@
 """Tiny random FLOWER checkpoints in the released layout, for tests and smoke runs.
 
-The folder looks like a released one (``model.safetensors`` with FLOWER's own key names, a
-Hydra ``config.yaml``) plus what released repos leave to microsoft/Florence-2-large: a
+The folder looks like a released one (``model.safetensors`` with the key names of the released
+files, or another naming of keymap.py; a Hydra ``config.yaml``; the first flow block's RoPE
+tables of wavelength 1000, as the blocks taken from pretraining carry) plus what released
+repos leave to microsoft/Florence-2-large: a
 ``florence2_config.json`` with the tiny sizes and a tiny BART-layout ``tokenizer.json``. The
 state dict includes the keys the loader must skip (the LM bias, the two other action types,
 the action-space embedder), so the whole key map is exercised. The text encoder keeps
-Florence-2-large's 12 layers, so the preset's IVRA layer 11 exists.
+Florence-2-large's 12 layers, as the preset's IVRA layer -1 (the last) assumes.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from libero_ivra.policies.flower.config import (
     PROMPT_TEMPLATE,
     FlowerConfig,
 )
+from libero_ivra.policies.flower.flow_head import rope_tables
 from libero_ivra.policies.flower.modeling import FLOWER
 
 # Florence-2-large's layout at tiny widths (every structural setting kept).
@@ -46,6 +49,8 @@ TINY_IMAGE_SIZE = 112
 MAX_POSITIONS = 256
 #: The other action types of the released head (FVC ``ActionIndex``), present but unused on LIBERO.
 OTHER_ACTION_TYPES = {"joint_single": 8, "bimanual_nav": 16}
+#: RoPE wavelength of the flow blocks that come from pretraining (blocks 0-11 of the released 18).
+PRETRAINED_ROPE_THETA = 1000.0
 
 _CORPUS = [
     "open the middle drawer of the cabinet",
@@ -160,12 +165,12 @@ def _hydra_config(cfg: FlowerConfig) -> dict:
     return {"model": model, "datamodule": {"transforms": {"val": {"rgb_static": transform, "rgb_gripper": transform}}}}
 
 
-def make_tiny_checkpoint(directory: str | Path, seed: int = 0, naming: str = "released") -> Path:
+def make_tiny_checkpoint(directory: str | Path, seed: int = 0, naming: str = "hub") -> Path:
     """Write a tiny random FLOWER checkpoint to ``directory``; returns the folder.
 
-    naming: ``released`` (``vlm.language_model.model.encoder.*``, ``mlp.fc1``; both copies of
-    the shared embedding) or ``legacy`` (``vlm.language_encoder.*``, ``mlp.c_fc1``; the
-    encoder's copy only).
+    naming (keymap.py): ``hub``, the spelling of the mbreuss/flower_libero_* files
+    (``vlm.language_encoder.*``, ``vlm.language_shared.weight``); ``module``, FLOWERVLA's
+    ``state_dict()`` names; or ``legacy`` (``mlp.c_fc1``, the encoder's copy of the embedding only).
     """
     if naming not in keymap.NAMINGS:
         raise ValueError(f"naming must be one of {keymap.NAMINGS}, got {naming!r}")
@@ -177,9 +182,13 @@ def make_tiny_checkpoint(directory: str | Path, seed: int = 0, naming: str = "re
     gen = torch.Generator().manual_seed(seed)
     model = FLOWER(cfg)
     _randomize(model, gen)
+    attn = model.head.blocks[0].self_attn
+    cos, sin = rope_tables(attn.head_dim, cfg.query_seq_len, PRETRAINED_ROPE_THETA)
+    attn.cos.copy_(cos)
+    attn.sin.copy_(sin)
     native = {k: v for k, v in model.state_dict().items() if k != "flow_embedding"}
     tensors = keymap.to_released(native, naming)
-    tensors.update(_unused_released_tensors(cfg, vocab_rows, gen))
+    tensors.update({keymap.spell(k, naming): v for k, v in _unused_released_tensors(cfg, vocab_rows, gen).items()})
     save_file({k: v.detach().clone().contiguous() for k, v in tensors.items()}, str(folder / "model.safetensors"))
     (folder / "config.yaml").write_text(yaml.safe_dump(_hydra_config(cfg), sort_keys=False), encoding="utf-8")
     florence = {"vision_config": TINY_VISION, "text_config": dict(TINY_TEXT, vocab_size=vocab_rows - 1,

@@ -16,6 +16,7 @@ import torch
 from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
 from libero_ivra.policies.base import Frames, Policy
+from libero_ivra.policies.device import resolve_device
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder, resolve_checkpoint
 from libero_ivra.policies.openvla.modeling import OpenVLA
@@ -73,21 +74,8 @@ class OpenVLAPolicy(Policy):
                 torch.cuda.empty_cache()
 
 
-def resolve_device(device: str) -> torch.device:
-    """``"auto"`` -> CUDA when available, else CPU."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        resolved = torch.device(device)
-    except RuntimeError:
-        raise UserError(f"unknown device {device!r}") from None
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"device {device!r} requested but CUDA is not available")
-    return resolved
-
-
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str
+    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str | torch.device
 ) -> OpenVLAPolicy:
     """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU.
 
@@ -96,6 +84,10 @@ def build_policy(
     unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
     if unknown:
         raise UserError(f"model preset {preset.name!r}: unknown OpenVLA settings {', '.join(unknown)}")
+    if ivra.enabled and ivra.spans != "patches":
+        # "released" names the span layout of FLOWER's released IVRA code; OpenVLA's image is one
+        # block of patch tokens, so only "patches" means anything here.
+        raise UserError(f"OpenVLA IVRA spans must be 'patches' (its image tokens are all patches), got {ivra.spans!r}")
     checkpoint = checkpoint or preset.checkpoint_for(suite)
     if checkpoint is None:
         raise UserError(
