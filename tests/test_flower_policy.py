@@ -169,6 +169,44 @@ def test_ivra_spans_exclude_the_pooled_tokens(checkpoint, tmp_path, size, grid):
     assert mixed_positions(model, pixels, ids) == patches
 
 
+def test_the_preset_reproduces_the_released_ivra_setting(checkpoint, preset, tmp_path):
+    assert preset.ivra.spans == "released" and preset.ivra.layers == (-1,)
+    assert (preset.ivra.position, preset.ivra.lam, preset.ivra.source, preset.ivra.clip_negative) == (
+        "output", 0.2, "davit_keys", False)
+    model = ivra_policy(checkpoint, preset).model
+    assert model.ivra.layers == (len(model.vlm.encoder.layers) - 1,) == (11,)
+    pixels = model.preprocess(torch.from_numpy(np.stack([[f[c] for c in f] for f in frames(4, n=1)])))
+    ids = torch.tensor([load_tokenizer(checkpoint).encode(policy_prompt(INSTRUCTIONS[0])).ids])
+    n = model.grid() ** 2
+    # The released overlay's spans [0, N) and [N, 2N): pooled tokens in, last wrist patches out.
+    assert mixed_positions(model, pixels, ids) == list(range(2 * n))
+    model.configure_ivra(dataclasses.replace(preset.ivra, enabled=True, spans="patches"))
+    assert mixed_positions(model, pixels, ids) == list(range(1, 1 + n)) + list(range(2 + n, 2 + 2 * n))
+
+
+def test_spans_reach_the_spec_hash_and_the_report_text():
+    from libero_ivra.report.compare import RunInfo
+    from libero_ivra.spec import build_spec
+
+    released = build_spec(suite="goal", model="flower", ivra=True, flow_embedding_source="checkpoint")
+    patches = build_spec(suite="goal", model="flower", ivra=True, ivra_spans="patches", flow_embedding_source="checkpoint")
+    assert released.policy_config()["ivra"]["spans"] == "released" and patches.ivra.spans == "patches"
+    assert released.policy_hash != patches.policy_hash
+    info = RunInfo(run="r", suite_name="goal", benchmark="libero_goal", model="flower", kind="flower", checkpoint=None,
+                   ivra=released.policy_config()["ivra"], max_steps=1, spec_hash="", policy_hash="", protocol_hash="",
+                   fingerprint={}, started_at=0.0, ended_at=None, episodes=0, errors=0)
+    assert info.policy_text == "flower + IVRA (layers -1, output, lambda 0.2, davit_keys, no clip, released spans)"
+    with pytest.raises(UserError, match="spans"):
+        build_spec(suite="goal", model="flower", ivra=True, ivra_spans="pooled")
+
+
+def test_openvla_refuses_the_released_spans():
+    openvla = load_policy_preset("openvla")
+    ivra = dataclasses.replace(openvla.ivra, enabled=True, spans="released")
+    with pytest.raises(UserError, match="OpenVLA IVRA spans must be 'patches'"):
+        build_policy(openvla, suite=load_suite("goal"), checkpoint="unused/checkpoint", ivra=ivra, device="cpu")
+
+
 def test_ivra_settings_are_validated(checkpoint, preset):
     with pytest.raises(UserError, match="source"):
         ivra_policy(checkpoint, preset, source="dino:-2")

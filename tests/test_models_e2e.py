@@ -1,4 +1,8 @@
-"""The model policies through the whole runner on a real LIBERO task, IVRA off and on."""
+"""Every policy kind through the CLI as a user runs it: no optional flag but a (tiny) checkpoint.
+
+No ``--device``: the default ``auto`` must resolve for every model. The models run with IVRA
+off and on, each with its preset's own IVRA setting.
+"""
 
 import pytest
 
@@ -7,13 +11,26 @@ from libero_ivra.run.runner import STORE_NAME
 from libero_ivra.store import Store
 
 
+def run_args(model: str, out, *extra: str) -> list[str]:
+    return ["run", "--suite", "goal", "--model", model, "--tasks", "0", "--trials", "1", "--out", str(out), *extra]
+
+
+@pytest.mark.parametrize("model", ["zero", "random"])
+def test_plumbing_policies_run_with_the_defaults(tmp_path, model):
+    out = tmp_path / "out"
+    main(run_args(model, out, "--max-steps", "3"))
+    with Store.open(out / STORE_NAME) as store:
+        (run,) = store.runs()
+        (ep,) = store.episodes(run.run)
+        assert (ep.error, ep.steps) == (None, 3)
+
+
 @pytest.mark.parametrize("model, steps", [("openvla", 3), ("flower", 12)])
 def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, steps):
     ckpt, out = tmp_path / "ckpt", tmp_path / "out"
     main(["make-tiny", model, str(ckpt)])
-    common = ["run", "--suite", "goal", "--model", model, "--checkpoint", str(ckpt), "--tasks", "0",
-              "--trials", "1", "--max-steps", str(steps), "--out", str(out), "--device", "cpu"]
-    main(common + ["--no-ivra"])
+    common = run_args(model, out, "--checkpoint", str(ckpt), "--max-steps", str(steps))
+    main(common)
     main(common + ["--ivra"])
     assert capsys.readouterr().out.count("IVRA on") == 1  # the per-task table of the second run
     with Store.open(out / STORE_NAME) as store:
@@ -22,6 +39,10 @@ def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, ste
         off, on = sorted(runs, key=lambda r: r.spec["policy"]["ivra"]["enabled"])
         assert off.protocol_hash == on.protocol_hash and off.policy_hash != on.policy_hash
         assert on.spec["policy"]["ivra"]["enabled"] and not off.spec["policy"]["ivra"]["enabled"]
+        assert on.spec["policy"]["ivra"]["spans"] == {"openvla": "patches", "flower": "released"}[model]
+        if model == "flower":
+            # The hub is offline in the tests: the <Flow> stand-in, recorded as such.
+            assert {r.spec["policy"]["model_settings"]["flow_embedding_source"] for r in runs} == {"checkpoint"}
         for r in (off, on):
             (ep,) = store.episodes(r.run)
             assert (ep.error, ep.steps, ep.task_id, ep.trial) == (None, steps, 0, 0)
