@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import save_file
 
 from libero_ivra.errors import UserError
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy
 from libero_ivra.policies.flower import load_flower, make_tiny_checkpoint
 from libero_ivra.spec import build_spec
@@ -51,7 +52,7 @@ def flower_spec(checkpoint: Path, source: str | None):
 
 
 def built(spec):
-    return build_policy(spec.preset, suite=spec.suite, checkpoint=spec.checkpoint, ivra=spec.ivra, device="cpu")
+    return build_policy(spec, ExecutionOptions(device="cpu"))
 
 
 def test_mean_of_the_base_table_from_a_local_folder(checkpoint, rows, tmp_path):

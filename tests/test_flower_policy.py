@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.presets import IVRAConfig
+from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy
 from libero_ivra.policies.flower import FLOWERPolicy, load_flower, load_tokenizer, make_tiny_checkpoint, visual_patch_starts
 from libero_ivra.policies.flower.policy import policy_prompt
-from libero_ivra.presets import load_policy_preset, load_suite
+from libero_ivra.presets import IVRAConfig, load_policy_preset
+from libero_ivra.spec import build_spec
 
 INSTRUCTIONS = ["open the middle drawer of the cabinet", "put the bowl on the plate"]
 
@@ -29,9 +30,14 @@ def preset():
     return load_policy_preset("flower")
 
 
+def flower_policy(checkpoint, ivra: IVRAConfig) -> FLOWERPolicy:
+    spec = build_spec(suite="goal", model="flower", tasks=(0,), trials=1, checkpoint=str(checkpoint))
+    return build_policy(dataclasses.replace(spec, ivra=ivra), ExecutionOptions(device="cpu"))
+
+
 @pytest.fixture
 def policy(checkpoint, preset) -> FLOWERPolicy:
-    return build_policy(preset, suite=load_suite("goal"), checkpoint=str(checkpoint), ivra=preset.ivra, device="cpu")
+    return flower_policy(checkpoint, preset.ivra)
 
 
 def frames(seed: int, n: int = 2, size: int = 224) -> list[dict[str, np.ndarray]]:
@@ -42,7 +48,7 @@ def frames(seed: int, n: int = 2, size: int = 224) -> list[dict[str, np.ndarray]
 
 def ivra_policy(checkpoint, preset, **changes) -> FLOWERPolicy:
     ivra = dataclasses.replace(preset.ivra, enabled=True, **changes)
-    return build_policy(preset, suite=load_suite("goal"), checkpoint=str(checkpoint), ivra=ivra, device="cpu")
+    return flower_policy(checkpoint, ivra)
 
 
 def test_preset_wiring(policy):
@@ -185,26 +191,28 @@ def test_the_preset_reproduces_the_released_ivra_setting(checkpoint, preset, tmp
 
 
 def test_spans_reach_the_spec_hash_and_the_report_text():
-    from libero_ivra.report.compare import RunInfo
-    from libero_ivra.spec import build_spec
+    from libero_ivra.spec import policy_text
 
     released = build_spec(suite="goal", model="flower", ivra=True, flow_embedding_source="checkpoint")
     patches = build_spec(suite="goal", model="flower", ivra=True, ivra_spans="patches", flow_embedding_source="checkpoint")
     assert released.policy_config()["ivra"]["spans"] == "released" and patches.ivra.spans == "patches"
     assert released.policy_hash != patches.policy_hash
-    info = RunInfo(run="r", suite_name="goal", benchmark="libero_goal", model="flower", kind="flower", checkpoint=None,
-                   ivra=released.policy_config()["ivra"], max_steps=1, spec_hash="", policy_hash="", protocol_hash="",
-                   fingerprint={}, started_at=0.0, ended_at=None, episodes=0, errors=0)
-    assert info.policy_text == "flower + IVRA (layers -1, output, lambda 0.2, davit_keys, no clip, released spans)"
+    assert policy_text("flower", released.ivra) == (
+        "flower + IVRA (layers -1, output, lambda 0.2, davit_keys, no clip, released spans)")
     with pytest.raises(UserError, match="spans"):
         build_spec(suite="goal", model="flower", ivra=True, ivra_spans="pooled")
 
 
-def test_openvla_refuses_the_released_spans():
+def test_openvla_refuses_the_released_spans(tmp_path):
+    from libero_ivra.policies.openvla import build_policy as build_openvla
+    from libero_ivra.policies.hub import Checkpoint
+
     openvla = load_policy_preset("openvla")
     ivra = dataclasses.replace(openvla.ivra, enabled=True, spans="released")
+    spec = build_spec(suite="goal", model="openvla")
     with pytest.raises(UserError, match="OpenVLA IVRA spans must be 'patches'"):
-        build_policy(openvla, suite=load_suite("goal"), checkpoint="unused/checkpoint", ivra=ivra, device="cpu")
+        build_openvla(openvla, suite=spec.suite, checkpoint=Checkpoint(tmp_path, True), ivra=ivra,
+                      device=torch.device("cpu"))
 
 
 def test_ivra_settings_are_validated(checkpoint, preset):
@@ -215,7 +223,8 @@ def test_ivra_settings_are_validated(checkpoint, preset):
     assert ivra_policy(checkpoint, preset, layers=(-1,), position="P3").model.ivra.position == "P3"
 
 
-def test_build_policy_needs_a_checkpoint(preset):
-    suite = dataclasses.replace(load_suite("goal"), benchmark="libero_unknown")
-    with pytest.raises(UserError, match="no FLOWER checkpoint"):
-        build_policy(preset, suite=suite, checkpoint=None, ivra=preset.ivra, device="cpu")
+def test_build_policy_needs_a_checkpoint():
+    spec = build_spec(suite="goal", model="flower", tasks=(0,), trials=1)
+    spec = dataclasses.replace(spec, suite=dataclasses.replace(spec.suite, benchmark="libero_unknown"))
+    with pytest.raises(UserError, match="no released flower checkpoint for libero_unknown"):
+        build_policy(spec)

@@ -7,8 +7,7 @@ off and on, each with its preset's own IVRA setting.
 import pytest
 
 from libero_ivra.cli import main
-from libero_ivra.run.runner import STORE_NAME
-from libero_ivra.store import Store
+from libero_ivra.store import STORE_NAME, Store
 
 
 def run_args(model: str, out, *extra: str) -> list[str]:
@@ -32,7 +31,7 @@ def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, ste
     common = run_args(model, out, "--checkpoint", str(ckpt), "--max-steps", str(steps))
     main(common)
     main(common + ["--ivra"])
-    assert capsys.readouterr().out.count("IVRA on") == 1  # the per-task table of the second run
+    assert capsys.readouterr().out.count(" + IVRA (layers") == 1  # the per-task table of the second run
     with Store.open(out / STORE_NAME) as store:
         runs = store.runs()
         assert len(runs) == 2

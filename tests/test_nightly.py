@@ -8,12 +8,11 @@ import pytest
 from planted_stores import fake_executor, fingerprint, open_store
 
 from libero_ivra import cli
-from libero_ivra.baseline import accept, latest_runs, load_baselines
+from libero_ivra.campaigns.baselines import accept, latest_runs, load_baselines
+from libero_ivra.campaigns.nightly import load_config, night, write_night
 from libero_ivra.errors import UserError
-from libero_ivra.report.nightly import load_config, night
-from libero_ivra.report.verdict import Thresholds, judge
 from libero_ivra.report.compare import PairedResult
-from libero_ivra.report.writer import write_nightly
+from libero_ivra.report.verdict import Thresholds, judge
 from libero_ivra.stats import PairedTable
 
 CONFIG = """
@@ -50,7 +49,7 @@ def _baseline_night(cfg):
 def test_config_defaults_and_validation(tmp_path):
     cfg = _config(tmp_path)
     assert cfg.ivra == (False, True) and cfg.report == tmp_path / "store" / "report"
-    assert [s.label for s in cfg.specs()] == ["goal-random", "goal-random-ivra"]
+    assert [s.label for s in cfg.specs()] == ["goal random", "goal random+IVRA"]
     bad = tmp_path / "bad.toml"
     bad.write_text('suites = ["goal"]\nmodels = ["random"]\nnights = 3\n')
     with pytest.raises(UserError, match="unknown keys nights"):
@@ -103,7 +102,7 @@ def test_drift_warnings_lead_the_report(tmp_path):
     warnings = report.warnings()
     assert any("torch 2.5.1 -> 2.6.0" in w for w in warnings)
     assert any("different first frames" in w and "20 of 20" in w for w in warnings)
-    html = write_nightly(cfg.report, report)
+    html = write_night(cfg.report, report)
     md = (cfg.report / "report.md").read_text().splitlines()
     assert md[0].startswith("# Nightly") and md[2].startswith("> **WARNING**") and "torch" in md[2]
     assert "WARNING" in html.read_text()
@@ -150,3 +149,15 @@ def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, cap
     assert history.count("<tr>") == 1 + 6 and "data:image/png;base64," in history
     cli.main(["report", str(store)])  # re-render from the stored runs
     assert json.loads((report / "report.json").read_text())["exit_code"] == 1
+
+
+def test_config_takes_the_execution_options_of_run(tmp_path):
+    path = tmp_path / "n.toml"
+    path.write_text('suites = ["goal"]\nmodels = ["random"]\nworkers = "auto"\nbatch_size = 4\nvideo = 1\n')
+    cfg = load_config(path)
+    assert (cfg.execution.workers, cfg.execution.batch_size, cfg.execution.video) == ("auto", 4, 1)
+    for bad, message in (('workers = 0', "'workers' must be a positive integer"), ('backend = "slurm"', "backend must be one of"),
+                         ('batch_size = "x"', "'batch_size' must be an integer")):
+        path.write_text(f'suites = ["goal"]\nmodels = ["random"]\n{bad}\n')
+        with pytest.raises(UserError, match=message):
+            load_config(path)

@@ -1,4 +1,4 @@
-"""The torch device a model runs on: ``"auto"`` picks CUDA when available, else the CPU."""
+"""The torch device a run asks for."""
 
 from __future__ import annotations
 
@@ -8,16 +8,13 @@ from libero_ivra.errors import UserError
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
-    """``"auto"`` -> ``cuda`` when available, else ``cpu``; anything else is checked as given."""
-    if isinstance(device, torch.device):
-        resolved = device
-    elif device == "auto":
+    """``"auto"`` -> CUDA when available, else CPU; a named device must exist."""
+    if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        try:
-            resolved = torch.device(device)
-        except RuntimeError:
-            raise UserError(f"unknown device {device!r}; use auto, cpu, cuda or cuda:N") from None
+    try:
+        resolved = torch.device(device)
+    except RuntimeError:
+        raise UserError(f"unknown device {device!r}") from None
     if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"device {str(device)!r} requested but CUDA is not available")
+        raise UserError(f"device {device!r} requested but CUDA is not available")
     return resolved

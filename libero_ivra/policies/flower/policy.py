@@ -15,10 +15,10 @@ import torch
 from tokenizers import Tokenizer
 
 from libero_ivra.errors import UserError
-from libero_ivra.hub import Unavailable, locate_weights
-from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import ChunkingPolicy, Frames
-from libero_ivra.policies.device import resolve_device
+from libero_ivra.policies import hub
+from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
 from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER
@@ -118,23 +118,20 @@ def flow_table(source: str) -> Path | None:
     if resolved == FLOW_EMBEDDING_STAND_IN:
         return None
     try:
-        return locate_weights(resolved).path
-    except Unavailable as e:
+        return hub.locate_weights(resolved).path
+    except hub.Unavailable as e:
         raise UserError(f"<Flow> embedding source {resolved}: {e}") from None
 
 
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: str | None, ivra: IVRAConfig, device: str | torch.device
+    preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> FLOWERPolicy:
-    """FLOWER for a suite: the given checkpoint, else the preset's hub id for the suite."""
+    """FLOWER for a suite from a resolved checkpoint folder."""
     unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
     if unknown:
         raise UserError(f"model preset {preset.name!r}: unknown FLOWER settings {', '.join(unknown)}")
-    source = checkpoint or preset.checkpoint_for(suite)
-    if not source:
-        raise UserError(f"no FLOWER checkpoint for suite {suite.name!r}; pass one explicitly")
     table = flow_table(str(preset.model.get(FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN)))
-    model, report = load_flower(source, device=resolve_device(device), flow_table=table)
+    model, report = load_flower(checkpoint.folder, device=device, flow_table=table)
     try:
         model.configure_ivra(ivra)
     except ValueError as e:
