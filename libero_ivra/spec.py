@@ -183,6 +183,11 @@ class StoredSpec:
     def policy_text(self) -> str:
         return policy_text(self.model, self.ivra)
 
+    @property
+    def numerics(self) -> str | None:
+        """The numerics mode (None: a plumbing policy, or a run stored before the setting existed)."""
+        return self.model_settings.get("numerics")
+
 
 def resolve_checkpoint(value: str | None) -> str | None:
     """A local folder (made absolute) or a hub id ``org/name``; a missing path is an error.
@@ -243,11 +248,18 @@ def build_spec(
     ivra_clip: bool | None = None,
     ivra_spans: str | None = None,
     flow_embedding_source: str | None = None,
+    numerics: str | None = None,
     seed: int = BASE_SEED,
 ) -> RunSpec:
-    """Build and validate a run spec from names and command-line overrides."""
+    """Build and validate a run spec from names and command-line overrides.
+
+    numerics: ``strict`` or ``fast``, overriding the preset's ``[model] numerics`` (a policy
+    setting, so it is in the policy hash); plumbing policies have no numerics and ignore it.
+    """
     suite_p = load_suite(suite)
     preset = _model_settings(load_policy_preset(model), flow_embedding_source)
+    if numerics is not None:
+        preset = preset.with_numerics(numerics)
     overrides = {
         "enabled": ivra,
         "layers": ivra_layers,
