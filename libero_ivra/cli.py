@@ -57,6 +57,11 @@ IvraLambda = Annotated[Optional[float], typer.Option("--ivra-lambda", help="IVRA
 IvraPosition = Annotated[Optional[str], typer.Option("--ivra-position", help="IVRA's position: P0..P4 or output.")]
 IvraSource = Annotated[Optional[str], typer.Option("--ivra-source", help="IVRA's affinity features, e.g. dino:-2.")]
 IvraClip = Annotated[Optional[bool], typer.Option("--ivra-clip/--no-ivra-clip", help="Clip negative affinities.")]
+IvraSpans = Annotated[Optional[str], typer.Option(
+    "--ivra-spans", help="Tokens IVRA mixes per image: patches, or released (FLOWER's released IVRA code).")]
+FlowEmbeddingSource = Annotated[Optional[str], typer.Option(
+    "--flow-embedding-source",
+    help="FLOWER's <Flow> embedding: base Florence-2 weights (folder, file or hub id), or checkpoint.")]
 Numerics = Annotated[Optional[str], typer.Option(
     "--numerics", help="strict (one sample per forward, batch-invariant, as the reference; the preset default) "
                        "or fast (one batched forward per step).")]
@@ -112,10 +117,10 @@ def _with(*groups: _OptionGroup):
 
 
 def _ivra_overrides(ivra_layer: str | None, ivra_lambda: float | None, ivra_position: str | None,
-                    ivra_source: str | None, ivra_clip: bool | None) -> dict[str, Any]:
+                    ivra_source: str | None, ivra_clip: bool | None, ivra_spans: str | None) -> dict[str, Any]:
     """The IVRA settings given on the command line, as ``build_spec`` keywords."""
     return dict(ivra_layers=_parse_ints(ivra_layer, "--ivra-layer"), ivra_lambda=ivra_lambda,
-                ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip)
+                ivra_position=ivra_position, ivra_source=ivra_source, ivra_clip=ivra_clip, ivra_spans=ivra_spans)
 
 
 def _execution(**options: Any):
@@ -126,7 +131,8 @@ def _execution(**options: Any):
 
 IVRA_OVERRIDES = _OptionGroup.of(
     "ivra_overrides", _ivra_overrides, ivra_layer=(IvraLayer, None), ivra_lambda=(IvraLambda, None),
-    ivra_position=(IvraPosition, None), ivra_source=(IvraSource, None), ivra_clip=(IvraClip, None))
+    ivra_position=(IvraPosition, None), ivra_source=(IvraSource, None), ivra_clip=(IvraClip, None),
+    ivra_spans=(IvraSpans, None))
 EXECUTION = _OptionGroup.of(
     "options", _execution, device=(Device, "auto"), workers=(Workers, "1"), batch_size=(BatchSize, None),
     backend=(Backend, "local"), ray_address=(RayAddress, None), ray_actors=(RayActors, None), video=(Video, 0))
@@ -143,6 +149,7 @@ def run(
     out: Path = typer.Option(Path("runs"), help="Output folder; results go to OUT/results.sqlite."),
     checkpoint: Checkpoint = None,
     ivra: bool = typer.Option(False, "--ivra/--no-ivra", help="Apply IVRA at inference."),
+    flow_embedding_source: FlowEmbeddingSource = None,
     numerics: Numerics = None,
     fresh: Fresh = False,
     ivra_overrides: dict = None,
@@ -157,7 +164,7 @@ def run(
 
     spec = build_spec(suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials,
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
-                      **ivra_overrides)
+                      flow_embedding_source=flow_embedding_source, **ivra_overrides)
     with RunProgress(console) as progress:
         run_name, todo = execute(spec, out, options, fresh=fresh, on_start=progress.start,
                                  on_episode=progress.advance)

@@ -105,7 +105,8 @@ def test_batch_equals_single_given_the_same_noise(policy):
     for s, seed in enumerate((5, 6)):
         policy.reset_slot(s, seed)
         singles.append(policy.predict_chunks([s], obs[s : s + 1], INSTRUCTIONS[s : s + 1])[0])
-    np.testing.assert_allclose(batched, np.stack(singles), rtol=0, atol=1e-5)
+    # float32 reductions over padded vs unpadded keys, through 4 Euler steps
+    np.testing.assert_allclose(batched, np.stack(singles), rtol=0, atol=2e-5)
     assert batched.shape == (2, 10, 7) and batched.dtype == np.float64
 
 
@@ -172,6 +173,46 @@ def test_ivra_spans_exclude_the_pooled_tokens(checkpoint, tmp_path, size, grid):
     # The stage-output source, with the paper's clipping, mixes exactly the patch tokens too.
     model.configure_ivra(IVRAConfig(enabled=True, layers=(11,), position="output", lam=0.2, source="davit_output"))
     assert mixed_positions(model, pixels, ids) == patches
+
+
+def test_the_preset_reproduces_the_released_ivra_setting(checkpoint, preset, tmp_path):
+    assert preset.ivra.spans == "released" and preset.ivra.layers == (-1,)
+    assert (preset.ivra.position, preset.ivra.lam, preset.ivra.source, preset.ivra.clip_negative) == (
+        "output", 0.2, "davit_keys", False)
+    model = ivra_policy(checkpoint, preset).model
+    assert model.ivra.layers == (len(model.vlm.encoder.layers) - 1,) == (11,)
+    pixels = model.preprocess(torch.from_numpy(np.stack([[f[c] for c in f] for f in frames(4, n=1)])))
+    ids = torch.tensor([load_tokenizer(checkpoint).encode(policy_prompt(INSTRUCTIONS[0])).ids])
+    n = model.grid() ** 2
+    # The released overlay's spans [0, N) and [N, 2N): pooled tokens in, last wrist patches out.
+    assert mixed_positions(model, pixels, ids) == list(range(2 * n))
+    model.configure_ivra(dataclasses.replace(preset.ivra, enabled=True, spans="patches"))
+    assert mixed_positions(model, pixels, ids) == list(range(1, 1 + n)) + list(range(2 + n, 2 + 2 * n))
+
+
+def test_spans_reach_the_spec_hash_and_the_report_text():
+    from libero_ivra.spec import policy_text
+
+    released = build_spec(suite="goal", model="flower", ivra=True, flow_embedding_source="checkpoint")
+    patches = build_spec(suite="goal", model="flower", ivra=True, ivra_spans="patches", flow_embedding_source="checkpoint")
+    assert released.policy_config()["ivra"]["spans"] == "released" and patches.ivra.spans == "patches"
+    assert released.policy_hash != patches.policy_hash
+    assert policy_text("flower", released.ivra) == (
+        "flower + IVRA (layers -1, output, lambda 0.2, davit_keys, no clip, released spans)")
+    with pytest.raises(UserError, match="spans"):
+        build_spec(suite="goal", model="flower", ivra=True, ivra_spans="pooled")
+
+
+def test_openvla_refuses_the_released_spans(tmp_path):
+    from libero_ivra.policies.openvla import build_policy as build_openvla
+    from libero_ivra.policies.hub import Checkpoint
+
+    openvla = load_policy_preset("openvla")
+    ivra = dataclasses.replace(openvla.ivra, enabled=True, spans="released")
+    spec = build_spec(suite="goal", model="openvla")
+    with pytest.raises(UserError, match="OpenVLA IVRA spans must be 'patches'"):
+        build_openvla(openvla, suite=spec.suite, checkpoint=Checkpoint(tmp_path, True), ivra=ivra,
+                      device=torch.device("cpu"))
 
 
 def test_ivra_settings_are_validated(checkpoint, preset):

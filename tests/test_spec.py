@@ -84,7 +84,7 @@ def test_stored_spec_reads_back_what_run_spec_wrote():
     assert stored.protocol == spec.preset.protocol and stored.ivra == spec.ivra
     assert (stored.suite_name, stored.benchmark, stored.tasks, stored.trials) == ("goal", "libero_goal", (1, 3), 4)
     assert stored.label == spec.label == "goal openvla+IVRA"
-    assert stored.policy_text == "openvla + IVRA (layers 20, P0, lambda 0.5, dino:-2, clip)"
+    assert stored.policy_text == "openvla + IVRA (layers 20, P0, lambda 0.5, dino:-2, clip, patches spans)"
     off = StoredSpec.from_dict(build_spec(suite="goal", model="openvla", tasks=(0,), trials=1).to_dict())
     assert not off.ivra.enabled and off.policy_text == "openvla" and off.label == "goal openvla"
 

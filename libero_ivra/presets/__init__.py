@@ -23,6 +23,10 @@ REFERENCE_LOOPS = ("openvla", "flower")
 SIMULATORS = ("robosuite-1.4.1", "robosuite-1.4.0")  # see libero_ivra/sim/simulator.py
 # Runs recorded before these settings existed seeded every reset on the installed robosuite.
 RECORDED_BEFORE_SETTINGS = {"layouts": "first", "reference_loop": "openvla", "simulator": "robosuite-1.4.0"}
+#: Which tokens of each image IVRA mixes: ``patches`` (the image's patch tokens only) or
+#: ``released`` (FLOWER's released IVRA overlay: ``[v*N, (v+1)*N)`` with N patches per view,
+#: i.e. each view's pooled token included and the spans shifted; only FLOWER has that layout).
+SPANS = ("patches", "released")
 
 #: Built-in policies that load no model (tests, benchmarks); model settings do not apply to them.
 PLUMBING_KINDS = ("zero", "random")
@@ -45,6 +49,7 @@ class IVRAConfig:
     source: which vision-encoder features build the affinity (model specific, e.g. "dino:-2").
     clip_negative: clip negative cosines to 0 before normalising rows (the paper); the
         released FLOWER code does not clip.
+    spans: which tokens of each image are mixed (see SPANS).
     """
 
     enabled: bool = False
@@ -53,11 +58,14 @@ class IVRAConfig:
     lam: float = 0.3
     source: str = ""
     clip_negative: bool = True
+    spans: str = "patches"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(int(x) for x in self.layers))
         if self.position not in POSITIONS:
             raise ValueError(f"IVRA position must be one of {', '.join(POSITIONS)}, got {self.position!r}")
+        if self.spans not in SPANS:
+            raise ValueError(f"IVRA spans must be one of {', '.join(SPANS)}, got {self.spans!r}")
         if not 0.0 <= float(self.lam) <= 1.0:
             raise ValueError(f"IVRA lambda must lie in [0, 1], got {self.lam}")
         if not self.layers:
@@ -73,7 +81,7 @@ class IVRAConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "IVRAConfig":
-        known = {k: d[k] for k in ("enabled", "layers", "position", "lam", "source", "clip_negative") if k in d}
+        known = {k: d[k] for k in ("enabled", "layers", "position", "lam", "source", "clip_negative", "spans") if k in d}
         unknown = set(d) - set(known)
         if unknown:
             raise ValueError(f"unknown IVRA settings: {', '.join(sorted(unknown))}")

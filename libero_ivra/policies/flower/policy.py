@@ -8,6 +8,7 @@ per-slot queues); actions go to the env unchanged, clamped to [-1, 1] by the sam
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -16,10 +17,12 @@ from tokenizers import Tokenizer
 from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import ChunkingPolicy, Frames
+from libero_ivra.policies import hub
 from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
 from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER
+from libero_ivra.spec import FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN, resolve_flow_embedding_source
 
 
 def policy_prompt(instruction: str) -> str:
@@ -120,11 +123,34 @@ class FLOWERPolicy(ChunkingPolicy):
         self._generators.clear()
 
 
+#: Model settings of the preset (``[model]``) this package reads.
+_MODEL_SETTINGS = ("sampling_steps", "chunk", "numerics", "flow_embedding_source")
+
+
+def flow_table(source: str) -> Path | None:
+    """The base Florence-2 weights file for ``<Flow>`` (a located source), or None for the stand-in.
+
+    The spec resolves the preset's source once (``spec.resolve_flow_embedding_source``); a
+    source that is not yet located is resolved the same way here.
+    """
+    resolved = resolve_flow_embedding_source(source)
+    if resolved == FLOW_EMBEDDING_STAND_IN:
+        return None
+    try:
+        return hub.locate_weights(resolved).path
+    except hub.Unavailable as e:
+        raise UserError(f"<Flow> embedding source {resolved}: {e}") from None
+
+
 def build_policy(
     preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> FLOWERPolicy:
     """FLOWER for a suite from a resolved checkpoint folder."""
-    model, report = load_flower(checkpoint.folder, device=device)
+    unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
+    if unknown:
+        raise UserError(f"model preset {preset.name!r}: unknown FLOWER settings {', '.join(unknown)}")
+    table = flow_table(str(preset.model.get(FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN)))
+    model, report = load_flower(checkpoint.folder, device=device, flow_table=table)
     try:
         model.configure_ivra(ivra)
     except ValueError as e:

@@ -82,6 +82,10 @@ def build_policy(
     unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
     if unknown:
         raise UserError(f"model preset {preset.name!r}: unknown OpenVLA settings {', '.join(unknown)}")
+    if ivra.enabled and ivra.spans != "patches":
+        # "released" names the span layout of FLOWER's released IVRA code; OpenVLA's image is one
+        # block of patch tokens, so only "patches" means anything here.
+        raise UserError(f"OpenVLA IVRA spans must be 'patches' (its image tokens are all patches), got {ivra.spans!r}")
     folder = checkpoint.folder
     config = load_config(folder, checkpoint.local)
     unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
