@@ -19,12 +19,16 @@ err_console = Console(stderr=True)
 
 
 def _parse_ints(value: str | None, what: str) -> tuple[int, ...] | None:
-    if value is None or value.strip() == "":
+    """None when the option is absent; a given but empty list is an error (it would mean "all")."""
+    if value is None:
         return None
     try:
-        return tuple(int(v) for v in value.split(",") if v.strip() != "")
+        values = tuple(int(v) for v in value.split(",") if v.strip() != "")
     except ValueError:
         raise UserError(f"{what} must be a comma-separated list of integers, got {value!r}") from None
+    if not values:
+        raise UserError(f"{what} must list at least one value, got {value!r}")
+    return values
 
 
 # Options shared by every command that runs episodes or builds an IVRA configuration: each is

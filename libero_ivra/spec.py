@@ -3,8 +3,9 @@
 An episode key ``(suite, task_id, trial)`` picks LIBERO's fixed initial state ``init_states[trial]``
 and a per-episode seed derived from the key. Two runs that share episode keys are paired.
 
-``spec_hash`` covers everything that can change an episode's outcome (suite, protocol,
-policy configuration, step limit, seed); it leaves out which episodes were asked for, so
+``spec_hash`` covers everything that can change an episode's outcome or select the episodes
+(the suite file's every field, protocol, policy configuration, step limit, seed), so a custom
+suite file never continues a standard run; it leaves out which episodes were asked for, so
 asking for more trials resumes the same run. ``policy_hash`` covers the policy configuration
 only, ``protocol_hash`` everything else: two runs are a valid A/B pair when their
 protocol hashes agree.
@@ -58,6 +59,9 @@ class RunSpec:
             raise UserError(f"task id {bad[0]} is out of range for suite {self.suite.name!r} (0..{self.suite.n_tasks - 1})")
         if not self.tasks:
             raise UserError("no tasks selected")
+        repeated = sorted({t for t in self.tasks if self.tasks.count(t) > 1})
+        if repeated:
+            raise UserError(f"task id {repeated[0]} is listed more than once")
         if not 1 <= self.trials <= self.suite.trials:
             raise UserError(
                 f"trials must be between 1 and {self.suite.trials} (there are {self.suite.trials} fixed initial states per task), got {self.trials}"
@@ -77,6 +81,8 @@ class RunSpec:
     def protocol_config(self) -> dict[str, Any]:
         return {
             "suite": self.suite.benchmark,
+            "suite_file": {"name": self.suite.name, "benchmark": self.suite.benchmark, "base": self.suite.base,
+                           "n_tasks": self.suite.n_tasks, "trials": self.suite.trials},
             "protocol": self.preset.protocol.to_dict(),
             "max_steps": self.max_steps,
             "seed": self.seed,
@@ -145,7 +151,10 @@ def build_spec(
     seed: int = BASE_SEED,
 ) -> RunSpec:
     """Build and validate a run spec from names and command-line overrides."""
+    from libero_ivra.sim.benchmarks import check_suite
+
     suite_p = load_suite(suite)
+    check_suite(suite_p)
     preset = load_policy_preset(model)
     overrides = {
         "enabled": ivra,

@@ -8,6 +8,7 @@ reports and the simulator workers read these objects without paying for it.
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import asdict, dataclass, field
 from importlib import resources
@@ -163,45 +164,80 @@ def policy_names() -> list[str]:
     return sorted(_package_files("policies"))
 
 
+#: A name that becomes part of file paths (run names, video folders): letters, digits, ``_ . + -``.
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+
+#: Cameras every LIBERO scene defines (its arenas add ``agentview`` and ``galleryview``, the Panda
+#: robot ``robot0_eye_in_hand`` and ``robot0_robotview``); other views exist in some scenes only.
+CAMERAS = ("agentview", "galleryview", "robot0_eye_in_hand", "robot0_robotview")
+
+
+def check_name(value: Any, what: str) -> str:
+    """A name safe to use in a path component (no separators, no ``..``), else a UserError."""
+    if not isinstance(value, str) or not _NAME.fullmatch(value) or ".." in value:
+        raise UserError(f"{what} must be letters, digits and _ . + - (no path separators), got {value!r}")
+    return value
+
+
+def _typed(d: dict[str, Any], key: str, kind: type, what: str, default: Any = None, minimum: int | None = None) -> Any:
+    """``d[key]`` checked to be of ``kind`` (an int is never a bool or a float); ``default`` when absent.
+
+    Without a default the field is required."""
+    if key not in d:
+        if default is None:
+            raise UserError(f"{what} lacks the field {key!r}")
+        return default
+    v = d[key]
+    if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+        raise UserError(f"{what}: {key!r} must be {'an integer' if kind is int else f'a {kind.__name__}'}, got {v!r}")
+    if minimum is not None and v < minimum:
+        raise UserError(f"{what}: {key!r} must be at least {minimum}, got {v!r}")
+    return v
+
+
 def load_suite(name_or_path: str) -> SuiteProtocol:
+    """A suite protocol with its fields type-checked (the benchmark itself is checked by ``check_suite``)."""
     name, d = _resolve(name_or_path, "suites", "suite")
-    try:
-        return SuiteProtocol(
-            name=d.get("name", name),
-            benchmark=d["benchmark"],
-            n_tasks=int(d["n_tasks"]),
-            max_steps=int(d["max_steps"]),
-            trials=int(d.get("trials", 50)),
-            base=d.get("base", ""),
-        )
-    except KeyError as e:
-        raise UserError(f"suite {name_or_path!r} lacks the field {e.args[0]!r}") from None
+    what = f"suite {name_or_path!r}"
+    return SuiteProtocol(
+        name=check_name(_typed(d, "name", str, what, default=name), f"{what}: 'name'"),
+        benchmark=check_name(_typed(d, "benchmark", str, what), f"{what}: 'benchmark'"),
+        n_tasks=_typed(d, "n_tasks", int, what, minimum=1),
+        max_steps=_typed(d, "max_steps", int, what, minimum=1),
+        trials=_typed(d, "trials", int, what, default=50, minimum=1),
+        base=_typed(d, "base", str, what, default=""),
+    )
 
 
 def load_policy_preset(name_or_path: str) -> PolicyPreset:
     name, d = _resolve(name_or_path, "policies", "model")
+    what = f"model preset {name_or_path!r}"
+    p = _typed(d, "protocol", dict, what)
+    cameras = _typed(p, "cameras", list, what)
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if not cameras or unknown:
+        raise UserError(f"{what}: cameras must be a non-empty list of {', '.join(CAMERAS)}, got {cameras!r}")
+    wait_action = _typed(p, "wait_action", list, what)
+    if len(wait_action) != 7 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in wait_action):
+        raise UserError(f"model preset {name!r}: wait_action must have 7 values")
+    max_steps = p.get("max_steps")
+    protocol = Protocol(
+        image_size=_typed(p, "image_size", int, what, minimum=1),
+        cameras=tuple(cameras),
+        rotate_180=_typed(p, "rotate_180", bool, what),
+        wait_steps=_typed(p, "wait_steps", int, what, minimum=0),
+        wait_action=tuple(float(x) for x in wait_action),
+        max_steps=None if max_steps is None else _typed(p, "max_steps", int, what, minimum=1),
+        env_seed=_typed(p, "env_seed", int, what, default=0),
+    )
     try:
-        p = d["protocol"]
-        protocol = Protocol(
-            image_size=int(p["image_size"]),
-            cameras=tuple(p["cameras"]),
-            rotate_180=bool(p["rotate_180"]),
-            wait_steps=int(p["wait_steps"]),
-            wait_action=tuple(float(x) for x in p["wait_action"]),
-            max_steps=int(p["max_steps"]) if p.get("max_steps") is not None else None,
-            env_seed=int(p.get("env_seed", 0)),
-        )
-        if len(protocol.wait_action) != 7:
-            raise UserError(f"model preset {name!r}: wait_action must have 7 values")
         return PolicyPreset(
-            name=d.get("name", name),
-            kind=d.get("kind", name),
+            name=check_name(_typed(d, "name", str, what, default=name), f"{what}: 'name'"),
+            kind=_typed(d, "kind", str, what, default=name),
             protocol=protocol,
-            checkpoints=dict(d.get("checkpoints", {})),
-            ivra=IVRAConfig.from_dict(d.get("ivra", {})),
-            model=dict(d.get("model", {})),
+            checkpoints=dict(_typed(d, "checkpoints", dict, what, default={})),
+            ivra=IVRAConfig.from_dict(_typed(d, "ivra", dict, what, default={})),
+            model=dict(_typed(d, "model", dict, what, default={})),
         )
-    except KeyError as e:
-        raise UserError(f"model preset {name_or_path!r} lacks the field {e.args[0]!r}") from None
-    except ValueError as e:
-        raise UserError(f"model preset {name_or_path!r}: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{what}: {e}") from None
