@@ -330,6 +330,7 @@ def show(
     from libero_ivra.replay import protocol_from_spec, replay, write_strip
     from libero_ivra.spec import EpisodeKey
     from libero_ivra.store import STORE_NAME, Store
+    from libero_ivra.video import inside
 
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)
@@ -350,9 +351,10 @@ def show(
         raise UserError(f"--n-frames must be at least 1, got {n_frames}")
     from libero_ivra.sim.rendering import check_egl
 
+    strip = inside(out, f"frames/{run_name}-{key.suite}-t{task}-i{trial}.png")
     check_egl()
     result = replay(protocol_from_spec(meta.spec), key, actions, n_frames=n_frames)
-    path = write_strip(result.frames, out / "frames" / f"{run_name}-{key.suite}-t{task}-i{trial}.png",
+    path = write_strip(result.frames, strip,
                        f"{run_name}  {key.suite} task {task} trial {trial}: {outcome} after {row.steps} steps")
     replayed = "success" if result.done_at is not None else "no success"
     same_start = "same initial frame" if result.first_frame_hash == row.first_frame_hash else "initial frame DIFFERS (rendering drift?)"

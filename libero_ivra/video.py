@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from libero_ivra.errors import UserError
 from libero_ivra.presets import Protocol
 from libero_ivra.spec import EpisodeKey
 
@@ -139,4 +140,12 @@ class VideoRecorder:
 
     def open(self, key: EpisodeKey, instruction: str) -> Clip:
         relative = f"{self.folder}/{key.suite}/task{key.task_id:02d}_trial{key.trial:02d}.mp4"
-        return Clip(self.out_dir / relative, relative, instruction, self._cameras, self._upright)
+        return Clip(inside(self.out_dir, relative), relative, instruction, self._cameras, self._upright)
+
+
+def inside(root: Path, relative: str) -> Path:
+    """``root / relative``, refused (UserError) unless it resolves to a path inside ``root``."""
+    path = (Path(root) / relative).resolve()
+    if not path.is_relative_to(Path(root).resolve()):
+        raise UserError(f"{relative!r} would be written outside the output folder {root}")
+    return path

@@ -106,3 +106,17 @@ def test_bad_task_lists(tmp_path, capsys, tasks, message):
     code, err = _cli(capsys, "run", "--suite", "goal", "--model", "zero", "--tasks", tasks, "--out", str(out))
     assert code == 2 and message in err and len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+def test_paths_built_from_names_stay_inside_the_output_folder(tmp_path):
+    from libero_ivra.errors import UserError
+    from libero_ivra.presets import load_policy_preset
+    from libero_ivra.spec import EpisodeKey
+    from libero_ivra.video import VideoRecorder, inside
+
+    assert inside(tmp_path, "videos/run/a.mp4") == (tmp_path / "videos/run/a.mp4").resolve()
+    with pytest.raises(UserError, match="outside the output folder"):
+        inside(tmp_path, "videos/../../escaped.mp4")
+    recorder = VideoRecorder.for_run(tmp_path, "videos/run", 1, load_policy_preset("zero").protocol)
+    with pytest.raises(UserError, match="outside the output folder"):
+        recorder.open(EpisodeKey("../../../escaped", 0, 0), "task")
