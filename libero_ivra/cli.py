@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -11,7 +12,7 @@ import typer
 from typer.exceptions import Abort, Exit, TyperException
 from rich.console import Console
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import Stopped, UserError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="LIBERO benchmark runner for IVRA on VLA policies.")
 console = Console()
@@ -53,6 +54,7 @@ RayActors = Annotated[Optional[int], typer.Option(
     "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs).")]
 Video = Annotated[int, typer.Option("--video", help="Save the first N episodes of each task as MP4 under OUT/videos/.")]
 Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
+Wait = Annotated[bool, typer.Option("--wait", help="Wait while another process writes the same store (default: exit 2).")]
 
 
 def _ivra_overrides(layer: str | None, lam: float | None, position: str | None, source: str | None,
@@ -93,6 +95,7 @@ def run(
     ray_actors: RayActors = None,
     video: Video = 0,
     fresh: Fresh = False,
+    wait: Wait = False,
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
     from libero_ivra.report.tables import print_run_table
@@ -106,7 +109,7 @@ def run(
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra,
                       **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
     with RunProgress(console) as progress:
-        run_name, todo = execute(spec, out, options, fresh=fresh, on_start=progress.start,
+        run_name, todo = execute(spec, out, options, fresh=fresh, wait=wait, on_start=progress.start,
                                  on_episode=progress.advance)
     print_run_table(console, out / STORE_NAME, run_name, spec)
 
@@ -178,14 +181,15 @@ def make_tiny(
     console.print(f"wrote a tiny random {model} checkpoint to {out}")
 
 
-def _ab_executor(options, fresh: bool):
+def _ab_executor(options, fresh: bool, wait: bool):
     """An executor for the A/B and nightly matrices: one progress bar per run, then the run's name."""
     from libero_ivra.run.progress import RunProgress
     from libero_ivra.run.runner import execute
 
     def run_one(spec, out: Path) -> str:
         with RunProgress(console) as progress:
-            name, _ = execute(spec, out, options, fresh=fresh, on_start=progress.start, on_episode=progress.advance)
+            name, _ = execute(spec, out, options, fresh=fresh, wait=wait, on_start=progress.start,
+                              on_episode=progress.advance)
         return name
 
     return run_one
@@ -213,6 +217,7 @@ def compare(
     ray_actors: RayActors = None,
     video: Video = 0,
     fresh: Fresh = False,
+    wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
 ) -> None:
     """Paired A/B comparison (IVRA off vs on on the same episodes), or of two stored runs with --runs."""
@@ -231,7 +236,7 @@ def compare(
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
                          trials=trials, max_steps=max_steps, checkpoint=checkpoint,
                          **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
-        pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh))
+        pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh, wait=wait))
     else:
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
     store_path = out / STORE_NAME
@@ -257,13 +262,16 @@ def nightly(
     config: Path = typer.Option(Path("nightly.toml"), help="Nightly matrix (TOML)."),
     store: Optional[Path] = typer.Option(None, help="Nightly store folder (default: the config's, else "
                                                     "~/.cache/libero-ivra/nightly)."),
+    wait: Wait = False,
 ) -> None:
-    """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression."""
+    """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression.
+
+    A night that does not finish (interrupted, or failed) writes no report."""
     from libero_ivra.campaigns.nightly import load_config, night, write_night
     from libero_ivra.report.terminal import print_nightly
 
     cfg = load_config(config, store)
-    result = night(cfg, _ab_executor(cfg.execution, fresh=True))
+    result = night(cfg, _ab_executor(cfg.execution, fresh=True, wait=wait))
     print_nightly(console, result, write_night(cfg.report, result))
     sys.exit(result.exit_code)  # a return value would be dropped by main()'s standalone_mode=False
 
@@ -286,6 +294,8 @@ def baseline_accept(
     latest: bool = typer.Option(False, "--latest", help="Accept the latest run of every configuration."),
     store: Optional[Path] = typer.Option(None, help="Nightly store folder (default ~/.cache/libero-ivra/nightly)."),
     config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
+    allow_unfinished: bool = typer.Option(False, "--allow-unfinished",
+                                          help="Also accept runs that stopped before their last episode."),
 ) -> None:
     """Make runs the accepted baselines of their configurations."""
     from libero_ivra.campaigns.baselines import accept, latest_runs
@@ -293,10 +303,12 @@ def baseline_accept(
 
     folder = _nightly_store(store, config)
     with Store.open(folder / STORE_NAME) as db:
-        chosen = list(runs or []) + (latest_runs(db) if latest else [])
+        chosen = list(runs or []) + (latest_runs(db, allow_unfinished) if latest else [])
         if not chosen:
+            if latest:
+                raise UserError(f"{folder / STORE_NAME} holds no finished run to accept")
             raise UserError("name the run(s) to accept, or pass --latest")
-        for b in accept(folder, db, chosen):
+        for b in accept(folder, db, chosen, allow_unfinished):
             console.print(f"accepted {b.run} as the baseline of {b.label}", highlight=False)
 
 
@@ -438,11 +450,23 @@ def affinity(
     console.print(f"wrote {out}", markup=False)
 
 
+def _stop(signum: int, _frame: object) -> None:
+    raise Stopped(signum)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: user errors and usage errors become one line on stderr and exit code 2."""
+    """Entry point: user errors and usage errors become one line on stderr and exit code 2.
+
+    Ctrl-C and SIGTERM stop the command (typer would turn a KeyboardInterrupt into a silently
+    dropped exit code): one line saying what is stored, exit status 130 or 143.
+    """
     command = typer.main.get_command(app)
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
+    except Stopped as e:
+        err_console.print(f"interrupted: {e.stored or 'nothing stored'}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(128 + e.signum)
     except UserError as e:
         _fail(str(e))
     except Abort:
@@ -455,6 +479,9 @@ def main(argv: list[str] | None = None) -> None:
             e.show()
             sys.exit(0)
         _fail(e.format_message().splitlines()[0] if hasattr(e, "format_message") else str(e), getattr(e, "exit_code", 2))
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _fail(message: str, code: int = 2) -> None:

@@ -8,16 +8,30 @@ Tables:
   seed, the actions taken (zlib-compressed float64 ``[steps, 7]``) and their digest, a hash of
   the first rendered frames, and a video path.
 
+One process writes a store at a time: a writer holds ``results.sqlite.lock`` (an ``flock``
+that the kernel releases when the process ends, however it ends; the file names the holder).
+A new store is built under a temporary name and linked into place, so no reader ever sees a
+half-created one. SQLite failures are told apart: a full disk, a read-only file and a corrupt
+file each get their own one-line message.
+
 The store never sees torch.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
+import os
+import shutil
+import socket
 import sqlite3
 import time
+import uuid
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -132,6 +146,73 @@ class EpisodeRow:
         return EpisodeKey(self.suite, self.task_id, self.trial)
 
 
+def no_space(exc: BaseException) -> bool:
+    """True for a full disk: ``OSError(ENOSPC)`` or SQLite's ``SQLITE_FULL``."""
+    if isinstance(exc, OSError):
+        return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    return isinstance(exc, sqlite3.Error) and getattr(exc, "sqlite_errorname", "") == "SQLITE_FULL"
+
+
+def _low_on_space(folder: Path) -> bool:
+    try:
+        return shutil.disk_usage(folder).free < 1 << 20
+    except OSError:
+        return False
+
+
+def store_error(path: Path, exc: BaseException) -> UserError:
+    """One line for a failed store operation: no space, read-only, corrupt, or what SQLite said."""
+    name = getattr(exc, "sqlite_errorname", "")
+    if no_space(exc) or (name.startswith(("SQLITE_IOERR", "SQLITE_CANTOPEN")) and _low_on_space(path.parent)):
+        return UserError(f"no space left on the device of {path}; free some space and rerun")
+    if name.startswith("SQLITE_READONLY") or (isinstance(exc, OSError) and exc.errno in (errno.EROFS, errno.EACCES)):
+        return UserError(f"{path} is read-only; make it writable or choose another --out")
+    if name.startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB")):
+        return UserError(f"{path} is corrupt or not a libero-ivra results store ({exc}); move it away or choose another --out")
+    return UserError(f"cannot use the results store {path}: {exc}")
+
+
+@contextmanager
+def writer_lock(path: Path, wait: bool = False) -> Iterator[None]:
+    """Hold the store's writer lock; another holder is a UserError naming it (or, with ``wait``, awaited).
+
+    The holder removes the lock file before it lets go, so a folder is left as it was found; a
+    process that locked a file already removed tries again on the new one.
+    """
+    lock = path.with_name(path.name + ".lock")
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise store_error(lock, e) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise UserError(f"{path} is being written by {holder}; wait for it to finish, or pass --wait") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:
+            current = os.stat(lock).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == os.fstat(fd).st_ino:
+            break
+        os.close(fd)  # its holder removed this file while we waited: lock the new one
+    try:
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%H:%M:%S')}".encode(), 0)
+        except OSError as e:
+            raise store_error(path, e) from None
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+        os.close(fd)  # releases the lock
+
+
 class Store:
     """A libero-ivra results database. Open with :meth:`open` (validates) or :meth:`create`."""
 
@@ -143,21 +224,21 @@ class Store:
     def open(cls, path: str | Path, create: bool = False) -> "Store":
         """Open an existing store; with ``create``, make a new one when the file is absent.
 
-        A file that is not SQLite, or SQLite without our ``meta`` marker, is refused with a
-        UserError and left untouched.
+        A file that is not SQLite, SQLite without our ``meta`` marker, or a store with a
+        damaged page, is refused with a UserError and left untouched.
         """
         path = Path(path)
         if not path.exists():
             if not create:
                 raise UserError(f"no results store at {path}")
-            return cls._initialise(path)
+            cls._initialise(path)
         cls._check_foreign(path)
         try:
             conn = sqlite3.connect(path, timeout=30.0)
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA foreign_keys=ON")
         except sqlite3.DatabaseError as e:
-            raise UserError(f"{path} is not a usable results store ({e})") from None
+            raise store_error(path, e) from None
         return cls(conn, path)
 
     @staticmethod
@@ -167,27 +248,49 @@ class Store:
             try:
                 row = conn.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
                 version = conn.execute("SELECT value FROM meta WHERE key='version'").fetchone()
+                damage = conn.execute("PRAGMA quick_check(1)").fetchone()[0] if row and row[0] == SCHEMA else "ok"
             finally:
                 conn.close()
-        except sqlite3.DatabaseError:
-            raise UserError(f"{path} is corrupt or not a libero-ivra results store; move it away or choose another --out") from None
+        except sqlite3.DatabaseError as e:
+            if getattr(e, "sqlite_errorname", "").startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB", "SQLITE_ERROR")):
+                raise UserError(f"{path} is corrupt or not a libero-ivra results store; move it away or choose another --out") from None
+            raise store_error(path, e) from None
         if row is None or row[0] != SCHEMA:
             raise UserError(f"{path} is not a libero-ivra results store; move it away or choose another --out")
+        if damage != "ok":
+            raise UserError(f"{path} is damaged ({damage}); copy it away and recover it with `sqlite3 {path.name} .recover`")
         if version is None or int(version[0]) != SCHEMA_VERSION:
             raise UserError(f"{path} has store schema version {version and version[0]}, expected {SCHEMA_VERSION}")
 
-    @classmethod
-    def _initialise(cls, path: Path) -> "Store":
-        conn = sqlite3.connect(path, timeout=30.0)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA foreign_keys=ON")
-        with conn:
-            conn.executescript(_DDL)
-            conn.executemany(
-                "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
-                [("schema", SCHEMA), ("version", str(SCHEMA_VERSION))],
-            )
-        return cls(conn, path)
+    @staticmethod
+    def _initialise(path: Path) -> None:
+        """Build a new store under a temporary name, then link it into place (never replacing one).
+
+        A concurrent creator that links first wins and its store is used; a failure (a full disk)
+        leaves nothing behind.
+        """
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+        try:
+            conn = sqlite3.connect(tmp)
+            try:
+                conn.execute("PRAGMA journal_mode=WAL")
+                with conn:
+                    conn.executescript(_DDL)
+                    conn.executemany(
+                        "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+                        [("schema", SCHEMA), ("version", str(SCHEMA_VERSION))],
+                    )
+            finally:
+                conn.close()
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                pass
+        except (sqlite3.Error, OSError) as e:
+            raise store_error(path, e) from None
+        finally:
+            for leftover in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
+                leftover.unlink(missing_ok=True)
 
     def close(self) -> None:
         self._conn.close()

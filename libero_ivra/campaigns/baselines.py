@@ -56,14 +56,19 @@ def _save(store_dir: Path, baselines: dict[str, Baseline]) -> None:
     os.replace(tmp, path)
 
 
-def accept(store_dir: Path, store: Store, runs: list[str]) -> list[Baseline]:
-    """Make each run the accepted baseline of its configuration (replacing an earlier one)."""
+def accept(store_dir: Path, store: Store, runs: list[str], allow_unfinished: bool = False) -> list[Baseline]:
+    """Make each run the accepted baseline of its configuration (replacing an earlier one).
+
+    A run that stopped before its last episode (no end mark) is refused unless ``allow_unfinished``.
+    """
     baselines = load_baselines(store_dir)
     accepted = []
     for run in runs:
         row = store.get_run(run)
         if not store.finished_keys(run):
             raise UserError(f"run {run!r} has no episodes; it cannot be a baseline")
+        if row.ended_at is None and not allow_unfinished:
+            raise UserError(f"run {run!r} did not finish (interrupted or failed); resume it, or pass --allow-unfinished")
         spec = row.spec
         label = config_label(spec)
         b = Baseline(row.spec_hash, run, label, time.time())
@@ -73,11 +78,11 @@ def accept(store_dir: Path, store: Store, runs: list[str]) -> list[Baseline]:
     return accepted
 
 
-def latest_runs(store: Store) -> list[str]:
-    """The most recent run with episodes of every configuration in the store."""
+def latest_runs(store: Store, allow_unfinished: bool = False) -> list[str]:
+    """The most recent finished run (or, with ``allow_unfinished``, run with episodes) of every configuration."""
     latest: dict[str, str] = {}
     for row in store.runs():
-        if store.finished_keys(row.run):
+        if (row.ended_at is not None or allow_unfinished) and store.finished_keys(row.run):
             latest[row.spec_hash] = row.run
     return list(latest.values())
 

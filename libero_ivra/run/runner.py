@@ -7,25 +7,31 @@ existing store, the Ray cluster, EGL (probed inside the simulator workers) and t
 Locally the policy stays in this process and the simulators run in worker processes
 (``libero_ivra.run.workers``); with the Ray backend the episode keys are sharded over actors
 and this process only commits what they send back. Either way this process is the only
-writer of the store.
+writer of the store, and it holds the store's writer lock from planning to the end.
+
+A run that stops early (Ctrl-C, SIGTERM, a full disk, a store that cannot be written) keeps
+every episode committed so far, is not marked ended, and resumes on the next identical
+command; the message says how many episodes are stored.
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import sqlite3
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import Stopped, UserError
 from libero_ivra.fingerprint import environment_fingerprint, fingerprint_changes
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, layout
 from libero_ivra.spec import EpisodeKey, RunSpec
-from libero_ivra.store import STORE_NAME, EpisodeRecord, Store
+from libero_ivra.store import STORE_NAME, EpisodeRecord, Store, no_space, store_error, writer_lock
 from libero_ivra.video import VideoRecorder
 
 
@@ -38,7 +44,7 @@ class RunPlan:
 
 
 def check_out_dir(out: Path) -> None:
-    """Create the output folder if needed; refuse one we cannot write to."""
+    """Create the output folder if needed; refuse one we cannot write to, or a read-only store in it."""
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -47,6 +53,9 @@ def check_out_dir(out: Path) -> None:
         raise UserError(f"output path {out} is not a folder")
     if not os.access(out, os.W_OK | os.X_OK):
         raise UserError(f"output folder {out} is not writable")
+    store = out / STORE_NAME
+    if store.exists() and not os.access(store, os.W_OK):
+        raise UserError(f"{store} is read-only; make it writable or choose another --out")
 
 
 def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
@@ -89,16 +98,30 @@ def execute(
     options: ExecutionOptions | None = None,
     *,
     fresh: bool = False,
+    wait: bool = False,
     on_start: Callable[[str, RunPlan], None] | None = None,
     on_episode: Callable[[EpisodeRecord], None] | None = None,
 ) -> tuple[str, RunPlan]:
     """Run the episodes of ``spec`` that ``out/results.sqlite`` does not hold yet.
 
     ``options`` decide how (device, simulator processes, env slots per policy call, backend,
-    video), never what: the episodes are the same under any of them.
+    video), never what: the episodes are the same under any of them. Another process writing
+    the same store is a UserError naming it, or with ``wait`` is waited for.
     """
     options = options or ExecutionOptions()
     check_out_dir(out)
+    with writer_lock(out / STORE_NAME, wait=wait):
+        return _execute(spec, out, options, fresh, on_start, on_episode)
+
+
+def _execute(
+    spec: RunSpec,
+    out: Path,
+    options: ExecutionOptions,
+    fresh: bool,
+    on_start: Callable[[str, RunPlan], None] | None,
+    on_episode: Callable[[EpisodeRecord], None] | None,
+) -> tuple[str, RunPlan]:
     todo = plan(spec, out, fresh)
     if not todo.todo:
         if on_start:
@@ -143,10 +166,14 @@ def _run_and_commit(
     on_episode: Callable[[EpisodeRecord], None] | None,
     body: Callable[[str, Callable[[EpisodeRecord], None]], None],
 ) -> tuple[str, RunPlan]:
-    """Open the store, create or continue the run, and let ``body`` feed it finished episodes."""
-    store = Store.open(out / STORE_NAME, create=True)
+    """Open the store, create or continue the run, and let ``body`` feed it finished episodes.
+
+    An interrupt or a failed commit ends the run early with one line saying what is stored.
+    """
+    path = out / STORE_NAME
+    store = Store.open(path, create=True)
+    run = todo.run
     try:
-        run = todo.run
         if run is None:
             run = new_run_name(spec)
             store.create_run(run, spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash,
@@ -161,6 +188,21 @@ def _run_and_commit(
 
         body(run, commit)
         store.mark_ended(run)
+    except (KeyboardInterrupt, Stopped) as e:
+        signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
+        raise Stopped(signum, f"{_stored(store, run)} stored in {out}, rerun to resume") from None
+    except (OSError, sqlite3.Error) as e:
+        if isinstance(e, OSError) and not no_space(e):
+            raise
+        raise UserError(f"{store_error(path, e)} ({_stored(store, run)} stored; rerunning resumes)") from None
     finally:
         store.close()
     return run, todo
+
+
+def _stored(store: Store, run: str | None) -> str:
+    try:
+        n = len(store.finished_keys(run)) if run else 0
+    except sqlite3.Error:
+        return "the episodes committed before" + (f" of run {run}" if run else "")
+    return f"{n} episode{'s' if n != 1 else ''}" + (f" of run {run}" if run else "")

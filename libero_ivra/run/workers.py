@@ -105,6 +105,8 @@ def _frame_shape(protocol: Protocol, n_slots: int) -> tuple[int, ...]:
 
 def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, egl_device: int) -> None:
     """Worker main: set up EGL for this process, then answer start/step/close messages."""
+    # Ctrl-C reaches the whole process group; the parent alone decides, and closes the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     from libero_ivra.sim.rendering import check_egl, configure_headless
 
     configure_headless(egl_device=egl_device)
