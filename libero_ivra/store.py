@@ -258,7 +258,8 @@ class Store:
         if row is None or row[0] != SCHEMA:
             raise UserError(f"{path} is not a libero-ivra results store; move it away or choose another --out")
         if damage != "ok":
-            raise UserError(f"{path} is damaged ({damage}); copy it away and recover it with `sqlite3 {path.name} .recover`")
+            detail = " ".join(line for line in damage.splitlines() if not line.startswith("***"))
+            raise UserError(f"{path} is damaged ({detail}); copy it away and recover it with `sqlite3 {path.name} .recover`")
         if version is None or int(version[0]) != SCHEMA_VERSION:
             raise UserError(f"{path} has store schema version {version and version[0]}, expected {SCHEMA_VERSION}")
 

@@ -146,6 +146,8 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
             else:
                 break
             conn.send(reply)
+    except (BrokenPipeError, ConnectionResetError, EOFError):
+        pass  # the parent stopped listening (it is closing the pool, or gone): nothing left to answer
     finally:
         for slot in slots:
             slot.close()
