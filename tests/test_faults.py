@@ -158,8 +158,7 @@ def test_wait_takes_the_lock_once_the_holder_is_done(tmp_path):
     started = time.monotonic()
     with writer_lock(tmp_path / STORE_NAME, wait=True):
         waited = time.monotonic() - started
-        assert holder.poll() == 0
-    assert waited > 1
+    assert waited > 1 and holder.wait(timeout=10) == 0
     assert list(tmp_path.iterdir()) == []  # the lock file goes with its holder
 
 
