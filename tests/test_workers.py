@@ -138,3 +138,57 @@ def test_bad_layout_is_one_line_and_exit_2(flags, message, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not out.exists()
+
+
+class StoppingPolicy(RandomPolicy):
+    """Random actions; on its third call it freezes simulator worker 0 with SIGSTOP (a hung driver)."""
+
+    def __init__(self, protocol) -> None:
+        super().__init__(protocol)
+        self.calls = 0
+        self.stopped: int | None = None
+
+    def act(self, slots, frames, instructions):
+        self.calls += 1
+        if self.calls == 3:
+            worker = next(p for p in mp.active_children() if p.name == "libero-sim-0")
+            os.kill(worker.pid, signal.SIGSTOP)
+            self.stopped = worker.pid
+        return super().act(slots, frames, instructions)
+
+
+def test_stopped_worker_misses_its_deadline_and_is_replaced(spec, reference, tmp_path, monkeypatch):
+    import threading
+
+    from libero_ivra.run.workers import TIMEOUT_ENV
+
+    monkeypatch.setenv(TIMEOUT_ENV, "3")
+    policy = StoppingPolicy(spec.preset.protocol)
+    monkeypatch.setattr(runner, "build_policy", lambda *a, **k: policy)
+    # Without a deadline the run would wait forever: resume the worker after a while so it ends.
+    rescued = []
+
+    def rescue():
+        rescued.append(True)
+        os.kill(policy.stopped, signal.SIGCONT)
+
+    timer = threading.Timer(300, rescue)
+    timer.start()
+    try:
+        run, _ = execute(spec, tmp_path, ExecutionOptions(workers=2, batch_size=2))
+    finally:
+        timer.cancel()
+    assert policy.stopped is not None and not rescued
+    assert records(tmp_path, run) == reference
+
+
+def test_worker_deadline_is_settable_and_checked(monkeypatch):
+    from libero_ivra.errors import UserError
+    from libero_ivra.run.workers import TIMEOUT_ENV, call_deadline_s
+
+    monkeypatch.setenv(TIMEOUT_ENV, "2.5")
+    assert call_deadline_s("step", 2) == 5.0 and call_deadline_s("start", 1) == 25.0
+    for bad in ("0", "-1", "soon"):
+        monkeypatch.setenv(TIMEOUT_ENV, bad)
+        with pytest.raises(UserError, match=TIMEOUT_ENV):
+            call_deadline_s("step", 1)

@@ -12,7 +12,8 @@ to every worker first and replies are collected afterwards, so workers step conc
 
 A worker that dies (segfault, driver abort, out-of-memory kill) is noticed through its
 process sentinel; its slots' results come back ``lost`` with the cause, and the worker is
-replaced on the next start in one of its slots.
+replaced on the next start in one of its slots. A worker that does not answer a call within
+its deadline (frozen in the driver, stopped) is killed and treated the same way.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import multiprocessing as mp
 import os
 import signal
 import subprocess
+import time
 from multiprocessing.connection import Connection, wait
 from multiprocessing.shared_memory import SharedMemory
 
@@ -33,6 +35,24 @@ from libero_ivra.run.pool import StartResult, StepResult
 from libero_ivra.spec import EpisodeKey
 
 _READY_TIMEOUT_S = 300.0  # a cold start imports robosuite and probes EGL; slow on loaded machines
+
+#: Seconds a worker may take per slot to answer a step (a rendered CPU step takes ~0.15 s);
+#: a start may build the task's env (seconds on a CPU) and gets ``_START_FACTOR`` times as long.
+TIMEOUT_ENV = "LIBERO_IVRA_WORKER_TIMEOUT_S"
+_STEP_TIMEOUT_S = 60.0
+_START_FACTOR = 10
+
+
+def call_deadline_s(op: str, n_slots: int) -> float:
+    """How long one worker may take to answer ``op`` for ``n_slots`` slots (``$LIBERO_IVRA_WORKER_TIMEOUT_S`` per step)."""
+    text = os.environ.get(TIMEOUT_ENV, "").strip()
+    try:
+        step = float(text) if text else _STEP_TIMEOUT_S
+    except ValueError:
+        step = -1.0
+    if not step > 0:
+        raise UserError(f"{TIMEOUT_ENV} must be a positive number of seconds, got {text!r}")
+    return step * n_slots * (_START_FACTOR if op == "start" else 1)
 
 _SIGNAL_HINTS = {
     signal.SIGKILL: "out-of-memory killer or kill -9",
@@ -204,12 +224,17 @@ class _Worker:
     def alive(self) -> bool:
         return self.proc is not None and self.conn is not None
 
-    def bury(self, phase: str) -> str:
-        """Forget a dead worker and return the cause; the next start in one of its slots launches a new one."""
+    def bury(self, phase: str, silent_s: float | None = None) -> str:
+        """Forget a dead worker (or kill one silent for ``silent_s``) and return the cause.
+
+        The next start in one of its slots launches a new one."""
+        if silent_s is not None:
+            self.proc.kill()  # also ends a stopped (SIGSTOP) process
         self.proc.join(5)
         self.conn.close()
         self.conn = None
-        self.last_death = f"simulator worker {self.index} (pid {self.proc.pid}) died during {phase}: {_death_cause(self.proc)}"
+        cause = f"no answer within {silent_s:.0f} s, killed" if silent_s is not None else _death_cause(self.proc)
+        self.last_death = f"simulator worker {self.index} (pid {self.proc.pid}) died during {phase}: {cause}"
         return self.last_death
 
     def stop(self) -> None:
@@ -272,7 +297,7 @@ class ProcessPool:
         return self._workers[slot % n], slot // n
 
     def _exchange(self, op: str, items: dict[int, object]) -> tuple[dict[int, dict], dict[int, str]]:
-        """Send ``op`` to every worker concerned, then gather replies; dead workers give a cause."""
+        """Send ``op`` to every worker concerned, then gather replies; dead or silent workers give a cause."""
         by_worker: dict[int, dict[int, object]] = {}
         for slot, item in items.items():
             w, local = self._place(slot)
@@ -280,6 +305,8 @@ class ProcessPool:
         replies: dict[int, dict] = {}
         dead: dict[int, str] = {}
         waiting: dict[int, _Worker] = {}
+        allowed = {i: call_deadline_s(op, len(payload)) for i, payload in by_worker.items()}
+        sent = time.monotonic()
         for i, payload in by_worker.items():
             w = self._workers[i]
             try:
@@ -288,8 +315,14 @@ class ProcessPool:
             except (BrokenPipeError, OSError):
                 dead[i] = w.bury(op)
         while waiting:
-            ready = set(wait([w.conn for w in waiting.values()] + [w.proc.sentinel for w in waiting.values()]))
+            left = min(allowed[i] for i in waiting) - (time.monotonic() - sent)
+            ready = set(wait([w.conn for w in waiting.values()] + [w.proc.sentinel for w in waiting.values()],
+                             timeout=max(0.0, left)))
             for i, w in list(waiting.items()):
+                if not {w.conn, w.proc.sentinel} & ready and time.monotonic() - sent >= allowed[i]:
+                    dead[i] = w.bury(op, silent_s=allowed[i])
+                    del waiting[i]
+                    continue
                 if w.conn in ready or w.proc.sentinel in ready:
                     try:
                         if w.conn.poll():
