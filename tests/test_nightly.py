@@ -80,7 +80,7 @@ def test_unchanged_night_passes(tmp_path):
     _baseline_night(cfg)
     report = night(cfg, fake_executor(lambda k: k.trial < 8))
     assert [c.verdict.status for c in report.checks] == ["unchanged", "unchanged"]
-    assert report.exit_code == 0 and report.warnings() == []
+    assert report.exit_code == 0 and all("paired episodes are too few" in w for w in report.warnings())
     assert len(report.ivra_effect) == 1 and report.ivra_effect[0].overall.table.n == 20
 
 
@@ -149,3 +149,25 @@ def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, cap
     assert history.count("<tr>") == 1 + 6 and "data:image/png;base64," in history
     cli.main(["report", str(store)])  # re-render from the stored runs
     assert json.loads((report / "report.json").read_text())["exit_code"] == 1
+
+
+def test_few_episodes_warn_with_the_smallest_detectable_drop_and_an_interval_below_flags():
+    th = Thresholds(alpha=0.05, min_effect=5.0)
+    assert th.smallest_detectable_drop(100) == 5.0 and th.smallest_detectable_drop(50) == 10.0
+    assert th.smallest_detectable_drop(4) is None  # 2^-4 > 0.05: no outcome of 4 pairs reaches alpha
+    assert th.power_warning("goal random", 100) is None
+    assert "smallest drop it can detect is 10.0 pts" in th.power_warning("goal random", 50)
+    assert "no drop can reach it" in th.power_warning("goal random", 2)
+    # The shipped nightly example: 2 paired episodes, 100 % -> 0 %: p = 0.25, but the interval lies below -5
+    collapse = PairedResult.of(PairedTable(0, 2, 0, 0))
+    v = judge(collapse, th)
+    assert v.status == "regressed" and "lies below -5" in v.text
+    assert judge(PairedResult.of(PairedTable(0, 0, 2, 0)), th).status == "improved"
+
+
+def test_nightly_report_warns_when_the_matrix_is_too_small(tmp_path):
+    cfg = _config(tmp_path)  # 2 tasks x 10 trials = 20 paired episodes
+    _baseline_night(cfg)
+    report = night(cfg, fake_executor(lambda k: False))
+    assert [c.verdict.status for c in report.checks] == ["regressed", "regressed"]
+    assert any("20 paired episodes are too few" in w and "25.0 pts" in w for w in report.warnings())

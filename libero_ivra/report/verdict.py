@@ -2,12 +2,18 @@
 
 A configuration regresses when the one-sided exact McNemar test of "tonight is worse than
 the baseline" on the shared episodes has p < alpha *and* the success rate dropped by at
-least the minimum effect; it improves under the mirror condition; otherwise it is
-unchanged and the row shows the paired 95% interval of the difference.
+least the minimum effect, or when the whole paired 95% interval of the difference lies below
+minus the minimum effect (few episodes: the exact test needs at least ``log2(1/alpha)``
+discordant pairs and may never reach alpha); it improves under the mirror conditions;
+otherwise it is unchanged and the row shows the interval.
+
+A configuration with too few episodes for the test to see a drop of the minimum effect is
+warned about, with the smallest drop it can detect.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +37,27 @@ class Thresholds:
 
     def describe(self) -> str:
         return (f"one-sided exact McNemar test at alpha = {self.alpha:g} on the paired episodes, "
-                f"and a change of at least {self.min_effect:g} percentage points")
+                f"and a change of at least {self.min_effect:g} percentage points; or a paired 95% interval "
+                f"wholly beyond {self.min_effect:g} points")
+
+    def smallest_detectable_drop(self, n: int) -> float | None:
+        """The smallest drop (in points) the exact test can call significant on ``n`` paired episodes, or None.
+
+        The most extreme outcome, ``b`` lost pairs and none gained, has one-sided p = 2^-b, so the
+        test needs ``b`` with 2^-b < alpha.
+        """
+        needed = math.floor(math.log2(1 / self.alpha)) + 1
+        return 100 * needed / n if needed <= n else None
+
+    def power_warning(self, label: str, n: int) -> str | None:
+        """A warning when ``n`` paired episodes cannot show a drop of the minimum effect at alpha."""
+        drop = self.smallest_detectable_drop(n)
+        if drop is not None and drop <= self.min_effect:
+            return None
+        can = (f"the smallest drop it can detect is {drop:.1f} pts" if drop is not None
+               else "no drop can reach it; only a 95% interval wholly below the minimum effect flags a regression")
+        return (f"{label}: {n} paired episodes are too few for the exact test at alpha = {self.alpha:g} to detect "
+                f"a {self.min_effect:g}-pt drop: {can}")
 
 
 @dataclass(frozen=True)
@@ -52,6 +78,12 @@ def judge(result: PairedResult, thresholds: Thresholds) -> Verdict:
         return Verdict(REGRESSED, f"regressed ({delta:+.1f} pts, one-sided p = {result.p_worse:.4f})")
     if result.p_better < thresholds.alpha and delta >= thresholds.min_effect:
         return Verdict(IMPROVED, f"improved ({delta:+.1f} pts, one-sided p = {result.p_better:.4f})")
+    if 100 * high < -thresholds.min_effect:
+        return Verdict(REGRESSED, f"regressed ({delta:+.1f} pts, CI {_pts(low)} to {_pts(high)} pts lies below "
+                                  f"-{thresholds.min_effect:g})")
+    if 100 * low > thresholds.min_effect:
+        return Verdict(IMPROVED, f"improved ({delta:+.1f} pts, CI {_pts(low)} to {_pts(high)} pts lies above "
+                                 f"+{thresholds.min_effect:g})")
     return Verdict(UNCHANGED, f"unchanged (CI {_pts(low)} to {_pts(high)} pts)")
 
 
@@ -87,10 +119,12 @@ class NightlyReport:
     ivra_effect: list[Comparison]  # tonight's IVRA off vs on, one comparison per model
 
     def warnings(self) -> list[str]:
-        """Drift warnings first (they explain everything below), then missing baselines."""
+        """Drift warnings first (they explain everything below), then too few episodes, then missing baselines."""
         drift = [w for c in self.checks for w in c.warnings()]
+        power = [w for c in self.checks if c.comparison is not None
+                 for w in [self.thresholds.power_warning(c.label, c.comparison.pooled.table.n)] if w]
         missing = [f"{c.label}: {c.verdict.text}" for c in self.checks if c.verdict.status in (NO_BASELINE, NOT_COMPARABLE)]
-        return drift + missing
+        return drift + power + missing
 
     @property
     def drifted(self) -> bool:
