@@ -187,3 +187,15 @@ def test_build_policy_needs_a_checkpoint():
     spec = dataclasses.replace(spec, suite=dataclasses.replace(spec.suite, benchmark="libero_unknown"))
     with pytest.raises(UserError, match="no released flower checkpoint for libero_unknown"):
         build_policy(spec)
+
+
+def test_truncated_weights_are_one_line(checkpoint, tmp_path):
+    import shutil
+
+    folder = tmp_path / "truncated"
+    shutil.copytree(checkpoint, folder)
+    weights = folder / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(UserError, match="model.safetensors is damaged or incomplete") as e:
+        load_flower(str(folder))
+    assert "\n" not in str(e.value)

@@ -120,3 +120,14 @@ def test_paths_built_from_names_stay_inside_the_output_folder(tmp_path):
     recorder = VideoRecorder.for_run(tmp_path, "videos/run", 1, load_policy_preset("zero").protocol)
     with pytest.raises(UserError, match="outside the output folder"):
         recorder.open(EpisodeKey("../../../escaped", 0, 0), "task")
+
+
+@pytest.mark.parametrize("source", [
+    '{"kind": "compare", "source": {"store": 5, "pairs": [["a", "b"]], "labels": ["A", "B"]}}',
+    '{"kind": "nightly", "source": {"store": "s", "night": "n", "checks": [1], "alpha": 0.05, "min_effect": 5,'
+    ' "fail_on_drift": false}}',
+])
+def test_edited_report_json_is_one_line(tmp_path, capsys, source):
+    (tmp_path / "report.json").write_text(source)
+    code, err = _cli(capsys, "report", str(tmp_path))
+    assert code == 2 and "does not name stored runs in the expected form" in err and len(err.splitlines()) == 1, err

@@ -244,3 +244,18 @@ def test_unknown_model_setting(tiny, preset):
     with pytest.raises(UserError, match="crop_scale"):
         build_policy(bad, suite=load_suite("goal"), checkpoint=Checkpoint(tiny, True), ivra=preset.ivra,
                      device=torch.device("cpu"))
+
+
+@pytest.mark.parametrize("content, message", [
+    ([], "must hold a JSON object, got list"),
+    ({"image_sizes": ["abc", 224]}, "image_sizes"),
+])
+def test_malformed_config_is_one_line(copy, content, message):
+    if isinstance(content, dict):
+        config = json.loads((copy / "config.json").read_text())
+        config.update(content)
+        content = config
+    (copy / "config.json").write_text(json.dumps(content))
+    with pytest.raises(UserError, match=message) as e:
+        OpenVLA.from_pretrained(copy)
+    one_line(e)

@@ -23,13 +23,17 @@ def rerender(report_dir: Path) -> Path:
         raise UserError(f"no report.json in {report_dir}") from None
     except (ValueError, KeyError, TypeError):
         raise UserError(f"{path} is not a libero-ivra report") from None
-    if kind == "compare":
-        store_path = Path(source["store"])
-        with Store.open(store_path) as store:
-            comparison = compare(store, [tuple(p) for p in source["pairs"]], tuple(source["labels"]))
-        return write_comparison(report_dir, store_path, comparison)
-    if kind == "nightly":
-        report = build_report(Path(source["store"]), source["night"], [tuple(c) for c in source["checks"]],
-                              Thresholds(source["alpha"], source["min_effect"]), source["fail_on_drift"])
-        return write_night(report_dir, report)
+    try:
+        if kind == "compare":
+            store_path = Path(source["store"])
+            with Store.open(store_path) as store:
+                comparison = compare(store, [tuple(p) for p in source["pairs"]], tuple(source["labels"]))
+            return write_comparison(report_dir, store_path, comparison)
+        if kind == "nightly":
+            report = build_report(Path(source["store"]), source["night"], [tuple(c) for c in source["checks"]],
+                                  Thresholds(source["alpha"], source["min_effect"]), source["fail_on_drift"])
+            return write_night(report_dir, report)
+    except (KeyError, TypeError, ValueError) as e:  # an edited or damaged report.json
+        raise UserError(f"{path} does not name stored runs in the expected form ({type(e).__name__}: {e}); "
+                        "rebuild the report with the command that made it") from None
     raise UserError(f"{path} has unknown report kind {kind!r}")

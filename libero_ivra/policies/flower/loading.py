@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from tokenizers import Tokenizer
 from tokenizers.processors import RobertaProcessing
 
@@ -69,8 +69,11 @@ def _config_file(folder: Path) -> Path:
 
 
 def _read_weights(folder: Path) -> dict[str, torch.Tensor]:
-    with safe_open(folder / WEIGHTS, framework="pt") as f:
-        return {k: f.get_tensor(k) for k in f.keys()}
+    try:
+        with safe_open(folder / WEIGHTS, framework="pt") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}
+    except SafetensorError as e:
+        raise UserError(f"{folder / WEIGHTS} is damaged or incomplete ({e}); download it again") from None
 
 
 def load_flower(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[FLOWER, LoadReport]:

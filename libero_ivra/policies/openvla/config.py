@@ -94,6 +94,8 @@ class OpenVLAConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "config.json") -> "OpenVLAConfig":
+        if not isinstance(d, dict):
+            raise UserError(f"{source} must hold a JSON object, got {type(d).__name__}")
         if not d.get("use_fused_vision_backbone", False):
             raise UserError(f"{source}: only the fused DINOv2+SigLIP OpenVLA backbone is supported")
         if d.get("arch_specifier") != FUSED_ARCH_SPECIFIER:
@@ -104,6 +106,9 @@ class OpenVLAConfig:
             text_config = dict(d["text_config"])
         except KeyError as e:
             raise UserError(f"{source} lacks the field {e.args[0]!r}") from None
+        except (TypeError, ValueError):
+            raise UserError(f"{source}: timm_model_ids, image_sizes and text_config must be two names, two integers "
+                            f"and an object, got {d.get('timm_model_ids')!r}, {d.get('image_sizes')!r}") from None
         if len(ids) != 2 or len(sizes) != 2:
             raise UserError(f"{source}: expected two timm_model_ids and two image_sizes, got {list(ids)} and {list(sizes)}")
         if any(a is not None for a in d.get("timm_override_act_layers") or []):
