@@ -49,7 +49,7 @@ def _baseline_night(cfg):
 def test_config_defaults_and_validation(tmp_path):
     cfg = _config(tmp_path)
     assert cfg.ivra == (False, True) and cfg.report == tmp_path / "store" / "report"
-    assert [s.label for s in cfg.specs()] == ["goal-random", "goal-random-ivra"]
+    assert [s.label for s in cfg.specs()] == ["goal random", "goal random+IVRA"]
     bad = tmp_path / "bad.toml"
     bad.write_text('suites = ["goal"]\nmodels = ["random"]\nnights = 3\n')
     with pytest.raises(UserError, match="unknown keys nights"):
@@ -149,6 +149,18 @@ def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, cap
     assert history.count("<tr>") == 1 + 6 and "data:image/png;base64," in history
     cli.main(["report", str(store)])  # re-render from the stored runs
     assert json.loads((report / "report.json").read_text())["exit_code"] == 1
+
+
+def test_config_takes_the_execution_options_of_run(tmp_path):
+    path = tmp_path / "n.toml"
+    path.write_text('suites = ["goal"]\nmodels = ["random"]\nworkers = "auto"\nbatch_size = 4\nvideo = 1\n')
+    cfg = load_config(path)
+    assert (cfg.execution.workers, cfg.execution.batch_size, cfg.execution.video) == ("auto", 4, 1)
+    for bad, message in (('workers = 0', "'workers' must be a positive integer"), ('backend = "slurm"', "backend must be one of"),
+                         ('batch_size = "x"', "'batch_size' must be an integer")):
+        path.write_text(f'suites = ["goal"]\nmodels = ["random"]\n{bad}\n')
+        with pytest.raises(UserError, match=message):
+            load_config(path)
 
 
 def test_few_episodes_warn_with_the_smallest_detectable_drop_and_an_interval_below_flags():

@@ -69,8 +69,7 @@ def accept(store_dir: Path, store: Store, runs: list[str], allow_unfinished: boo
             raise UserError(f"run {run!r} has no episodes; it cannot be a baseline")
         if row.ended_at is None and not allow_unfinished:
             raise UserError(f"run {run!r} did not finish (interrupted or failed); resume it, or pass --allow-unfinished")
-        spec = row.spec
-        label = config_label(spec)
+        label = row.stored_spec.label
         b = Baseline(row.spec_hash, run, label, time.time())
         baselines[row.spec_hash] = b
         accepted.append(b)
@@ -85,9 +84,3 @@ def latest_runs(store: Store, allow_unfinished: bool = False) -> list[str]:
         if (row.ended_at is not None or allow_unfinished) and store.finished_keys(row.run):
             latest[row.spec_hash] = row.run
     return list(latest.values())
-
-
-def config_label(spec: dict[str, Any]) -> str:
-    """E.g. ``goal openvla`` or ``goal openvla+IVRA``."""
-    ivra = "+IVRA" if spec["policy"]["ivra"].get("enabled") else ""
-    return f"{spec['suite_name']} {spec['policy']['model']}{ivra}"

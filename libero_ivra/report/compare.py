@@ -2,25 +2,29 @@
 
 Two runs form a valid pair when they share episode keys and agree on everything but the
 policy configuration (same ``protocol_hash``: suite, protocol, step limit, base seed), so a
-shared key means the same initial state and the same seed. Every figure here is computed
-from the stored episodes of the pair.
+shared key means the same initial state and the same seed. They must also agree on the
+numerics mode (a policy setting, but one that changes how every policy computes, not which
+policy is compared). Every figure here is computed from the stored episodes of the pair.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from libero_ivra.errors import UserError
 from libero_ivra.fingerprint import FieldChange, fingerprint_changes
 from libero_ivra.report.drift import drift_warnings, frame_mismatches
 from libero_ivra.report.published import published_rate
-from libero_ivra.spec import EpisodeKey
+from libero_ivra.presets import IVRAConfig
+from libero_ivra.spec import EpisodeKey, policy_text
 from libero_ivra.stats import (
     PairedTable,
     mcnemar_exact,
     mcnemar_exact_greater,
+    min_detectable_difference,
     paired_difference_interval,
     wilson_interval,
 )
@@ -32,6 +36,23 @@ PAIRED_TEST = (
 )
 DELTA_INTERVAL = "Newcombe hybrid score interval for the difference of paired proportions (method 10, 1998)"
 RATE_INTERVAL = "Wilson score interval"
+ALPHA = 0.05  # the comparison reports' significance level
+PLANNING_POWER = 0.8
+DETECTABLE = (
+    "Detectable (pts): the smallest paired difference this many episodes detect with 80% power, by the "
+    "two-sided exact McNemar test at alpha {alpha:g}, at the measured rate of discordant pairs ('-': none "
+    "reaches that power)"
+)
+
+
+def detectable_difference(episodes: int, discordance: float, alpha: float = ALPHA) -> float | None:
+    """The smallest paired difference (a fraction) ``episodes`` detect at ``alpha`` with 80% power."""
+    return min_detectable_difference(episodes, discordance, alpha, PLANNING_POWER)
+
+
+def table_detectable(table: PairedTable, alpha: float = ALPHA) -> float | None:
+    """``detectable_difference`` at the table's own size and discordance (None without discordant pairs)."""
+    return detectable_difference(table.n, (table.a_only + table.b_only) / table.n, alpha) if table.n else None
 
 
 @dataclass(frozen=True)
@@ -87,7 +108,8 @@ class RunInfo:
     model: str
     kind: str
     checkpoint: str | None
-    ivra: dict[str, Any]
+    ivra: IVRAConfig
+    numerics: str | None  # None: a plumbing policy, or a run stored before the setting existed
     max_steps: int
     spec_hash: str
     policy_hash: str
@@ -100,31 +122,23 @@ class RunInfo:
 
     @classmethod
     def of(cls, row: RunRow, episodes: list[EpisodeRow]) -> "RunInfo":
-        spec, policy = row.spec, row.spec["policy"]
+        spec = row.stored_spec
         return cls(
-            run=row.run, suite_name=spec["suite_name"], benchmark=spec["suite"], model=policy["model"],
-            kind=policy["kind"], checkpoint=policy.get("checkpoint"), ivra=policy["ivra"], max_steps=spec["max_steps"],
-            spec_hash=row.spec_hash, policy_hash=row.policy_hash, protocol_hash=row.protocol_hash,
-            fingerprint=row.fingerprint, started_at=row.started_at, ended_at=row.ended_at,
-            episodes=len(episodes), errors=sum(e.error is not None for e in episodes),
+            run=row.run, suite_name=spec.suite_name, benchmark=spec.benchmark, model=spec.model, kind=spec.kind,
+            checkpoint=spec.checkpoint, ivra=spec.ivra, numerics=spec.numerics, max_steps=spec.max_steps,
+            spec_hash=row.spec_hash,
+            policy_hash=row.policy_hash, protocol_hash=row.protocol_hash, fingerprint=row.fingerprint,
+            started_at=row.started_at, ended_at=row.ended_at, episodes=len(episodes),
+            errors=sum(e.error is not None for e in episodes),
         )
 
     @property
     def ivra_enabled(self) -> bool:
-        return bool(self.ivra.get("enabled"))
+        return self.ivra.enabled
 
     @property
     def policy_text(self) -> str:
-        """E.g. ``openvla`` or ``openvla + IVRA (layers 20, P0, lambda 0.3, dino:-2, clip)``."""
-        if not self.ivra_enabled:
-            return self.model
-        v = self.ivra
-        parts = [f"layers {','.join(str(x) for x in v.get('layers', []))}", str(v.get("position")),
-                 f"lambda {v.get('lam')}"]
-        if v.get("source"):
-            parts.append(str(v["source"]))
-        parts.append("clip" if v.get("clip_negative") else "no clip")
-        return f"{self.model} + IVRA ({', '.join(parts)})"
+        return policy_text(self.model, self.ivra)
 
     @property
     def published(self) -> float | None:
@@ -133,7 +147,8 @@ class RunInfo:
     def to_dict(self) -> dict[str, Any]:
         return {
             "run": self.run, "suite_name": self.suite_name, "suite": self.benchmark, "model": self.model,
-            "kind": self.kind, "checkpoint": self.checkpoint, "ivra": self.ivra, "policy": self.policy_text,
+            "kind": self.kind, "checkpoint": self.checkpoint, "numerics": self.numerics,
+            "ivra": self.ivra.to_dict() if self.ivra.enabled else {"enabled": False}, "policy": self.policy_text,
             "max_steps": self.max_steps, "spec_hash": self.spec_hash, "policy_hash": self.policy_hash,
             "protocol_hash": self.protocol_hash, "fingerprint": self.fingerprint, "started_at": self.started_at,
             "ended_at": self.ended_at, "episodes": self.episodes, "errors": self.errors,
@@ -161,10 +176,16 @@ class PairComparison:
     only_b: int
     fingerprint_changes: list[FieldChange]
     frame_mismatches: list[EpisodeKey]
+    alpha: float = ALPHA
 
     @property
     def suite_name(self) -> str:
         return self.a.suite_name
+
+    @cached_property
+    def detectable(self) -> float | None:
+        """The smallest paired difference the pooled sample detects (see ``DETECTABLE``)."""
+        return table_detectable(self.pooled.table, self.alpha)
 
     def warnings(self, label_a: str, label_b: str) -> list[str]:
         return drift_warnings(f"{label_b} ({self.b.run})", f"{label_a} ({self.a.run})", self.fingerprint_changes,
@@ -173,7 +194,8 @@ class PairComparison:
     def to_dict(self) -> dict[str, Any]:
         return {
             "suite_name": self.suite_name, "run_a": self.a.run, "run_b": self.b.run,
-            "pooled": self.pooled.to_dict(), "episodes_only_in_a": self.only_a, "episodes_only_in_b": self.only_b,
+            "pooled": self.pooled.to_dict(), "detectable_difference": self.detectable,
+            "episodes_only_in_a": self.only_a, "episodes_only_in_b": self.only_b,
             "published_a": self.a.published, "published_b": self.b.published,
             "fingerprint_changes": [{"field": c.field, "a": c.before, "b": c.after} for c in self.fingerprint_changes],
             "first_frame_mismatches": [[k.suite, k.task_id, k.trial] for k in self.frame_mismatches],
@@ -190,6 +212,11 @@ class Comparison:
     label_b: str
     pairs: list[PairComparison]
     overall: PairedResult
+    alpha: float = ALPHA
+
+    @cached_property
+    def overall_detectable(self) -> float | None:
+        return table_detectable(self.overall.table, self.alpha)
 
     def warnings(self) -> list[str]:
         return [w for p in self.pairs for w in p.warnings(self.label_a, self.label_b)]
@@ -197,8 +224,10 @@ class Comparison:
     def to_dict(self) -> dict[str, Any]:
         return {
             "label_a": self.label_a, "label_b": self.label_b,
-            "tests": {"rate_interval": RATE_INTERVAL, "delta_interval": DELTA_INTERVAL, "paired_test": PAIRED_TEST},
-            "overall": self.overall.to_dict(), "suites": [p.to_dict() for p in self.pairs],
+            "tests": {"rate_interval": RATE_INTERVAL, "delta_interval": DELTA_INTERVAL, "paired_test": PAIRED_TEST,
+                      "detectable": DETECTABLE.format(alpha=self.alpha)},
+            "alpha": self.alpha, "overall": self.overall.to_dict(),
+            "overall_detectable_difference": self.overall_detectable, "suites": [p.to_dict() for p in self.pairs],
             "runs": {r.run: r.to_dict() for p in self.pairs for r in (p.a, p.b)},
         }
 
@@ -217,8 +246,13 @@ def check_pair(a: RunRow, b: RunRow) -> None:
     """Refuse (UserError) a pair that is not a valid paired comparison."""
     if a.run == b.run:
         raise UserError(f"cannot compare run {a.run!r} with itself")
+    diffs = []
     if a.protocol_hash != b.protocol_hash:
         diffs = _protocol_differences(a.spec, b.spec) or ["the protocol hash"]
+    numerics_a, numerics_b = a.stored_spec.numerics, b.stored_spec.numerics
+    if numerics_a != numerics_b:
+        diffs.append(f"numerics {numerics_a or 'unrecorded'} vs {numerics_b or 'unrecorded'}")
+    if diffs:
         raise UserError(f"runs {a.run!r} and {b.run!r} differ in more than the policy configuration: "
                         f"{'; '.join(diffs)}")
 
