@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import inspect
 import json
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,7 +16,7 @@ import typer
 from typer.exceptions import Abort, Exit, TyperException
 from rich.console import Console
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import Stopped, UserError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="LIBERO benchmark runner for IVRA on VLA policies.")
 console = Console()
@@ -23,12 +24,16 @@ err_console = Console(stderr=True)
 
 
 def _parse_ints(value: str | None, what: str) -> tuple[int, ...] | None:
-    if value is None or value.strip() == "":
+    """None when the option is absent; a given but empty list is an error (it would mean "all")."""
+    if value is None:
         return None
     try:
-        return tuple(int(v) for v in value.split(",") if v.strip() != "")
+        values = tuple(int(v) for v in value.split(",") if v.strip() != "")
     except ValueError:
         raise UserError(f"{what} must be a comma-separated list of integers, got {value!r}") from None
+    if not values:
+        raise UserError(f"{what} must list at least one value, got {value!r}")
+    return values
 
 
 def _parse_floats(value: str | None, what: str) -> tuple[float, ...] | None:
@@ -76,6 +81,7 @@ RayActors = Annotated[Optional[int], typer.Option(
     "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs).")]
 Video = Annotated[int, typer.Option("--video", help="Save the first N episodes of each task as MP4 under OUT/videos/.")]
 Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
+Wait = Annotated[bool, typer.Option("--wait", help="Wait while another process writes the same store (default: exit 2).")]
 
 
 @dataclass(frozen=True)
@@ -152,6 +158,7 @@ def run(
     flow_embedding_source: FlowEmbeddingSource = None,
     numerics: Numerics = None,
     fresh: Fresh = False,
+    wait: Wait = False,
     ivra_overrides: dict = None,
     options: Any = None,
 ) -> None:
@@ -166,7 +173,7 @@ def run(
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
                       flow_embedding_source=flow_embedding_source, **ivra_overrides)
     with RunProgress(console) as progress:
-        run_name, todo = execute(spec, out, options, fresh=fresh, on_start=progress.start,
+        run_name, todo = execute(spec, out, options, fresh=fresh, wait=wait, on_start=progress.start,
                                  on_episode=progress.advance)
     print_run_table(console, out / STORE_NAME, run_name, spec)
 
@@ -238,14 +245,15 @@ def make_tiny(
     console.print(f"wrote a tiny random {model} checkpoint to {out}")
 
 
-def _ab_executor(options, fresh: bool):
+def _ab_executor(options, fresh: bool, wait: bool):
     """An executor for the A/B and nightly matrices: one progress bar per run, then the run's name."""
     from libero_ivra.run.progress import RunProgress
     from libero_ivra.run.runner import execute
 
     def run_one(spec, out: Path) -> str:
         with RunProgress(console) as progress:
-            name, _ = execute(spec, out, options, fresh=fresh, on_start=progress.start, on_episode=progress.advance)
+            name, _ = execute(spec, out, options, fresh=fresh, wait=wait, on_start=progress.start,
+                              on_episode=progress.advance)
         return name
 
     return run_one
@@ -263,6 +271,7 @@ def compare(
     checkpoint: Checkpoint = None,
     numerics: Numerics = None,
     fresh: Fresh = False,
+    wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
     ivra_overrides: dict = None,
     options: Any = None,
@@ -282,7 +291,7 @@ def compare(
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
                          trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
                          **ivra_overrides)
-        pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh))
+        pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh, wait=wait))
     else:
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
     store_path = out / STORE_NAME
@@ -313,6 +322,7 @@ def sweep(
     max_steps: MaxSteps = None,
     checkpoint: Checkpoint = None,
     fresh: Fresh = False,
+    wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
     options: Any = None,
 ) -> None:
@@ -332,7 +342,7 @@ def sweep(
     for plan in plans:
         console.print(f"{plan.baseline.suite.name}: {len(plan.baseline.episode_keys())} episodes x "
                       f"({len(plan.cells)} cells + 1 baseline) = {plan.episodes} episodes", highlight=False)
-    runs = run_sweep(plans, out, _ab_executor(options, fresh=fresh))
+    runs = run_sweep(plans, out, _ab_executor(options, fresh=fresh, wait=wait))
     store_path = out / STORE_NAME
     with Store.open(store_path) as store:
         result = sweep_report(store, runs)
@@ -400,13 +410,16 @@ def nightly(
     config: Path = typer.Option(Path("nightly.toml"), help="Nightly matrix (TOML)."),
     store: Optional[Path] = typer.Option(None, help="Nightly store folder (default: the config's, else "
                                                     "~/.cache/libero-ivra/nightly)."),
+    wait: Wait = False,
 ) -> None:
-    """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression."""
+    """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression.
+
+    A night that does not finish (interrupted, or failed) writes no report."""
     from libero_ivra.campaigns.nightly import load_config, night, write_night
     from libero_ivra.report.terminal import print_nightly
 
     cfg = load_config(config, store)
-    result = night(cfg, _ab_executor(cfg.execution, fresh=True))
+    result = night(cfg, _ab_executor(cfg.execution, fresh=True, wait=wait))
     print_nightly(console, result, write_night(cfg.report, result))
     sys.exit(result.exit_code)  # a return value would be dropped by main()'s standalone_mode=False
 
@@ -429,6 +442,8 @@ def baseline_accept(
     latest: bool = typer.Option(False, "--latest", help="Accept the latest run of every configuration."),
     store: Optional[Path] = typer.Option(None, help="Nightly store folder (default ~/.cache/libero-ivra/nightly)."),
     config: Optional[Path] = typer.Option(None, help="Take the store folder from this nightly config."),
+    allow_unfinished: bool = typer.Option(False, "--allow-unfinished",
+                                          help="Also accept runs that stopped before their last episode."),
 ) -> None:
     """Make runs the accepted baselines of their configurations."""
     from libero_ivra.campaigns.baselines import accept, latest_runs
@@ -436,10 +451,12 @@ def baseline_accept(
 
     folder = _nightly_store(store, config)
     with Store.open(folder / STORE_NAME) as db:
-        chosen = list(runs or []) + (latest_runs(db) if latest else [])
+        chosen = list(runs or []) + (latest_runs(db, allow_unfinished) if latest else [])
         if not chosen:
+            if latest:
+                raise UserError(f"{folder / STORE_NAME} holds no finished run to accept")
             raise UserError("name the run(s) to accept, or pass --latest")
-        for b in accept(folder, db, chosen):
+        for b in accept(folder, db, chosen, allow_unfinished):
             console.print(f"accepted {b.run} as the baseline of {b.label}", highlight=False)
 
 
@@ -475,6 +492,7 @@ def show(
     from libero_ivra.replay import replay, write_strip
     from libero_ivra.spec import EpisodeKey
     from libero_ivra.store import STORE_NAME, Store
+    from libero_ivra.video import inside
 
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)
@@ -494,8 +512,9 @@ def show(
         return
     if n_frames < 1:
         raise UserError(f"--n-frames must be at least 1, got {n_frames}")
+    strip = inside(out, f"frames/{run_name}-{key.suite}-t{task}-i{trial}.png")
     result = replay(stored.protocol, key, actions, n_frames=n_frames)
-    path = write_strip(result.frames, out / "frames" / f"{run_name}-{key.suite}-t{task}-i{trial}.png",
+    path = write_strip(result.frames, strip,
                        f"{run_name}  {key.suite} task {task} trial {trial}: {outcome} after {row.steps} steps")
     replayed = "success" if result.done_at is not None else "no success"
     same_start = "same initial frame" if result.first_frame_hash == row.first_frame_hash else "initial frame DIFFERS (rendering drift?)"
@@ -574,11 +593,23 @@ def affinity(
     console.print(f"wrote {out}", markup=False)
 
 
+def _stop(signum: int, _frame: object) -> None:
+    raise Stopped(signum)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: user errors and usage errors become one line on stderr and exit code 2."""
+    """Entry point: user errors and usage errors become one line on stderr and exit code 2.
+
+    Ctrl-C and SIGTERM stop the command (typer would turn a KeyboardInterrupt into a silently
+    dropped exit code): one line saying what is stored, exit status 130 or 143.
+    """
     command = typer.main.get_command(app)
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
+    except Stopped as e:
+        err_console.print(f"interrupted: {e.stored or 'nothing stored'}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(128 + e.signum)
     except UserError as e:
         _fail(str(e))
     except Abort:
@@ -591,6 +622,9 @@ def main(argv: list[str] | None = None) -> None:
             e.show()
             sys.exit(0)
         _fail(e.format_message().splitlines()[0] if hasattr(e, "format_message") else str(e), getattr(e, "exit_code", 2))
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _fail(message: str, code: int = 2) -> None:
