@@ -49,6 +49,8 @@ RayActors = Annotated[Optional[int], typer.Option(
     "--ray-actors", help="Ray actors (default: one per GPU, or one per node without GPUs).")]
 Video = Annotated[int, typer.Option("--video", help="Save the first N episodes of each task as MP4 under OUT/videos/.")]
 Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
+RenderEveryStep = Annotated[bool, typer.Option(
+    "--render-every-step", help="Render the cameras on every step, read or not (slower; same episodes).")]
 
 
 def _ivra_overrides(layer: str | None, lam: float | None, position: str | None, source: str | None,
@@ -59,11 +61,12 @@ def _ivra_overrides(layer: str | None, lam: float | None, position: str | None, 
 
 
 def _execution(device: str, workers: str, batch_size: int | None, backend: str, ray_address: str | None,
-               ray_actors: int | None, video: int):
+               ray_actors: int | None, video: int, render_every_step: bool):
     from libero_ivra.options import ExecutionOptions
 
     return ExecutionOptions(device=device, workers=workers, batch_size=batch_size, backend=backend,
-                            ray_address=ray_address, ray_actors=ray_actors, video=video)
+                            ray_address=ray_address, ray_actors=ray_actors, video=video,
+                            render_every_step=render_every_step)
 
 
 @app.command()
@@ -88,6 +91,7 @@ def run(
     ray_address: RayAddress = None,
     ray_actors: RayActors = None,
     video: Video = 0,
+    render_every_step: RenderEveryStep = False,
     fresh: Fresh = False,
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
@@ -96,7 +100,7 @@ def run(
     from libero_ivra.run.runner import STORE_NAME, execute
     from libero_ivra.spec import build_spec
 
-    options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
+    options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video, render_every_step)
     spec = build_spec(suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials,
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra,
                       **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))
@@ -209,6 +213,7 @@ def compare(
     ray_address: RayAddress = None,
     ray_actors: RayActors = None,
     video: Video = 0,
+    render_every_step: RenderEveryStep = False,
     fresh: Fresh = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
 ) -> None:
@@ -225,7 +230,7 @@ def compare(
     if runs:
         pairs = [runs]
     elif suite and model:
-        options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video)
+        options = _execution(device, workers, batch_size, backend, ray_address, ray_actors, video, render_every_step)
         specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
                          trials=trials, max_steps=max_steps, checkpoint=checkpoint,
                          **_ivra_overrides(ivra_layer, ivra_lambda, ivra_position, ivra_source, ivra_clip))

@@ -1,7 +1,7 @@
 """Execution options: how a run executes, never what it computes.
 
-Device, simulator workers, batch size, backend, Ray placement and video decide speed and side
-outputs only; episodes are identical under any of them (everything stochastic is seeded from
+Device, simulator workers, batch size, backend, Ray placement, video and rendering every step
+decide speed and side outputs only; episodes are identical under any of them (everything stochastic is seeded from
 the episode key). They are therefore not part of the run spec or its hashes. One object carries
 them from the command line through campaigns, ``execute`` and the Ray actors.
 """
@@ -45,6 +45,8 @@ class ExecutionOptions:
     backend: "local", or "ray" (shards episodes over actors, one GPU each).
     ray_address / ray_actors: an existing cluster and the number of actors (Ray only).
     video: film the first that many trials of each task.
+    render_every_step: render the cameras on every simulator step, read or not (the slower
+        path; frames nobody reads are otherwise skipped, with the same episodes either way).
     """
 
     device: str = "auto"
@@ -54,6 +56,7 @@ class ExecutionOptions:
     ray_address: str | None = None
     ray_actors: int | None = None
     video: int = 0
+    render_every_step: bool = False
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

@@ -93,11 +93,11 @@ class LosingPool:
     def __init__(self) -> None:
         self.starts: list[EpisodeKey] = []
 
-    def start(self, assignments):
+    def start(self, assignments, observe):
         self.starts += assignments.values()
         return {s: StartResult({"agentview": np.zeros((2, 2, 3), np.uint8)}, "task", "h") for s in assignments}
 
-    def step(self, actions):
+    def step(self, actions, observe):
         return {s: StepResult(None, False, "simulator worker 0 died during step: killed by SIGSEGV", lost=True)
                 if s == 0 else StepResult({"agentview": np.zeros((2, 2, 3), np.uint8)}, False) for s in actions}
 

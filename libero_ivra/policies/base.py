@@ -5,6 +5,10 @@ size; the environment layer renders exactly those (oriented as the policy preset
 hands them over as ``{camera_name: HxWx3 uint8}``. Each env slot is reset at the start of
 an episode with a seed derived from the episode key; ``act`` receives the observations of
 all slots that need an action this step and returns one 7-D action per slot.
+
+Rendering is most of a simulator step, so frames are rendered only when read: after ``reset``
+and after each ``act`` the loop asks ``observes_next(slot)`` whether the next ``act`` will read
+that slot's frames; where the answer is no, that slot's frames are passed as ``None``.
 """
 
 from __future__ import annotations
@@ -36,6 +40,10 @@ class Policy(abc.ABC):
     def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
         """Return a float64 array ``[len(slots), 7]``: the next env action for each slot."""
 
+    def observes_next(self, slot: int) -> bool:
+        """Whether the next ``act`` reads ``slot``'s frames (if not, they are ``None``). Default: always."""
+        return True
+
     def close(self) -> None:
         """Release resources (GPU memory, threads)."""
 
@@ -43,7 +51,8 @@ class Policy(abc.ABC):
 class ChunkingPolicy(Policy):
     """A policy that predicts action chunks and executes them open-loop, one per step.
 
-    Per-slot queues: the model is queried only for slots whose queue is empty, in one batch.
+    Per-slot queues: the model is queried only for slots whose queue is empty, in one batch, so
+    a slot's frames are read only when its queue is empty (a replanning step).
     """
 
     def __init__(self) -> None:
@@ -56,6 +65,9 @@ class ChunkingPolicy(Policy):
     def reset(self, slot: int, seed: int) -> None:
         self._queues[slot] = deque()
         self.reset_slot(slot, seed)
+
+    def observes_next(self, slot: int) -> bool:
+        return not self._queues.get(slot)
 
     def reset_slot(self, slot: int, seed: int) -> None:
         """Per-slot state besides the queue (e.g. the noise generator)."""

@@ -1,4 +1,4 @@
-"""Built-in plumbing policies for tests and benchmarks: no model, no weights."""
+"""Built-in plumbing policies for tests and benchmarks: no model, no weights, no frames read."""
 
 from __future__ import annotations
 
@@ -21,6 +21,9 @@ class ZeroPolicy(Policy):
     def reset(self, slot: int, seed: int) -> None:
         pass
 
+    def observes_next(self, slot: int) -> bool:
+        return False
+
     def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
         return np.tile(self._action, (len(slots), 1))
 
@@ -35,6 +38,9 @@ class RandomPolicy(Policy):
 
     def reset(self, slot: int, seed: int) -> None:
         self._rngs[slot] = np.random.default_rng(seed)
+
+    def observes_next(self, slot: int) -> bool:
+        return False
 
     def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
         return np.stack([self._rngs[s].uniform(-1.0, 1.0, ACTION_DIM) for s in slots])

@@ -2,7 +2,9 @@
 
 A pool has ``n_slots`` env slots. ``start`` puts episodes into slots (reset, fixed initial
 state, settle phase) and ``step`` advances the given slots by one action each. Both take and
-return dicts keyed by slot so that a pool of worker processes can serve them in parallel.
+return dicts keyed by slot so that a pool of worker processes can serve them in parallel, and
+the set of slots whose resulting frames will be read (``observe``): only those are rendered,
+unless the pool renders every step (the slower path, kept to show that results are the same).
 
 A result with ``lost`` set means the process serving the slot died (segfault, driver abort,
 out-of-memory kill): the episode itself is not at fault and may be run again from its start.
@@ -23,7 +25,7 @@ from libero_ivra.spec import EpisodeKey
 
 @dataclass
 class StartResult:
-    frames: Frames | None
+    frames: Frames | None  # None when not observed (or on error)
     instruction: str
     first_frame_hash: str | None
     error: str | None = None
@@ -32,7 +34,7 @@ class StartResult:
 
 @dataclass
 class StepResult:
-    frames: Frames | None
+    frames: Frames | None  # None when not observed (or on error)
     done: bool
     error: str | None = None
     lost: bool = False
@@ -48,8 +50,9 @@ def describe(exc: BaseException) -> str:
 class EnvSlot:
     """One env slot: keeps the current task's env and reuses it across that task's trials."""
 
-    def __init__(self, protocol: Protocol) -> None:
+    def __init__(self, protocol: Protocol, render_every_step: bool = False) -> None:
         self.protocol = protocol
+        self.render_every_step = render_every_step
         self._task: tuple[str, int] | None = None
         self._env: LiberoTaskEnv | None = None
 
@@ -60,26 +63,34 @@ class EnvSlot:
             self._task = (key.suite, key.task_id)
         return self._env
 
-    def start(self, key: EpisodeKey) -> StartResult:
+    def start(self, key: EpisodeKey, observe: bool) -> StartResult:
+        """Reset into ``key``'s initial state (always rendered: the first-frame hash), then settle.
+
+        ``observe``: the frames after the settle phase will be read, so its last step renders.
+        """
         try:
             env = self._env_for(key)
             frames = env.start(key.trial)
             first = frame_digest(frames)
             # Settle phase: the protocol's wait action; ``done`` is not checked (run_libero_eval.py).
-            for _ in range(self.protocol.wait_steps):
-                frames, _ = env.step(np.asarray(self.protocol.wait_action))
-            return StartResult(frames, env.instruction, first)
+            last = self.protocol.wait_steps - 1
+            for i in range(self.protocol.wait_steps):
+                frames, _ = env.step(np.asarray(self.protocol.wait_action), self._renders(observe and i == last))
+            return StartResult(frames if observe or self.render_every_step else None, env.instruction, first)
         except Exception as e:  # noqa: BLE001 - stored with the episode, the run goes on
             self.close()
             return StartResult(None, "", None, describe(e))
 
-    def step(self, action: np.ndarray) -> StepResult:
+    def step(self, action: np.ndarray, observe: bool) -> StepResult:
         try:
-            frames, done = self._env.step(action)
+            frames, done = self._env.step(action, self._renders(observe))
             return StepResult(frames, done)
         except Exception as e:  # noqa: BLE001
             self.close()
             return StepResult(None, False, describe(e))
+
+    def _renders(self, observed: bool) -> bool:
+        return observed or self.render_every_step
 
     def close(self) -> None:
         if self._env is not None:

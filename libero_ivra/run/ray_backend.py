@@ -128,7 +128,8 @@ class ShardActor:
         options = self._options
         processes, slots = layout(options.n_workers, options.batch_size, len(keys))
         try:
-            with ProcessPool(protocol, n_slots=slots, n_workers=processes) as pool:
+            with ProcessPool(protocol, n_slots=slots, n_workers=processes,
+                             render_every_step=options.render_every_step) as pool:
                 policy = build_policy(spec, options)
                 try:
                     recorder = VideoRecorder.for_run(scratch, self._video_folder, options.video, protocol)

@@ -96,7 +96,7 @@ def execute(
     """Run the episodes of ``spec`` that ``out/results.sqlite`` does not hold yet.
 
     ``options`` decide how (device, simulator processes, env slots per policy call, backend,
-    video), never what: the episodes are the same under any of them.
+    video, rendering every step), never what: the episodes are the same under any of them.
     """
     options = options or ExecutionOptions()
     check_out_dir(out)
@@ -120,7 +120,8 @@ def execute(
             cluster.shutdown()
 
     processes, slots = layout(options.n_workers, options.batch_size, len(todo.todo))
-    pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes)
+    pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes,
+                       render_every_step=options.render_every_step)
     try:
         policy = build_policy(spec, options)
         try:

@@ -5,6 +5,10 @@ the slowest episode. The policy is asked only for the slots that are active this
 Everything stochastic is seeded from the episode key, so results do not depend on the
 number of slots or on which episodes share a batch.
 
+Frames are rendered only where someone reads them: the policy (``observes_next``), the video
+recorder (a filmed episode keeps every frame) and the first-frame hash (rendered at every
+start). A step after which an episode ends for want of steps is never read by the policy.
+
 An episode whose simulator process died is put back at the head of the queue and run again
 from its start (same seed, same initial state, so the retry reproduces what the lost attempt
 would have done), up to ``MAX_RETRIES`` times; after that it is stored as an error naming
@@ -50,6 +54,7 @@ class _Episode:
     instruction: str = ""
     first_frame_hash: str | None = None
     clip: Clip | None = None
+    filmed: bool = False
     actions: list[np.ndarray] = field(default_factory=list)
 
     def record(self, success: bool, error: str | None = None) -> EpisodeRecord:
@@ -105,8 +110,11 @@ def evaluate(
             assignments[free.pop(0)] = queue.popleft()
         if assignments:
             started = time.monotonic()
-            episodes = {s: _Episode(k, k.seed(base_seed), started) for s, k in assignments.items()}
-            results = pool.start(assignments)
+            episodes = {s: _Episode(k, k.seed(base_seed), started, filmed=recorder is not None and recorder.wants(k))
+                        for s, k in assignments.items()}
+            for slot, ep in episodes.items():
+                policy.reset(slot, ep.seed)
+            results = pool.start(assignments, {s for s, ep in episodes.items() if ep.filmed or policy.observes_next(s)})
             stats.sim_s += time.monotonic() - started
             for slot, res in results.items():
                 ep = active[slot] = episodes[slot]
@@ -118,10 +126,9 @@ def evaluate(
                     finish(slot, False, res.error)
                     continue
                 ep.frames, ep.instruction = res.frames, res.instruction
-                if recorder is not None and recorder.wants(ep.key):
+                if ep.filmed:
                     ep.clip = recorder.open(ep.key, ep.instruction)
                     ep.clip.add(ep.frames)
-                policy.reset(slot, ep.seed)
         if not active:
             continue
 
@@ -142,8 +149,10 @@ def evaluate(
         finally:
             stats.policy_s += time.monotonic() - t0
 
+        observe = {s for s in slots if active[s].filmed
+                   or (len(active[s].actions) + 1 < max_steps and policy.observes_next(s))}
         t0 = time.monotonic()
-        results = pool.step({s: a for s, a in zip(slots, actions)})
+        results = pool.step({s: a for s, a in zip(slots, actions)}, observe)
         stats.sim_s += time.monotonic() - t0
         stats.policy_steps += len(slots)
         for slot, res in results.items():

@@ -7,7 +7,8 @@ slots. The parent process keeps the policy: CUDA work and EGL readback in one pr
 at random (vla-eval ``docs/render-backends.md``), so they never share one.
 
 Frames travel through one shared-memory block per worker, sized from the protocol
-(slots x cameras x size x size x 3 bytes); the pipe carries only small messages. Commands go
+(slots x cameras x size x size x 3 bytes), written only for the slots whose frames were
+rendered (those the scheduler said it would read); the pipe carries only small messages. Commands go
 to every worker first and replies are collected afterwards, so workers step concurrently.
 
 A worker that dies (segfault, driver abort, out-of-memory kill) is noticed through its
@@ -21,6 +22,7 @@ import multiprocessing as mp
 import os
 import signal
 import subprocess
+from collections.abc import Collection
 from multiprocessing.connection import Connection, wait
 from multiprocessing.shared_memory import SharedMemory
 
@@ -103,7 +105,8 @@ def _frame_shape(protocol: Protocol, n_slots: int) -> tuple[int, ...]:
     return (n_slots, len(protocol.cameras), protocol.image_size, protocol.image_size, 3)
 
 
-def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, egl_device: int) -> None:
+def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, egl_device: int,
+           render_every_step: bool) -> None:
     """Worker main: set up EGL for this process, then answer start/step/close messages."""
     from libero_ivra.sim.rendering import check_egl, configure_headless
 
@@ -117,7 +120,7 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
 
     shm = SharedMemory(name=shm_name)
     frames_out = np.ndarray(_frame_shape(protocol, n_slots), dtype=np.uint8, buffer=shm.buf)
-    slots = [EnvSlot(protocol) for _ in range(n_slots)]
+    slots = [EnvSlot(protocol, render_every_step) for _ in range(n_slots)]
 
     def put(local: int, frames) -> None:
         for c, cam in enumerate(protocol.cameras):
@@ -129,18 +132,18 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
             op, payload = conn.recv()
             if op == "start":
                 reply = {}
-                for local, key in payload.items():
-                    res = slots[local].start(key)
+                for local, (key, observe) in payload.items():
+                    res = slots[local].start(key, observe)
                     if res.frames is not None:
                         put(local, res.frames)
-                    reply[local] = (res.instruction, res.first_frame_hash, res.error)
+                    reply[local] = (res.instruction, res.first_frame_hash, res.error, res.frames is not None)
             elif op == "step":
                 reply = {}
-                for local, action in payload.items():
-                    res = slots[local].step(action)
+                for local, (action, observe) in payload.items():
+                    res = slots[local].step(action, observe)
                     if res.frames is not None:
                         put(local, res.frames)
-                    reply[local] = (res.done, res.error)
+                    reply[local] = (res.done, res.error, res.frames is not None)
             else:
                 break
             conn.send(reply)
@@ -154,12 +157,14 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
 class _Worker:
     """Parent-side handle of one worker process and its shared frame block."""
 
-    def __init__(self, ctx, protocol: Protocol, index: int, n_slots: int, egl_device: int) -> None:
+    def __init__(self, ctx, protocol: Protocol, index: int, n_slots: int, egl_device: int,
+                 render_every_step: bool) -> None:
         self.index = index
         self.n_slots = n_slots
         self.egl_device = egl_device
         self._ctx = ctx
         self._protocol = protocol
+        self._render_every_step = render_every_step
         shape = _frame_shape(protocol, n_slots)
         self.shm = SharedMemory(create=True, size=int(np.prod(shape)))
         self.frames = np.ndarray(shape, dtype=np.uint8, buffer=self.shm.buf)
@@ -172,7 +177,8 @@ class _Worker:
         self.generation += 1
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
-            target=_serve, args=(child, self._protocol, self.shm.name, self.n_slots, self.egl_device),
+            target=_serve,
+            args=(child, self._protocol, self.shm.name, self.n_slots, self.egl_device, self._render_every_step),
             name=f"libero-sim-{self.index}", daemon=True,
         )
         try:
@@ -234,11 +240,13 @@ class ProcessPool:
     """``n_slots`` env slots spread round-robin over ``n_workers`` simulator processes.
 
     Slot ``s`` lives in worker ``s % n_workers``; a worker with several slots steps them one
-    after another. Worker ``i`` renders on ``egl_devices[i % len(egl_devices)]``.
+    after another. Worker ``i`` renders on ``egl_devices[i % len(egl_devices)]``, only the frames
+    that will be read unless ``render_every_step`` is set.
     """
 
     def __init__(self, protocol: Protocol, n_slots: int, n_workers: int | None = None,
-                 egl_device_ids: list[int] | None = None, start_method: str = "spawn") -> None:
+                 egl_device_ids: list[int] | None = None, start_method: str = "spawn",
+                 render_every_step: bool = False) -> None:
         n_workers = n_workers or n_slots
         if not 1 <= n_workers <= n_slots:
             raise ValueError(f"need 1 <= workers <= slots, got {n_workers} workers for {n_slots} slots")
@@ -248,7 +256,7 @@ class ProcessPool:
         devices = egl_device_ids or egl_devices()
         ctx = mp.get_context(start_method)
         self._workers = [
-            _Worker(ctx, protocol, i, len(range(i, n_slots, n_workers)), devices[i % len(devices)])
+            _Worker(ctx, protocol, i, len(range(i, n_slots, n_workers)), devices[i % len(devices)], render_every_step)
             for i in range(n_workers)
         ]
         try:
@@ -303,31 +311,31 @@ class ProcessPool:
         w, local = self._place(slot)
         return {cam: w.frames[local, c].copy() for c, cam in enumerate(self.protocol.cameras)}
 
-    def start(self, assignments: dict[int, EpisodeKey]) -> dict[int, StartResult]:
+    def start(self, assignments: dict[int, EpisodeKey], observe: Collection[int]) -> dict[int, StartResult]:
         for slot in assignments:
             w, _ = self._place(slot)
             if not w.alive:
                 w.launch()
                 w.await_ready()
-        replies, dead = self._exchange("start", assignments)
+        replies, dead = self._exchange("start", {s: (key, s in observe) for s, key in assignments.items()})
         out = {}
         for slot in assignments:
             w, local = self._place(slot)
             if w.index in dead:
                 out[slot] = StartResult(None, "", None, dead[w.index], lost=True)
                 continue
-            instruction, first, error = replies[w.index][local]
+            instruction, first, error, rendered = replies[w.index][local]
             self._generation[slot] = w.generation
-            out[slot] = StartResult(None if error else self._frames(slot), instruction, first, error)
+            out[slot] = StartResult(self._frames(slot) if rendered else None, instruction, first, error)
         return out
 
-    def step(self, actions: dict[int, np.ndarray]) -> dict[int, StepResult]:
+    def step(self, actions: dict[int, np.ndarray], observe: Collection[int]) -> dict[int, StepResult]:
         out = {}
         live = {}
         for slot, action in actions.items():
             w, _ = self._place(slot)
             if w.alive and self._generation.get(slot) == w.generation:
-                live[slot] = np.asarray(action, dtype=np.float64)
+                live[slot] = (np.asarray(action, dtype=np.float64), slot in observe)
             else:  # its worker died while serving another slot (or was replaced since)
                 out[slot] = StepResult(None, False, w.last_death, lost=True)
         replies, dead = self._exchange("step", live)
@@ -336,8 +344,8 @@ class ProcessPool:
             if w.index in dead:
                 out[slot] = StepResult(None, False, dead[w.index], lost=True)
                 continue
-            done, error = replies[w.index][local]
-            out[slot] = StepResult(None if error else self._frames(slot), done, error)
+            done, error, rendered = replies[w.index][local]
+            out[slot] = StepResult(self._frames(slot) if rendered else None, done, error)
         return out
 
     def close(self) -> None:

@@ -2,9 +2,9 @@
 
 The env is created once per task and reused across trials: ``reset()`` then
 ``set_init_state(init_states[trial])`` (reset first: the reverse order loses the state, as
-LeRobot #2402 found). Only the cameras the policy asks for are rendered, at its size, and
-frames are oriented as the policy preset says. Success is the env's ``done`` (LIBERO's BDDL
-goal check).
+LeRobot #2402 found). Only the cameras the policy asks for are rendered, at its size, and only
+on the steps whose frames someone reads (``CameraGate``); frames are oriented as the policy
+preset says. Success is the env's ``done`` (LIBERO's BDDL goal check).
 """
 
 from __future__ import annotations
@@ -83,6 +83,60 @@ def frame_digest(frames: Frames) -> str:
     return h.hexdigest()[:16]
 
 
+class CameraGate:
+    """Renders a task env's camera observables only on the steps whose frames are read.
+
+    robosuite samples each camera observable once per control step (its sampling rate is the
+    control frequency) by calling the observable's sensor, which renders. The gate wraps those
+    sensors: while it is closed a sensor returns a blank frame instead of rendering. The
+    observables stay enabled, so their sampling clocks run exactly as when every step renders
+    (switching ``modify_observable(..., "enabled", ...)`` would restart a clock at every switch
+    and move the sample inside the step); rendering only reads ``mjData``, so physics, the
+    controller and the BDDL check are the same either way. A step rendered with the gate open
+    must have sampled every camera exactly once, or its frames would be stale: that is checked.
+    """
+
+    def __init__(self, env, protocol: Protocol) -> None:
+        self._env = env  # the robosuite environment inside LIBERO's wrapper
+        self._names = [f"{cam}_image" for cam in protocol.cameras]
+        self._blank = np.zeros((protocol.image_size, protocol.image_size, 3), dtype=np.uint8)
+        self.open = False
+        self.renders = 0
+
+    def install(self) -> None:
+        """Wrap the current camera sensors; needed after every hard reset, which recreates them.
+
+        robosuite probes a new sensor once; the gate is closed then, so the probe does not render.
+        """
+        for name in self._names:
+            sensor = self._env._observables[name]._sensor
+            if getattr(sensor, "gated", False):
+                continue
+
+            def gated(obs_cache, sensor=sensor):
+                if not self.open:
+                    return self._blank
+                self.renders += 1
+                return sensor(obs_cache)
+
+            gated.__modality__ = sensor.__modality__  # robosuite's @sensor decorator marks this
+            gated.gated = True
+            self._env.modify_observable(observable_name=name, attribute="sensor", modifier=gated)
+
+    def run(self, call, render: bool):
+        """Return ``call()`` (a step, or setting the initial state), with the cameras rendered or not."""
+        self.open = render
+        before = self.renders
+        try:
+            result = call()
+        finally:
+            self.open = False
+        if render and self.renders - before != len(self._names):
+            raise RuntimeError(f"robosuite sampled the cameras {self.renders - before} times in one step, "
+                               f"expected {len(self._names)}: the frames would not belong to this step")
+        return result
+
+
 class LiberoTaskEnv:
     """A task env that runs one episode at a time: ``start(trial)``, then ``step(action)``."""
 
@@ -103,6 +157,7 @@ class LiberoTaskEnv:
             camera_widths=protocol.image_size,
             camera_names=list(protocol.cameras),
         )
+        self._cameras = CameraGate(self._env.env, protocol)
 
     def frames(self, obs: dict) -> Frames:
         """The policy's view of an observation: requested cameras, rotated 180 degrees if the preset says so.
@@ -124,12 +179,17 @@ class LiberoTaskEnv:
         in the same env, so results do not depend on scheduling.
         """
         self._env.seed(self.protocol.env_seed)
+        # A hard reset (the model rebuilt from its XML) is what re-samples the fixture poses, so
+        # soft resets (``hard_reset = False``) would not reproduce them: every reset is hard.
         self._env.reset()
-        return self.frames(self._env.set_init_state(self.init_states[trial]))
+        self._cameras.install()
+        return self.frames(self._cameras.run(lambda: self._env.set_init_state(self.init_states[trial]), True))
 
-    def step(self, action: np.ndarray) -> tuple[Frames, bool]:
-        obs, _reward, done, _info = self._env.step(np.asarray(action, dtype=np.float64).tolist())
-        return self.frames(obs), bool(done)
+    def step(self, action: np.ndarray, render: bool = True) -> tuple[Frames | None, bool]:
+        """One control step; the frames are rendered and returned only when ``render`` is set."""
+        action = np.asarray(action, dtype=np.float64).tolist()
+        obs, _reward, done, _info = self._cameras.run(lambda: self._env.step(action), render)
+        return (self.frames(obs) if render else None), bool(done)
 
     def close(self) -> None:
         env, self._env = getattr(self, "_env", None), None
