@@ -28,6 +28,7 @@ from libero_ivra.policies import hub
 from libero_ivra.policies.flower import keymap
 from libero_ivra.policies.flower.config import PROMPT_MAX_TOKENS, FlowerConfig, flower_config, read_hydra_config
 from libero_ivra.policies.flower.modeling import FLOWER
+from libero_ivra.policies.meta_init import assign_tensors, check_materialised, check_untied, parameters_on_meta
 
 log = logging.getLogger(__name__)
 
@@ -80,17 +81,21 @@ def load_flower(checkpoint: str | Path, device: str | torch.device = "cpu") -> t
     mapped = keymap.remap(_read_weights(folder))
     shapes = {k: tuple(v.shape) for k, v in mapped.tensors.items()}
     cfg, transform_found = flower_config(folder, hydra, shapes)
-    with torch.device(device):
+    # Parameters on the meta device, the checkpoint's tensors put in their place: no random init;
+    # buffers (RoPE tables, position tables) are computed on ``device`` as usual.
+    with torch.device(device), parameters_on_meta():
         model = FLOWER(cfg)
+    check_untied(model)
     report = LoadReport(folder, mapped.ignored, mapped.unexpected, transform_from_config=transform_found)
-    _load_tensors(model, mapped, report, checkpoint)
+    _load_tensors(model, mapped, report, checkpoint, device)
     model.use_vocabulary_mean_flow_embedding()
     model.eval()
     _log_report(report, cfg)
     return model, report
 
 
-def _load_tensors(model: FLOWER, mapped: keymap.Remapped, report: LoadReport, checkpoint: str) -> None:
+def _load_tensors(model: FLOWER, mapped: keymap.Remapped, report: LoadReport, checkpoint: str,
+                  device: str | torch.device) -> None:
     own = model.state_dict()
     own.pop("flow_embedding")
     extra = sorted(set(mapped.tensors) - set(own))
@@ -109,7 +114,8 @@ def _load_tensors(model: FLOWER, mapped: keymap.Remapped, report: LoadReport, ch
             f"FLOWER checkpoint {checkpoint!r}: {keymap.released_name(k)} has shape {tuple(mapped.tensors[k].shape)}, "
             f"the config implies {tuple(own[k].shape)}"
         )
-    model.load_state_dict({k: v for k, v in mapped.tensors.items() if k in own}, strict=False)
+    assign_tensors(model, {k: v for k, v in mapped.tensors.items() if k in own}, device)
+    check_materialised(model)
 
 
 def _log_report(report: LoadReport, cfg: FlowerConfig) -> None:

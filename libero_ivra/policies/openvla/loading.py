@@ -23,6 +23,7 @@ from safetensors.torch import load_file, save_file
 
 from libero_ivra.errors import UserError
 from libero_ivra.policies import hub
+from libero_ivra.policies.meta_init import assign_tensors, check_materialised, check_untied, parameters_on_meta
 from libero_ivra.policies.openvla.config import OpenVLAConfig
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.openvla.processing import empty_token_id, has_tokenizer, load_tokenizer
@@ -88,8 +89,12 @@ def weight_files(folder: Path) -> list[Path]:
     return [single]
 
 
-def load_weights(model: OpenVLA, files: list[Path]) -> None:
-    """Copy official-named tensors into ``model``; every parameter must be present, shapes must match."""
+def load_weights(model: OpenVLA, files: list[Path], device: str | torch.device) -> None:
+    """Put official-named tensors in place in ``model`` (built with parameters on the meta device).
+
+    Every parameter must be present and shapes must match; each tensor is cast to the dtype the
+    model was built in and moved to ``device``.
+    """
     expected = {to_official_key(k): v for k, v in model.state_dict().items()}
     seen: set[str] = set()
     for file in files:
@@ -104,12 +109,13 @@ def load_weights(model: OpenVLA, files: list[Path]) -> None:
                 raise UserError(
                     f"{file.name}: {key} has shape {list(tensor.shape)} but the config implies {list(expected[key].shape)}"
                 )
-        model.load_state_dict({from_official_key(k): v for k, v in tensors.items()}, strict=False)
+        assign_tensors(model, {from_official_key(k): v for k, v in tensors.items()}, device)
         seen.update(tensors)
         del tensors
     missing = sorted(set(expected) - seen)
     if missing:
         raise UserError(f"checkpoint lacks {len(missing)} tensors, e.g. {missing[0]}")
+    check_materialised(model)
 
 
 def save_weights(model: OpenVLA, path: Path) -> None:
@@ -148,12 +154,15 @@ def load_from_folder(
     """Build the model for ``config`` and load the folder's weights, in ``dtype`` on ``device``.
 
     The modules are created directly in ``dtype`` (as ``from_pretrained(torch_dtype=...)`` does),
-    so buffers computed in float32, such as the rotary inverse frequencies, stay float32.
+    so buffers computed in float32, such as the rotary inverse frequencies, stay float32. The
+    parameters are created on the meta device and the checkpoint's tensors put in their place
+    (``meta_init``): no random initialisation; the buffers are built on ``device`` as usual.
     """
     files = weight_files(folder)
-    with torch.device(device), default_dtype(dtype):
+    with torch.device(device), default_dtype(dtype), parameters_on_meta():
         model = OpenVLA(config, attn_implementation=attn_implementation)
-    load_weights(model, files)
+    check_untied(model)
+    load_weights(model, files, device)
     if has_tokenizer(folder):
         model.empty_token_id = empty_token_id(load_tokenizer(folder))
     model.checkpoint_dir = folder
