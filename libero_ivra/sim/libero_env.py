@@ -179,8 +179,11 @@ class LiberoTaskEnv:
         in the same env, so results do not depend on scheduling.
         """
         self._env.seed(self.protocol.env_seed)
-        # A hard reset (the model rebuilt from its XML) is what re-samples the fixture poses, so
-        # soft resets (``hard_reset = False``) would not reproduce them: every reset is hard.
+        # Every reset is hard (the model rebuilt from its XML, ~2 s). A soft reset (``hard_reset =
+        # False``, ~0.4 s) is not exact: it keeps the fixture poses instead of re-sampling them
+        # (LIBERO's placement runs when the model is built) and keeps robot objects whose state
+        # outlives the episode (robosuite 1.4.0 ``SingleArm.reset`` never zeroes the gripper's
+        # ``current_action``, so the next episode's first gripper commands would differ).
         self._env.reset()
         self._cameras.install()
         return self.frames(self._cameras.run(lambda: self._env.set_init_state(self.init_states[trial]), True))
