@@ -1,114 +1,285 @@
-"""Runner throughput against raw LIBERO stepping, measured in one run (``make bench``).
+"""Simulator throughput with rendering on demand, model loading, worker start-up (``make bench``).
 
-Prints:
-- raw env steps/s: LIBERO's ``OffScreenRenderEnv`` stepped in this process with the cameras
-  and render size of the ``zero`` preset, resets and settle phase included;
-- the runner's env steps/s with the ``zero`` policy (scheduler, simulator worker processes,
-  shared-memory frames, store commits) at workers=1 and workers=2, and their ratios;
-- where the runner's loop time goes: the policy call versus waiting for the simulator.
+Measured in one run, on LIBERO-Goal task 0, with plumbing policies that act like the models:
+- FLOWER protocol (agentview + wrist 224², 5 settle steps): a fixed-action chunking policy that
+  replans every 10 steps. Env steps/s of the runner (one simulator worker) rendering on demand
+  versus rendering every step (``--render-every-step``), and versus the physical limit of this
+  machine: the same env in this process, cameras rendered at the replanning steps only, no
+  runner at all.
+- OpenVLA protocol (agentview 256², 10 settle steps): a fixed-action policy reading every frame;
+  on demand saves the settle steps' renders and the last step's.
+- Model load of tiny checkpoints on CPU: parameters on the meta device and tensors assigned,
+  versus building with random initialisation and copying the tensors in (the former way).
+- Worker start-up (fresh interpreter, EGL probe, simulator imports) and peak RSS, without torch
+  (today's workers) and with ``import torch`` added (what each worker paid before).
+- A projection of a full FLOWER and a full OpenVLA evaluation's simulator time from these
+  figures (formula printed with it).
 
-The same episodes (task 0 of LIBERO-Goal, trials 0..EPISODES-1) are run everywhere. Env
-construction is left out of every figure (it is paid once per worker and task). Timings on a
-shared machine are noisy; the ratios, taken within one run, are the figures to quote.
+``BENCH_FLOWER_STEPS`` sets the FLOWER episodes' policy steps (default 100; 520 is a full
+LIBERO episode of the FLOWER protocol); OpenVLA episodes run LIBERO-Goal's full 300 steps.
+Timings on a shared machine are noisy: the ratios, taken within one run, are what to quote.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
+import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from libero_ivra.policies.plumbing import ZeroPolicy
-from libero_ivra.presets import load_policy_preset
-from libero_ivra.run.scheduler import LoopStats, evaluate
+from libero_ivra.policies.base import ChunkingPolicy, Policy
+from libero_ivra.presets import load_policy_preset, load_suite
+from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool
 from libero_ivra.spec import BASE_SEED, EpisodeKey
-from libero_ivra.store import Store
 
 SUITE, TASK = "libero_goal", 0
-EPISODES = 4
-POLICY_STEPS = 15
+CHUNK = 10
+FLOWER_STEPS = int(os.environ.get("BENCH_FLOWER_STEPS", "100"))
+OPENVLA_STEPS = 300  # LIBERO-Goal's limit
+REPEATS = 3  # model loads, worker start-ups
 
 
-def raw_steps_per_s(protocol) -> float:
-    """Plain LIBERO env in this process: reset, initial state, settle phase, then zero actions."""
-    from libero_ivra.sim.rendering import configure_headless
+class FixedChunks(ChunkingPolicy):
+    """FLOWER's schedule without the model: a chunk of zero actions every ``CHUNK`` steps."""
 
-    configure_headless(egl_device=0)
-    from libero.libero import benchmark, get_libero_path
-    from libero.libero.envs import OffScreenRenderEnv
+    def predict_chunks(self, slots, frames, instructions):
+        return np.zeros((len(slots), CHUNK, 7))
 
-    suite = benchmark.get_benchmark_dict()[SUITE]()
-    task = suite.get_task(TASK)
-    init_states = suite.get_task_init_states(TASK)
-    env = OffScreenRenderEnv(
-        bddl_file_name=os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file),
-        camera_heights=protocol.image_size, camera_widths=protocol.image_size, camera_names=list(protocol.cameras),
+
+class FixedAction(Policy):
+    """OpenVLA's schedule without the model: reads every frame, returns the zero action."""
+
+    def reset(self, slot, seed):
+        pass
+
+    def act(self, slots, frames, instructions):
+        return np.zeros((len(slots), 7))
+
+
+def runner_steps_per_s(protocol, policy: Policy, steps: int, render_every_step: bool) -> float:
+    """One episode through the runner (one simulator worker), env construction excluded."""
+    key = EpisodeKey(SUITE, TASK, 0)
+    with ProcessPool(protocol, n_slots=1, n_workers=1, render_every_step=render_every_step) as pool:
+        evaluate(pool, policy, [key], max_steps=1, base_seed=BASE_SEED, on_episode=lambda r: None)  # builds the env
+        stats = evaluate(pool, policy, [key], max_steps=steps, base_seed=BASE_SEED, on_episode=lambda r: None)
+    return (protocol.wait_steps + steps) / stats.wall_s
+
+
+@dataclasses.dataclass
+class Costs:
+    """Per-call costs measured on the env in this process (seconds)."""
+
+    reset: float  # reset + initial state (first frame rendered)
+    step: float  # a step, cameras not rendered
+    rendered_step: float  # a step with the cameras rendered
+    steps_per_s: float  # the physical-limit loop's rate
+
+
+def physical_limit(protocol, steps: int) -> Costs:
+    """The env alone, in this process: settle phase and policy steps, cameras rendered at replanning steps only."""
+    from libero_ivra.sim.libero_env import LiberoTaskEnv
+
+    env = LiberoTaskEnv(SUITE, TASK, protocol)
+    wait, zero = np.asarray(protocol.wait_action), np.zeros(7)
+    plain, rendered = [], []
+    try:
+        started = time.monotonic()
+        env.start(0)
+        reset = time.monotonic() - started
+        schedule = [(wait, i == protocol.wait_steps - 1) for i in range(protocol.wait_steps)]
+        schedule += [(zero, i % CHUNK == CHUNK - 1 and i < steps - 1) for i in range(steps)]
+        for action, render in schedule:
+            t0 = time.monotonic()
+            env.step(action, render)
+            (rendered if render else plain).append(time.monotonic() - t0)
+        total = time.monotonic() - started
+    finally:
+        env.close()
+    return Costs(reset, float(np.median(plain)), float(np.median(rendered)), len(schedule) / total)
+
+
+def rendered_step_cost(protocol) -> float:
+    """Median step time with the cameras rendered (the OpenVLA protocol's camera)."""
+    from libero_ivra.sim.libero_env import LiberoTaskEnv
+
+    env = LiberoTaskEnv(SUITE, TASK, protocol)
+    try:
+        env.start(0)
+        times = []
+        for _ in range(10):
+            t0 = time.monotonic()
+            env.step(np.zeros(7), True)
+            times.append(time.monotonic() - t0)
+    finally:
+        env.close()
+    return float(np.median(times))
+
+
+def load_times(scratch: Path) -> dict[str, tuple[float, float]]:
+    """(meta-device load, former load) seconds for each tiny checkpoint, best of ``REPEATS``."""
+    import torch
+
+    from libero_ivra.policies import flower, openvla
+    from libero_ivra.policies.flower import keymap
+    from libero_ivra.policies.flower.config import flower_config, read_hydra_config
+    from libero_ivra.policies.flower.loading import _config_file, _read_weights, load_flower
+    from libero_ivra.policies.openvla.loading import (
+        default_dtype, from_official_key, load_config, load_from_folder, weight_files,
     )
-    wait = list(protocol.wait_action)
-    steps = 0
-    started = time.monotonic()
-    for trial in range(EPISODES):
-        env.seed(protocol.env_seed)
-        env.reset()
-        env.set_init_state(init_states[trial])
-        for _ in range(protocol.wait_steps + POLICY_STEPS):
-            env.step(wait)
-            steps += 1
-    elapsed = time.monotonic() - started
-    env.close()
-    return steps / elapsed
+    from safetensors.torch import load_file
+
+    torch.set_num_threads(1)
+    folders = {"openvla": scratch / "openvla", "flower": scratch / "flower"}
+    openvla.make_tiny_checkpoint(folders["openvla"], seed=0)
+    flower.make_tiny_checkpoint(folders["flower"], seed=0)
+
+    def openvla_former():
+        folder = folders["openvla"]
+        config = load_config(folder)
+        with torch.device("cpu"), default_dtype(torch.float32):
+            model = openvla.OpenVLA(config)
+        for file in weight_files(folder):
+            model.load_state_dict({from_official_key(k): v for k, v in load_file(str(file)).items()}, strict=False)
+
+    def flower_former():
+        folder = folders["flower"]
+        mapped = keymap.remap(_read_weights(folder))
+        cfg, _ = flower_config(folder, read_hydra_config(_config_file(folder)),
+                               {k: tuple(v.shape) for k, v in mapped.tensors.items()})
+        with torch.device("cpu"):
+            model = flower.FLOWER(cfg)
+        model.load_state_dict(mapped.tensors, strict=False)
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(REPEATS):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    return {
+        "openvla": (best(lambda: load_from_folder(folders["openvla"], load_config(folders["openvla"]))), best(openvla_former)),
+        "flower": (best(lambda: load_flower(folders["flower"])), best(flower_former)),
+    }
 
 
-def runner_run(protocol, workers: int, scratch: Path) -> tuple[float, LoopStats]:
-    """Runner env steps/s over the same episodes, after a warm-up that builds every slot's env."""
-    keys = [EpisodeKey(SUITE, TASK, t) for t in range(EPISODES)]
-    store = Store.open(scratch / f"bench-w{workers}.sqlite", create=True)
-    store.create_run("bench", {}, "-", "-", "-", {})
-    with ProcessPool(protocol, n_slots=workers, n_workers=workers) as pool:
-        evaluate(pool, ZeroPolicy(protocol), keys[:workers], max_steps=1, base_seed=BASE_SEED, on_episode=lambda r: None)
-        steps = []
+WORKER_START = """
+import sys
+if sys.argv[1] == "torch":
+    import torch
+from libero_ivra.sim.rendering import check_egl, configure_headless
+configure_headless(egl_device=0)
+check_egl()
+from libero_ivra.run.pool import EnvSlot
+from libero.libero.envs import OffScreenRenderEnv
+"""
 
-        def commit(rec):
-            store.add_episode("bench", rec)
-            steps.append(rec.steps + protocol.wait_steps)
 
-        stats = evaluate(pool, ZeroPolicy(protocol), keys, max_steps=POLICY_STEPS, base_seed=BASE_SEED,
-                         on_episode=commit)
-    store.close()
-    return sum(steps) / stats.wall_s, stats
+def worker_start(with_torch: bool) -> tuple[float, float]:
+    """(seconds, peak RSS in MiB) of a fresh worker-like interpreter up to its ready point, best of ``REPEATS``."""
+    runs = []
+    for _ in range(REPEATS):
+        t0 = time.monotonic()
+        proc = subprocess.Popen([sys.executable, "-c", WORKER_START, "torch" if with_torch else "plain"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            raise RuntimeError(f"worker start-up probe failed with status {proc.returncode}")
+        runs.append((time.monotonic() - t0, usage.ru_maxrss / 1024))
+    return min(r[0] for r in runs), min(r[1] for r in runs)
+
+
+def episode_seconds(c: Costs, wait_steps: int, steps: int, renders: int) -> float:
+    """Simulator seconds of one episode: reset + unrendered steps + rendered steps."""
+    return c.reset + (wait_steps + steps - renders) * c.step + renders * c.rendered_step
+
+
+def projection(preset_name: str, c: Costs, renders_of) -> tuple[float, int, list[str]]:
+    """Serial simulator hours of a full evaluation (every released suite x tasks x 50 trials), failures at the step limit."""
+    preset = load_policy_preset(preset_name)
+    protocol = preset.protocol
+    seconds, episodes, parts = 0.0, 0, []
+    for benchmark in preset.checkpoints:
+        suite = next(load_suite(n) for n in ("spatial", "object", "goal", "long", "90") if load_suite(n).benchmark == benchmark)
+        steps = protocol.max_steps or suite.max_steps
+        n = suite.n_tasks * suite.trials
+        seconds += n * episode_seconds(c, protocol.wait_steps, steps, renders_of(steps))
+        episodes += n
+        parts.append(f"{suite.name} {suite.n_tasks}x{suite.trials}x{steps}")
+    return seconds / 3600, episodes, parts
 
 
 def main() -> None:
-    console = Console(width=120)
-    protocol = load_policy_preset("zero").protocol
-    machine = f"{platform.machine()} {os.cpu_count()} cores, {platform.platform()}"
-    console.print(f"[bold]runner benchmark[/]: {SUITE} task {TASK}, {EPISODES} episodes x ({protocol.wait_steps} settle"
-                  f" + {POLICY_STEPS} policy steps), {protocol.image_size}px {','.join(protocol.cameras)}; {machine}")
+    console = Console(width=130)
+    load = os.getloadavg()
+    machine = (f"{platform.machine()} {os.cpu_count()} cores, {platform.platform()}, "
+               f"load average {load[0]:.1f}/{load[1]:.1f}/{load[2]:.1f} at start")
+    flower_p, openvla_p = load_policy_preset("flower").protocol, load_policy_preset("openvla").protocol
+    console.print(f"[bold]simulator speed benchmark[/]: {SUITE} task {TASK}; {machine}")
+
+    limit = physical_limit(flower_p, FLOWER_STEPS)
+    flower_on = runner_steps_per_s(flower_p, FixedChunks(), FLOWER_STEPS, render_every_step=False)
+    flower_every = runner_steps_per_s(flower_p, FixedChunks(), FLOWER_STEPS, render_every_step=True)
+    openvla_on = runner_steps_per_s(openvla_p, FixedAction(), OPENVLA_STEPS, render_every_step=False)
+    openvla_every = runner_steps_per_s(openvla_p, FixedAction(), OPENVLA_STEPS, render_every_step=True)
+    openvla_rendered = rendered_step_cost(openvla_p)
     with tempfile.TemporaryDirectory() as tmp:
-        raw = raw_steps_per_s(protocol)
-        w1, s1 = runner_run(protocol, 1, Path(tmp))
-        w2, s2 = runner_run(protocol, 2, Path(tmp))
+        loads = load_times(Path(tmp))
+    start_plain, start_torch = worker_start(False), worker_start(True)
 
-    table = Table(title="env steps per second (higher is better)")
-    for col in ("measurement", "steps/s", "ratio", "policy call", "waiting for sim", "other"):
+    table = Table(title=f"env steps per second (higher is better); FLOWER episodes of {flower_p.wait_steps} + "
+                        f"{FLOWER_STEPS} steps, OpenVLA {openvla_p.wait_steps} + {OPENVLA_STEPS}")
+    for col in ("measurement", "value", "ratio"):
         table.add_column(col, justify="left" if col == "measurement" else "right")
-
-    def fractions(s: LoopStats) -> list[str]:
-        other = max(0.0, s.wall_s - s.policy_s - s.sim_s)
-        return [f"{100 * x / s.wall_s:.2f}%" for x in (s.policy_s, s.sim_s, other)]
-
-    table.add_row("raw LIBERO env, in process", f"{raw:.2f}", "1.00", "-", "-", "-")
-    table.add_row("runner, zero policy, workers=1", f"{w1:.2f}", f"{w1 / raw:.2f} of raw", *fractions(s1))
-    table.add_row("runner, zero policy, workers=2", f"{w2:.2f}", f"{w2 / w1:.2f}x workers=1", *fractions(s2))
+    table.add_row("FLOWER protocol, physical limit (env only, renders at replanning)", f"{limit.steps_per_s:.2f}", "1.00")
+    table.add_row("FLOWER protocol, runner, render on demand", f"{flower_on:.2f}", f"{flower_on / limit.steps_per_s:.2f} of limit")
+    table.add_row("FLOWER protocol, runner, render every step", f"{flower_every:.2f}",
+                  f"on demand {flower_on / flower_every:.2f}x")
+    table.add_row("OpenVLA protocol, runner, render on demand", f"{openvla_on:.2f}", "")
+    table.add_row("OpenVLA protocol, runner, render every step", f"{openvla_every:.2f}",
+                  f"on demand {openvla_on / openvla_every:.3f}x")
+    for name, (meta, former) in loads.items():
+        table.add_row(f"tiny {name} load (s): meta device / former", f"{meta:.3f} / {former:.3f}", f"{meta / former:.2f}")
+    table.add_row("worker start-up (s): without torch / with torch", f"{start_plain[0]:.2f} / {start_torch[0]:.2f}",
+                  f"{start_plain[0] / start_torch[0]:.2f}")
+    table.add_row("worker peak RSS (MiB): without torch / with torch", f"{start_plain[1]:.0f} / {start_torch[1]:.0f}",
+                  f"{start_plain[1] / start_torch[1]:.2f}")
     console.print(table)
-    verdict = "meets" if w1 / raw >= 0.9 else "misses"
-    console.print(f"workers=1 runner/raw = {w1 / raw:.2f} ({verdict} the 0.9 goal); workers=2 speedup = {w2 / w1:.2f}x")
+
+    console.print(f"per-call costs (FLOWER cameras): reset {limit.reset:.2f} s, step {1000 * limit.step:.1f} ms, "
+                  f"rendered step {1000 * limit.rendered_step:.1f} ms; OpenVLA camera: rendered step "
+                  f"{1000 * openvla_rendered:.1f} ms")
+    console.print("projection, one simulator worker, every episode failing at its step limit (upper bound), policy "
+                  "inference excluded:\n  hours = episodes x (reset + (settle + steps - renders) x step + renders x "
+                  "rendered step) / 3600; renders = 1 first frame + 1 end of settle + replanning steps")
+    openvla_c = dataclasses.replace(limit, rendered_step=openvla_rendered)
+    for name, c, renders_of in (
+        ("flower", limit, lambda s: 2 + (s - 1) // CHUNK),
+        ("openvla", openvla_c, lambda s: 1 + s),
+    ):
+        hours, episodes, parts = projection(name, c, renders_of)
+        every, _, _ = projection(name, c, lambda s, w=load_policy_preset(name).protocol.wait_steps: 1 + w + s)
+        console.print(f"  {name}: {episodes} episodes ({', '.join(parts)}): {hours:.1f} h on demand, {every:.1f} h "
+                      f"rendering every step ({every / hours:.2f}x); with W workers on W free cores divide by W")
+    verdicts = [("FLOWER on demand / every step", flower_on / flower_every, 5.0),
+                ("FLOWER on demand / physical limit", flower_on / limit.steps_per_s, 0.9),
+                ("OpenVLA on demand / every step", openvla_on / openvla_every, 1.03)]
+    for name, value, goal in verdicts:
+        console.print(f"{name} = {value:.3f} ({'meets' if value >= goal else 'misses'} the {goal} goal)")
+    rusage = resource.getrusage(resource.RUSAGE_SELF)
+    console.print(f"benchmark process peak RSS {rusage.ru_maxrss / 1024:.0f} MiB")
 
 
 if __name__ == "__main__":
