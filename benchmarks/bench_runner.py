@@ -15,8 +15,9 @@ Measured in one run, on LIBERO-Goal task 0, with plumbing policies that act like
 - A projection of a full FLOWER and a full OpenVLA evaluation's simulator time from these
   figures (formula printed with it).
 
-``BENCH_FLOWER_STEPS`` sets the FLOWER episodes' policy steps (default 100; 520 is a full
-LIBERO episode of the FLOWER protocol); OpenVLA episodes run LIBERO-Goal's full 300 steps.
+FLOWER episodes run the protocol's full 520 policy steps (``BENCH_FLOWER_STEPS=100`` for a
+quicker look: resets then weigh more, so the ratio is lower); OpenVLA episodes run LIBERO-Goal's
+full 300 steps.
 Timings on a shared machine are noisy: the ratios, taken within one run, are what to quote.
 """
 
@@ -44,7 +45,7 @@ from libero_ivra.spec import BASE_SEED, EpisodeKey
 
 SUITE, TASK = "libero_goal", 0
 CHUNK = 10
-FLOWER_STEPS = int(os.environ.get("BENCH_FLOWER_STEPS", "100"))
+FLOWER_STEPS = int(os.environ.get("BENCH_FLOWER_STEPS", "520"))
 OPENVLA_STEPS = 300  # LIBERO-Goal's limit
 REPEATS = 3  # model loads, worker start-ups
 
@@ -136,6 +137,7 @@ def load_times(scratch: Path) -> dict[str, tuple[float, float]]:
     from libero_ivra.policies.openvla.loading import (
         default_dtype, from_official_key, load_config, load_from_folder, weight_files,
     )
+    from libero_ivra.policies.openvla.processing import empty_token_id, has_tokenizer, load_tokenizer
     from safetensors.torch import load_file
 
     torch.set_num_threads(1)
@@ -150,6 +152,8 @@ def load_times(scratch: Path) -> dict[str, tuple[float, float]]:
             model = openvla.OpenVLA(config)
         for file in weight_files(folder):
             model.load_state_dict({from_official_key(k): v for k, v in load_file(str(file)).items()}, strict=False)
+        if has_tokenizer(folder):
+            model.empty_token_id = empty_token_id(load_tokenizer(folder))
 
     def flower_former():
         folder = folders["flower"]
@@ -158,7 +162,8 @@ def load_times(scratch: Path) -> dict[str, tuple[float, float]]:
                                {k: tuple(v.shape) for k, v in mapped.tensors.items()})
         with torch.device("cpu"):
             model = flower.FLOWER(cfg)
-        model.load_state_dict(mapped.tensors, strict=False)
+        model.load_state_dict({k: v for k, v in mapped.tensors.items() if k != "flow_embedding"}, strict=False)
+        model.use_vocabulary_mean_flow_embedding()
 
     def best(fn) -> float:
         times = []
@@ -183,6 +188,8 @@ configure_headless(egl_device=0)
 check_egl()
 from libero_ivra.run.pool import EnvSlot
 from libero.libero.envs import OffScreenRenderEnv
+# VmHWM is this interpreter's own peak (ru_maxrss would include the forking parent's)
+print(next(line.split()[1] for line in open("/proc/self/status") if line.startswith("VmHWM:")))
 """
 
 
@@ -191,13 +198,11 @@ def worker_start(with_torch: bool) -> tuple[float, float]:
     runs = []
     for _ in range(REPEATS):
         t0 = time.monotonic()
-        proc = subprocess.Popen([sys.executable, "-c", WORKER_START, "torch" if with_torch else "plain"],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        if proc.returncode != 0:
-            raise RuntimeError(f"worker start-up probe failed with status {proc.returncode}")
-        runs.append((time.monotonic() - t0, usage.ru_maxrss / 1024))
+        done = subprocess.run([sys.executable, "-c", WORKER_START, "torch" if with_torch else "plain"],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"worker start-up probe failed with status {done.returncode}: {done.stderr[-500:]}")
+        runs.append((time.monotonic() - t0, int(done.stdout.split()[-1]) / 1024))
     return min(r[0] for r in runs), min(r[1] for r in runs)
 
 
