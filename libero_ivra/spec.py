@@ -14,15 +14,22 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies.hub import is_hub_id
-from libero_ivra.presets import IVRAConfig, PolicyPreset, SuiteProtocol, load_policy_preset, load_suite
+from libero_ivra.policies.hub import Unavailable, is_hub_id, locate_weights
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
+
+log = logging.getLogger(__name__)
 
 BASE_SEED = 7  # OpenVLA's run_libero_eval.py global seed
+#: FLOWER's ``<Flow>`` embedding: the mean of the base Florence-2 embedding table (a weights
+#: source), or ``checkpoint`` for the stand-in computed from the checkpoint's own table.
+FLOW_EMBEDDING_SETTING = "flow_embedding_source"
+FLOW_EMBEDDING_STAND_IN = "checkpoint"
 
 
 @dataclass(frozen=True, order=True)
@@ -43,7 +50,7 @@ def _hash(obj: Any) -> str:
 
 @dataclass(frozen=True)
 class RunSpec:
-    suite: SuiteProtocol
+    suite: Suite
     preset: PolicyPreset
     checkpoint: str | None
     ivra: IVRAConfig
@@ -105,11 +112,81 @@ class RunSpec:
 
     @property
     def label(self) -> str:
-        """Readable run name prefix, e.g. ``goal-openvla-ivra``."""
-        return f"{self.suite.name}-{self.preset.name}{'-ivra' if self.ivra.enabled else ''}"
+        """E.g. ``goal openvla`` or ``goal openvla+IVRA``."""
+        return config_label(self.suite.name, self.preset.name, self.ivra)
+
+    @property
+    def run_prefix(self) -> str:
+        """The label as a run-name prefix, e.g. ``goal-openvla-ivra``."""
+        return self.label.replace("+IVRA", "-ivra").replace(" ", "-")
 
     def episode_keys(self) -> list[EpisodeKey]:
         return [EpisodeKey(self.suite.benchmark, t, i) for t in self.tasks for i in range(self.trials)]
+
+
+def config_label(suite_name: str, model: str, ivra: IVRAConfig) -> str:
+    """The one readable name of a configuration, e.g. ``goal openvla`` or ``goal openvla+IVRA``."""
+    return f"{suite_name} {model}{'+IVRA' if ivra.enabled else ''}"
+
+
+def policy_text(model: str, ivra: IVRAConfig) -> str:
+    """The policy with its IVRA settings, e.g. ``openvla + IVRA (layers 20, P0, lambda 0.3, dino:-2, clip, patches spans)``."""
+    if not ivra.enabled:
+        return model
+    parts = [f"layers {','.join(str(x) for x in ivra.layers)}", ivra.position, f"lambda {ivra.lam}"]
+    if ivra.source:
+        parts.append(ivra.source)
+    parts.append("clip" if ivra.clip_negative else "no clip")
+    parts.append(f"{ivra.spans} spans")
+    return f"{model} + IVRA ({', '.join(parts)})"
+
+
+@dataclass(frozen=True)
+class StoredSpec:
+    """A stored run's spec (what ``RunSpec.to_dict`` wrote), read back typed.
+
+    Every reader of stored runs (reports, baselines, nightly, replay, the CLI) goes through this
+    view rather than string keys, so the stored layout is spelled out in one place.
+    """
+
+    suite_name: str
+    benchmark: str
+    protocol: Protocol
+    max_steps: int
+    seed: int
+    model: str
+    kind: str
+    checkpoint: str | None
+    model_settings: dict[str, Any]
+    ivra: IVRAConfig
+    tasks: tuple[int, ...]
+    trials: int
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "StoredSpec":
+        try:
+            policy = d["policy"]
+            return cls(
+                suite_name=d["suite_name"], benchmark=d["suite"], protocol=Protocol.from_dict(d["protocol"]),
+                max_steps=int(d["max_steps"]), seed=int(d["seed"]), model=policy["model"], kind=policy["kind"],
+                checkpoint=policy.get("checkpoint"), model_settings=dict(policy.get("model_settings", {})),
+                ivra=IVRAConfig.from_dict(policy["ivra"]), tasks=tuple(d["tasks"]), trials=int(d["trials"]),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"a stored run spec is not in this version's layout ({type(e).__name__}: {e})") from None
+
+    @property
+    def label(self) -> str:
+        return config_label(self.suite_name, self.model, self.ivra)
+
+    @property
+    def policy_text(self) -> str:
+        return policy_text(self.model, self.ivra)
+
+    @property
+    def numerics(self) -> str | None:
+        """The numerics mode (None: a plumbing policy, or a run stored before the setting existed)."""
+        return self.model_settings.get("numerics")
 
 
 def resolve_checkpoint(value: str | None) -> str | None:
@@ -128,6 +205,33 @@ def resolve_checkpoint(value: str | None) -> str | None:
     return value
 
 
+def resolve_flow_embedding_source(value: str) -> str:
+    """The located base table (its stable identity), or the checkpoint stand-in with a warning.
+
+    Resolved when the spec is built, so the policy hash and the run record name the table
+    actually used. A source that cannot be had falls back to the stand-in; a local path that
+    exists but holds no weights is an error.
+    """
+    if value in ("", FLOW_EMBEDDING_STAND_IN):
+        return FLOW_EMBEDDING_STAND_IN
+    try:
+        return locate_weights(value).identity
+    except Unavailable as e:
+        log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
+        return FLOW_EMBEDDING_STAND_IN
+
+
+def _model_settings(preset: PolicyPreset, flow_embedding_source: str | None) -> PolicyPreset:
+    settings = dict(preset.model)
+    if flow_embedding_source is not None:
+        if preset.kind != "flower":
+            raise UserError(f"--flow-embedding-source applies to FLOWER only, not to {preset.kind!r}")
+        settings[FLOW_EMBEDDING_SETTING] = flow_embedding_source
+    if FLOW_EMBEDDING_SETTING in settings:
+        settings[FLOW_EMBEDDING_SETTING] = resolve_flow_embedding_source(str(settings[FLOW_EMBEDDING_SETTING]))
+    return replace(preset, model=settings)
+
+
 def build_spec(
     *,
     suite: str,
@@ -142,11 +246,20 @@ def build_spec(
     ivra_position: str | None = None,
     ivra_source: str | None = None,
     ivra_clip: bool | None = None,
+    ivra_spans: str | None = None,
+    flow_embedding_source: str | None = None,
+    numerics: str | None = None,
     seed: int = BASE_SEED,
 ) -> RunSpec:
-    """Build and validate a run spec from names and command-line overrides."""
+    """Build and validate a run spec from names and command-line overrides.
+
+    numerics: ``strict`` or ``fast``, overriding the preset's ``[model] numerics`` (a policy
+    setting, so it is in the policy hash); plumbing policies have no numerics and ignore it.
+    """
     suite_p = load_suite(suite)
-    preset = load_policy_preset(model)
+    preset = _model_settings(load_policy_preset(model), flow_embedding_source)
+    if numerics is not None:
+        preset = preset.with_numerics(numerics)
     overrides = {
         "enabled": ivra,
         "layers": ivra_layers,
@@ -154,6 +267,7 @@ def build_spec(
         "position": ivra_position,
         "source": ivra_source,
         "clip_negative": ivra_clip,
+        "spans": ivra_spans,
     }
     try:
         ivra_cfg = replace(preset.ivra, **{k: v for k, v in overrides.items() if v is not None})

@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING
 from libero_ivra.errors import UserError
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies.base import Policy
+from libero_ivra.presets import PLUMBING_KINDS
 
 if TYPE_CHECKING:
     from libero_ivra.spec import RunSpec
 
 MODEL_KINDS = ("openvla", "flower")
-PLUMBING_KINDS = ("zero", "random")
 
 
 def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Policy:

@@ -25,10 +25,9 @@ from libero_ivra.policies import build_policy
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, layout
 from libero_ivra.spec import EpisodeKey, RunSpec
-from libero_ivra.store import EpisodeRecord, Store
+from libero_ivra.store import STORE_NAME, EpisodeRecord, Store
 from libero_ivra.video import VideoRecorder
 
-STORE_NAME = "results.sqlite"
 
 
 @dataclass(frozen=True)
@@ -76,7 +75,7 @@ def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
 
 
 def new_run_name(spec: RunSpec) -> str:
-    return f"{spec.label}-{spec.spec_hash[:8]}-{uuid.uuid4().hex[:6]}"
+    return f"{spec.run_prefix}-{spec.spec_hash[:8]}-{uuid.uuid4().hex[:6]}"
 
 
 def video_folder(run: str) -> str:

@@ -3,7 +3,8 @@
 Follows openvla/openvla ``experiments/robot/libero/run_libero_eval.py``: the agentview frame
 (already rotated by the environment layer) goes through the JPEG / Lanczos / center-crop
 pipeline, the processor, greedy decoding and ``normalize_gripper_action`` +
-``invert_gripper_action``. All slots that need an action are decoded in one batch.
+``invert_gripper_action``. All slots that need an action go to the model in one call, which
+decodes them one at a time (strict numerics) or in one padded batch (fast).
 """
 
 from __future__ import annotations
@@ -14,16 +15,16 @@ import numpy as np
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, SuiteProtocol
+from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import Frames, Policy
 from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
-from libero_ivra.policies.openvla.loading import HUB_PATTERNS, load_config, load_from_folder
+from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
-from libero_ivra.policies.openvla.preprocess import libero_preprocess
+from libero_ivra.policies.openvla.observation import libero_preprocess
 from libero_ivra.policies.openvla.processing import OpenVLAProcessor
 
-_MODEL_SETTINGS = ("center_crop",)
+_MODEL_SETTINGS = ("center_crop", "numerics")
 
 
 class OpenVLAPolicy(Policy):
@@ -75,18 +76,23 @@ class OpenVLAPolicy(Policy):
 
 
 def build_policy(
-    preset: PolicyPreset, *, suite: SuiteProtocol, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
+    preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> OpenVLAPolicy:
-    """The OpenVLA policy for a suite: bf16 + sdpa on CUDA, float32 on CPU."""
+    """The OpenVLA policy for a suite: bf16 on CUDA, float32 on CPU, in the preset's numerics mode."""
     unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
     if unknown:
         raise UserError(f"model preset {preset.name!r}: unknown OpenVLA settings {', '.join(unknown)}")
+    if ivra.enabled and ivra.spans != "patches":
+        # "released" names the span layout of FLOWER's released IVRA code; OpenVLA's image is one
+        # block of patch tokens, so only "patches" means anything here.
+        raise UserError(f"OpenVLA IVRA spans must be 'patches' (its image tokens are all patches), got {ivra.spans!r}")
     folder = checkpoint.folder
     config = load_config(folder, checkpoint.local)
     unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
     processor = OpenVLAProcessor.from_pretrained(folder)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     model = load_from_folder(folder, config, device=device, dtype=dtype, attn_implementation="sdpa")
+    model.set_numerics(preset.numerics)
     return OpenVLAPolicy(
         model,
         processor,

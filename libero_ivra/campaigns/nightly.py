@@ -15,11 +15,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from libero_ivra.baseline import config_label, load_baselines
+from libero_ivra.campaigns.baselines import load_baselines
+from libero_ivra.campaigns.history import history, record_night
 from libero_ivra.errors import UserError
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.report.compare import Comparison, compare, compare_runs
-from libero_ivra.report.history import record_night
+from libero_ivra.report.writer import write_nightly
 from libero_ivra.report.verdict import (
     NO_BASELINE,
     NOT_COMPARABLE,
@@ -29,9 +30,8 @@ from libero_ivra.report.verdict import (
     Verdict,
     judge,
 )
-from libero_ivra.run.runner import STORE_NAME
+from libero_ivra.store import STORE_NAME, Store
 from libero_ivra.spec import RunSpec, build_spec
-from libero_ivra.store import Store
 
 DEFAULT_STORE = Path("~/.cache/libero-ivra/nightly")
 
@@ -159,7 +159,7 @@ def run_matrix(config: NightlyConfig, execute: Executor) -> list[str]:
 
 
 def _check(store: Store, run: str, baseline: str | None, thresholds: Thresholds) -> ConfigCheck:
-    label = config_label(store.get_run(run).spec)
+    label = store.get_run(run).stored_spec.label
     if baseline is None:
         hint = f"libero-ivra baseline accept {run} --store {store.path.parent}"
         return ConfigCheck(label, run, None, None, Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`"))
@@ -174,8 +174,8 @@ def _ivra_pairs(store: Store, runs: list[str]) -> dict[str, list[tuple[str, str]
     """Tonight's IVRA-off/IVRA-on run pairs, grouped by model."""
     by_config: dict[tuple[str, str, bool], str] = {}
     for run in runs:
-        spec = store.get_run(run).spec
-        by_config[(spec["policy"]["model"], spec["suite_name"], bool(spec["policy"]["ivra"].get("enabled")))] = run
+        spec = store.get_run(run).stored_spec
+        by_config[(spec.model, spec.suite_name, spec.ivra.enabled)] = run
     pairs: dict[str, list[tuple[str, str]]] = {}
     for (model, suite, on), run in by_config.items():
         if not on and (model, suite, True) in by_config:
@@ -204,3 +204,10 @@ def night(config: NightlyConfig, execute: Executor) -> NightlyReport:
         hashes = [store.get_run(r).spec_hash for r in runs]
     checks = [(r, baselines[h].run if h in baselines else None) for r, h in zip(runs, hashes)]
     return build_report(config.store, started, checks, config.thresholds, config.fail_on_drift)
+
+
+def write_night(report_dir: Path, report: NightlyReport) -> Path:
+    """Write a night's report folder with the store's history page; returns the HTML path."""
+    with Store.open(Path(report.store) / STORE_NAME) as store:
+        nights, series = history(store)
+    return write_nightly(report_dir, report, nights, series)
