@@ -1,13 +1,15 @@
-"""Loading builds the models without random initialisation and ends with the same tensors as a normal build."""
+"""Loading builds the models without random initialisation and ends with the tensors the former load gave."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from libero_ivra.policies import flower, openvla
-from libero_ivra.policies.flower.loading import load_flower
-from libero_ivra.policies.openvla.loading import load_config, load_from_folder
+from libero_ivra.policies.flower import keymap
+from libero_ivra.policies.flower.loading import _read_weights, load_flower
+from libero_ivra.policies.openvla.loading import from_official_key, load_config, load_from_folder
 
 
 def draws_random_numbers(build) -> bool:
@@ -31,8 +33,21 @@ def built_normally(kind: str, config) -> torch.nn.Module:
         return openvla.OpenVLA(config) if kind == "openvla" else flower.FLOWER(config)
 
 
+def loaded_the_former_way(kind: str, folder, config) -> torch.nn.Module:
+    """Random init, then the checkpoint copied in (what loading did before)."""
+    model = built_normally(kind, config)
+    if kind == "openvla":
+        tensors = {from_official_key(k): v for k, v in load_file(str(folder / "model.safetensors")).items()}
+    else:
+        tensors = {k: v for k, v in keymap.remap(_read_weights(folder)).tensors.items() if k != "flow_embedding"}
+    model.load_state_dict(tensors, strict=False)
+    if kind == "flower":
+        model.use_vocabulary_mean_flow_embedding()
+    return model
+
+
 @pytest.mark.parametrize("kind", ["openvla", "flower"])
-def test_load_draws_no_random_numbers_and_keeps_computed_buffers(kind, tiny, torch_one_thread):
+def test_load_draws_no_random_numbers_and_gives_the_former_tensors(kind, tiny, torch_one_thread):
     folder = tiny / kind
     loaded = {}
 
@@ -41,13 +56,15 @@ def test_load_draws_no_random_numbers_and_keeps_computed_buffers(kind, tiny, tor
 
     assert not draws_random_numbers(load)
     model = loaded["model"]
-    config = model.config
-    assert draws_random_numbers(lambda: built_normally(kind, config))  # the check above can fail
-    reference = built_normally(kind, config)
-    buffers = dict(model.named_buffers())
-    computed = {name: b for name, b in reference.named_buffers() if name != "flow_embedding"}
-    assert computed and set(computed) <= set(buffers)
-    for name, buffer in computed.items():  # rotary inv_freq, RoPE tables, position tables
-        assert buffer.dtype == buffers[name].dtype, name
-        torch.testing.assert_close(buffers[name], buffer, rtol=0, atol=0, msg=name)
+    assert draws_random_numbers(lambda: built_normally(kind, model.config))  # the check above can fail
+    former = loaded_the_former_way(kind, folder, model.config).state_dict()
+    got = model.state_dict()
+    assert set(got) == set(former)
+    for name, tensor in former.items():
+        assert got[name].dtype == tensor.dtype and got[name].device == tensor.device, name
+        torch.testing.assert_close(got[name], tensor, rtol=0, atol=0, msg=name)
+    computed = {n: b for n, b in built_normally(kind, model.config).named_buffers() if n not in former}
+    assert computed or kind == "flower"  # OpenVLA: the rotary inverse frequencies
+    for name, buffer in computed.items():  # non-persistent buffers, computed at construction
+            torch.testing.assert_close(dict(model.named_buffers())[name], buffer, rtol=0, atol=0, msg=name)
     assert all(t.device.type == "cpu" for t in [*model.parameters(), *model.buffers()])
