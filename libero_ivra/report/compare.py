@@ -119,6 +119,7 @@ class RunInfo:
     ended_at: float | None
     episodes: int
     errors: int
+    settings: str  # layouts and simulator, e.g. "layouts reference (openvla loop), simulator robosuite-1.4.1"
 
     @classmethod
     def of(cls, row: RunRow, episodes: list[EpisodeRow]) -> "RunInfo":
@@ -129,7 +130,7 @@ class RunInfo:
             spec_hash=row.spec_hash,
             policy_hash=row.policy_hash, protocol_hash=row.protocol_hash, fingerprint=row.fingerprint,
             started_at=row.started_at, ended_at=row.ended_at, episodes=len(episodes),
-            errors=sum(e.error is not None for e in episodes),
+            errors=sum(e.error is not None for e in episodes), settings=spec.protocol.settings_text,
         )
 
     @property
@@ -152,7 +153,7 @@ class RunInfo:
             "max_steps": self.max_steps, "spec_hash": self.spec_hash, "policy_hash": self.policy_hash,
             "protocol_hash": self.protocol_hash, "fingerprint": self.fingerprint, "started_at": self.started_at,
             "ended_at": self.ended_at, "episodes": self.episodes, "errors": self.errors,
-            "published_success": self.published,
+            "published_success": self.published, "settings": self.settings,
         }
 
 

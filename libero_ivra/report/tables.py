@@ -43,6 +43,8 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
         "numerics": meta.stored_spec.numerics,
         "spec": meta.spec,
         "spec_hash": meta.spec_hash,
+        "settings": meta.stored_spec.protocol.settings,
+        "settings_text": meta.stored_spec.protocol.settings_text,
         "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
         "tasks": [{"suite": s, "task_id": t, **_summarise(rs)} for (s, t), rs in sorted(by_task.items())],
     }
@@ -59,7 +61,7 @@ def _pct(x: float | None) -> str:
 def _task_table(summary: dict[str, Any], instructions: dict[int, str] | None = None) -> Table:
     numerics = f", {summary['numerics']} numerics" if summary["numerics"] else ""
     title = f"{summary['run']}  ({summary['policy']}{numerics})"
-    table = Table(title=title)
+    table = Table(title=title, caption=summary["settings_text"])
     for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
                          ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
         table.add_column(col, justify=justify)

@@ -19,7 +19,9 @@ import numpy as np
 
 from libero_ivra.frames import Frames
 from libero_ivra.presets import Protocol
+from libero_ivra.sim.layouts import place_rng, replay_resets
 from libero_ivra.sim.rendering import configure_headless
+from libero_ivra.sim.simulator import simulator_models
 
 
 @dataclass(frozen=True)
@@ -147,15 +149,17 @@ class LiberoTaskEnv:
         suite = _benchmark(benchmark)
         task = suite.get_task(task_id)
         self.protocol = protocol
+        self.benchmark, self.task_id = benchmark, task_id
         bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
         self.instruction: str = instruction_for(benchmark, task, bddl)
         self.init_states = suite.get_task_init_states(task_id)
-        self._env = OffScreenRenderEnv(
-            bddl_file_name=bddl,
-            camera_heights=protocol.image_size,
-            camera_widths=protocol.image_size,
-            camera_names=list(protocol.cameras),
-        )
+        with simulator_models(protocol.simulator):
+            self._env = OffScreenRenderEnv(
+                bddl_file_name=bddl,
+                camera_heights=protocol.image_size,
+                camera_widths=protocol.image_size,
+                camera_names=list(protocol.cameras),
+            )
         self._cameras = CameraGate(self._env.env, protocol)
 
     def frames(self, obs: dict) -> Frames:
@@ -173,19 +177,24 @@ class LiberoTaskEnv:
     def start(self, trial: int) -> Frames:
         """Reset to the fixed initial state ``init_states[trial]``; return the first frames.
 
-        The env RNG is re-seeded before every reset (OpenVLA seeds once per task env with
-        ``env.seed(0)``): this makes each episode independent of which episodes ran before it
-        in the same env, so results do not depend on scheduling.
+        Before the reset the global RNG is placed for the protocol's layout setting (the
+        reference loop's trial ``trial``, or the first layout), from the episode key alone: no
+        episode depends on which ran before it in this env, so results do not depend on scheduling.
         """
-        self._env.seed(self.protocol.env_seed)
+        place_rng(self._env, self.protocol, self.benchmark, self.task_id, trial)
         # Every reset is hard (the model rebuilt from its XML, ~2 s). A soft reset (``hard_reset =
         # False``, ~0.4 s) is not exact: it keeps the fixture poses instead of re-sampling them
         # (LIBERO's placement runs when the model is built) and keeps robot objects whose state
         # outlives the episode (robosuite 1.4.0 ``SingleArm.reset`` never zeroes the gripper's
         # ``current_action``, so the next episode's first gripper commands would differ).
-        self._env.reset()
+        with simulator_models(self.protocol.simulator):
+            self._env.reset()
         self._cameras.install()
         return self.frames(self._cameras.run(lambda: self._env.set_init_state(self.init_states[trial]), True))
+
+    def replay_resets(self, n: int) -> None:
+        """Draw from the global RNG what ``n`` resets draw, without rebuilding the scene."""
+        replay_resets(self._env, n)
 
     def step(self, action: np.ndarray, render: bool = True) -> tuple[Frames | None, bool]:
         """One control step; the frames are rendered and returned only when ``render`` is set."""
