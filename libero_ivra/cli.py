@@ -82,6 +82,8 @@ RayActors = Annotated[Optional[int], typer.Option(
 Video = Annotated[int, typer.Option("--video", help="Save the first N episodes of each task as MP4 under OUT/videos/.")]
 Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of resuming.")]
 Wait = Annotated[bool, typer.Option("--wait", help="Wait while another process writes the same store (default: exit 2).")]
+RenderEveryStep = Annotated[bool, typer.Option(
+    "--render-every-step", help="Render the cameras on every step, read or not (slower; same episodes).")]
 
 
 @dataclass(frozen=True)
@@ -141,7 +143,8 @@ IVRA_OVERRIDES = _OptionGroup.of(
     ivra_spans=(IvraSpans, None))
 EXECUTION = _OptionGroup.of(
     "options", _execution, device=(Device, "auto"), workers=(Workers, "1"), batch_size=(BatchSize, None),
-    backend=(Backend, "local"), ray_address=(RayAddress, None), ray_actors=(RayActors, None), video=(Video, 0))
+    backend=(Backend, "local"), ray_address=(RayAddress, None), ray_actors=(RayActors, None), video=(Video, 0),
+    render_every_step=(RenderEveryStep, False))
 
 
 @app.command()

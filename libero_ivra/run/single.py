@@ -20,13 +20,14 @@ class SingleEpisode:
 
     def start(self, key: EpisodeKey) -> StartResult:
         """Reset to the key's initial state and settle; the frames are those the policy sees first."""
-        result = self._pool.start({0: key})[0]
+        result = self._pool.start({0: key}, observe={0})[0]
         if result.error:
             raise RuntimeError(f"{key.suite} task {key.task_id} trial {key.trial} could not start: {result.error}")
         return result
 
-    def step(self, action: np.ndarray) -> StepResult:
-        result = self._pool.step({0: action})[0]
+    def step(self, action: np.ndarray, observe: bool = True) -> StepResult:
+        """One step; its frames are rendered and returned only when ``observe`` is set."""
+        result = self._pool.step({0: action}, observe={0} if observe else ())[0]
         if result.error:
             raise RuntimeError(f"simulator step failed: {result.error}")
         return result

@@ -30,6 +30,7 @@ from libero_ivra.policies.flower import keymap
 from libero_ivra.policies.flower.config import PROMPT_MAX_TOKENS, FlowerConfig, flower_config, read_hydra_config
 from libero_ivra.policies.flower.flow_embedding import base_table_mean
 from libero_ivra.policies.flower.modeling import FLOWER
+from libero_ivra.policies.meta_init import assign_tensors, check_materialised, check_untied, parameters_on_meta
 
 log = logging.getLogger(__name__)
 
@@ -98,10 +99,14 @@ def load_flower(
     mapped = keymap.remap(_read_weights(folder))
     shapes = {k: tuple(v.shape) for k, v in mapped.tensors.items()}
     cfg, transform_found = flower_config(folder, hydra, shapes)
-    with torch.device(resolve_device(device)):
+    # Parameters on the meta device, the checkpoint's tensors put in their place: no random init;
+    # buffers (RoPE tables, position tables) are computed on ``device`` as usual.
+    device = resolve_device(device)
+    with torch.device(device), parameters_on_meta():
         model = FLOWER(cfg)
+    check_untied(model)
     report = LoadReport(folder, mapped.ignored, mapped.unexpected, transform_from_config=transform_found)
-    _load_tensors(model, mapped, report, checkpoint)
+    _load_tensors(model, mapped, report, checkpoint, device)
     if flow_table is None:
         model.use_vocabulary_mean_flow_embedding()
     else:
@@ -113,7 +118,8 @@ def load_flower(
     return model, report
 
 
-def _load_tensors(model: FLOWER, mapped: keymap.Remapped, report: LoadReport, checkpoint: str) -> None:
+def _load_tensors(model: FLOWER, mapped: keymap.Remapped, report: LoadReport, checkpoint: str,
+                  device: str | torch.device) -> None:
     own = model.state_dict()
     own.pop("flow_embedding")
     extra = sorted(set(mapped.tensors) - set(own))
@@ -139,7 +145,8 @@ def _load_tensors(model: FLOWER, mapped: keymap.Remapped, report: LoadReport, ch
             f"FLOWER checkpoint {checkpoint!r}: {keymap.released_name(k)} has shape {tuple(mapped.tensors[k].shape)}, "
             f"the config implies {tuple(own[k].shape)}"
         )
-    model.load_state_dict({k: v for k, v in mapped.tensors.items() if k in own}, strict=False)
+    assign_tensors(model, {k: v for k, v in mapped.tensors.items() if k in own}, device)
+    check_materialised(model)
 
 
 def _log_report(report: LoadReport, cfg: FlowerConfig) -> None:

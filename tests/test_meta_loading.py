@@ -1,0 +1,70 @@
+"""Loading builds the models without random initialisation and ends with the tensors the former load gave."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from libero_ivra.policies import flower, openvla
+from libero_ivra.policies.flower import keymap
+from libero_ivra.policies.flower.loading import _read_weights, load_flower
+from libero_ivra.policies.openvla.loading import from_official_key, load_config, load_from_folder
+
+
+def draws_random_numbers(build) -> bool:
+    """Whether ``build()`` draws from torch's CPU generator (any random initialisation on CPU does)."""
+    torch.manual_seed(0)
+    before = torch.random.get_rng_state()
+    build()
+    return not torch.equal(before, torch.random.get_rng_state())
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    openvla.make_tiny_checkpoint(root / "openvla", seed=0)
+    flower.make_tiny_checkpoint(root / "flower", seed=0)
+    return root
+
+
+def built_normally(kind: str, config) -> torch.nn.Module:
+    with torch.device("cpu"):
+        return openvla.OpenVLA(config) if kind == "openvla" else flower.FLOWER(config)
+
+
+def loaded_the_former_way(kind: str, folder, config) -> torch.nn.Module:
+    """Random init, then the checkpoint copied in (what loading did before)."""
+    model = built_normally(kind, config)
+    if kind == "openvla":
+        tensors = {from_official_key(k): v for k, v in load_file(str(folder / "model.safetensors")).items()}
+    else:
+        tensors = {k: v for k, v in keymap.remap(_read_weights(folder)).tensors.items() if k != "flow_embedding"}
+    model.load_state_dict(tensors, strict=False)
+    if kind == "flower":
+        model.use_vocabulary_mean_flow_embedding()
+    return model
+
+
+@pytest.mark.parametrize("kind", ["openvla", "flower"])
+def test_load_draws_no_random_numbers_and_gives_the_former_tensors(kind, tiny, torch_one_thread):
+    folder = tiny / kind
+    loaded = {}
+
+    def load():
+        loaded["model"] = load_from_folder(folder, load_config(folder)) if kind == "openvla" else load_flower(folder)[0]
+
+    assert not draws_random_numbers(load)
+    model = loaded["model"]
+    assert draws_random_numbers(lambda: built_normally(kind, model.config))  # the check above can fail
+    former = loaded_the_former_way(kind, folder, model.config).state_dict()
+    got = model.state_dict()
+    assert set(got) == set(former)
+    for name, tensor in former.items():
+        assert got[name].dtype == tensor.dtype and got[name].device == tensor.device, name
+        torch.testing.assert_close(got[name], tensor, rtol=0, atol=0, msg=name)
+    computed = {n: b for n, b in built_normally(kind, model.config).named_buffers() if n not in former}
+    assert computed or kind == "flower"  # OpenVLA: the rotary inverse frequencies
+    for name, buffer in computed.items():  # non-persistent buffers, computed at construction
+            torch.testing.assert_close(dict(model.named_buffers())[name], buffer, rtol=0, atol=0, msg=name)
+    assert all(t.device.type == "cpu" for t in [*model.parameters(), *model.buffers()])
