@@ -1,9 +1,10 @@
-"""Stores filled directly with planted episodes, for the comparison, nightly and HTML tests."""
+"""Stores filled directly with planted episodes, for the comparison, nightly and HTML tests; and a peek into live stores."""
 
 from __future__ import annotations
 
 import copy
 import itertools
+import sqlite3
 from collections.abc import Callable
 from pathlib import Path
 
@@ -75,3 +76,17 @@ def add_sweep(store: Store, cells: list[tuple[dict, Outcome]], baseline: Outcome
     base = add_run(store, build_spec(**common, ivra=False), baseline)
     runs = [add_run(store, build_spec(**common, ivra=True, **ivra), outcome) for ivra, outcome in cells]
     return base, runs
+
+
+def stored_episode_count(path: Path) -> int:
+    """Episodes in a store another process is writing (read-only; 0 while it does not exist yet)."""
+    if not path.exists():
+        return 0
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)
+        try:
+            return conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
+        finally:
+            conn.close()
+    except sqlite3.OperationalError:
+        return 0

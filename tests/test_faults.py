@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from planted_stores import add_run, fake_executor, open_store, spec
+from planted_stores import add_run, fake_executor, open_store, spec, stored_episode_count
 
 from libero_ivra import cli
 from libero_ivra.cli import main
@@ -38,19 +38,6 @@ def _cli(capsys, *args):
     return exc.value.code, captured.err.strip()
 
 
-def _count(path: Path) -> int:
-    if not path.exists():
-        return 0
-    try:
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)
-        try:
-            return conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
-        finally:
-            conn.close()
-    except sqlite3.OperationalError:
-        return 0
-
-
 def _subprocess_cli(args: list[str]) -> list[str]:
     return [sys.executable, "-c", "from libero_ivra.cli import main; main()", *args]
 
@@ -65,7 +52,7 @@ def test_interrupted_run_keeps_its_episodes_and_says_so(tmp_path, sig, to_group,
     proc = subprocess.Popen(_subprocess_cli(_run_args(trials=30) + ["--out", str(tmp_path)]),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 240
-    while _count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
+    while stored_episode_count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.1)
     (os.killpg if to_group else os.kill)(proc.pid, sig)
     _, err = proc.communicate(timeout=120)

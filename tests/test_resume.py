@@ -2,27 +2,15 @@
 
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
 
+from planted_stores import stored_episode_count
+
 from libero_ivra.store import Store
 
 ARGS = ["run", "--suite", "goal", "--model", "random", "--tasks", "0", "--trials", "3", "--max-steps", "2"]
-
-
-def _count(path):
-    if not path.exists():
-        return 0
-    try:
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)
-        try:
-            return conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
-        finally:
-            conn.close()
-    except sqlite3.OperationalError:
-        return 0
 
 
 def _cli(out):
@@ -33,11 +21,11 @@ def test_sigkill_then_resume(tmp_path):
     store_path = tmp_path / "results.sqlite"
     proc = subprocess.Popen(_cli(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.monotonic() + 240
-    while _count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
+    while stored_episode_count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    killed_at = _count(store_path)
+    killed_at = stored_episode_count(store_path)
     assert 1 <= killed_at < 3, f"expected the kill mid-run, found {killed_at} episodes"
     with Store.open(store_path) as store:
         (run,) = store.run_names()
