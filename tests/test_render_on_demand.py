@@ -139,8 +139,9 @@ def stored(out: Path, run: str) -> dict[EpisodeKey, tuple]:
 # FLOWER: 12 steps cross its 10-action chunk boundary (replans before steps 1 and 11), two slots
 # in one batch. Each case compares runs of one layout: a tiny FLOWER's batched forward is not
 # bit-identical between batch 1 and batch 2 on CPU.
+# Workers 1 and 2 across the kinds: OpenVLA on one worker, random and FLOWER (chunk boundary crossed) on two.
 @pytest.mark.parametrize("model, workers, max_steps", [
-    ("random", 1, 6), ("random", 2, 6), ("openvla", 1, 3), ("flower", 2, 12),
+    ("random", 2, 6), ("openvla", 1, 3), ("flower", 2, 12),
 ])
 def test_episodes_are_the_same_as_when_every_step_renders(model, workers, max_steps, tiny_checkpoints, tmp_path,
                                                           torch_one_thread):
