@@ -21,3 +21,14 @@ def torch_one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoints(tmp_path_factory):
+    """Tiny random OpenVLA and FLOWER checkpoints (seed 0) in ``<root>/openvla`` and ``<root>/flower``."""
+    from libero_ivra.policies import flower, openvla
+
+    root = tmp_path_factory.mktemp("tiny")
+    openvla.make_tiny_checkpoint(root / "openvla", seed=0)
+    flower.make_tiny_checkpoint(root / "flower", seed=0)
+    return root

@@ -20,14 +20,6 @@ def draws_random_numbers(build) -> bool:
     return not torch.equal(before, torch.random.get_rng_state())
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny")
-    openvla.make_tiny_checkpoint(root / "openvla", seed=0)
-    flower.make_tiny_checkpoint(root / "flower", seed=0)
-    return root
-
-
 def built_normally(kind: str, config) -> torch.nn.Module:
     with torch.device("cpu"):
         return openvla.OpenVLA(config) if kind == "openvla" else flower.FLOWER(config)
@@ -47,8 +39,8 @@ def loaded_the_former_way(kind: str, folder, config) -> torch.nn.Module:
 
 
 @pytest.mark.parametrize("kind", ["openvla", "flower"])
-def test_load_draws_no_random_numbers_and_gives_the_former_tensors(kind, tiny, torch_one_thread):
-    folder = tiny / kind
+def test_load_draws_no_random_numbers_and_gives_the_former_tensors(kind, tiny_checkpoints, torch_one_thread):
+    folder = tiny_checkpoints / kind
     loaded = {}
 
     def load():

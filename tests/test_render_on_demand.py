@@ -121,16 +121,6 @@ def test_unrendered_steps_leave_physics_and_later_frames_unchanged():
     assert (renders_a, renders_b) == (2 * (1 + len(actions)), 2 * (1 + len(rendered)))  # first frame + steps, 2 cameras
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoints(tmp_path_factory):
-    from libero_ivra.policies import flower, openvla
-
-    root = tmp_path_factory.mktemp("tiny")
-    openvla.make_tiny_checkpoint(root / "openvla", seed=0)
-    flower.make_tiny_checkpoint(root / "flower", seed=0)
-    return root
-
-
 def stored(out: Path, run: str) -> dict[EpisodeKey, tuple]:
     with Store.open(out / STORE_NAME) as store:
         return {r.key: (r.success, r.steps, r.action_digest, r.first_frame_hash, r.error) for r in store.episodes(run)}
