@@ -3,7 +3,7 @@
 import pytest
 
 from libero_ivra.errors import UserError
-from libero_ivra.presets import load_policy_preset, load_suite, policy_names, suite_names
+from libero_ivra.presets import Protocol, load_policy_preset, load_suite, policy_names, suite_names
 
 
 def test_five_standard_suites_with_reference_limits():
@@ -52,6 +52,42 @@ def test_flower_preset_matches_flower_eval_libero():
     assert (p.protocol.layouts, p.protocol.reference_loop, p.protocol.simulator) == ("reference", "flower", "robosuite-1.4.0")
     assert p.checkpoint_for(load_suite("90")) == "mbreuss/flower_libero_90"
     assert (p.ivra.position, p.ivra.lam, p.ivra.clip_negative) == ("output", 0.2, False)
+
+
+@pytest.mark.parametrize("name", ["oft", "oft_combined"])
+def test_oft_presets_match_run_libero_eval(name):
+    p = load_policy_preset(name)
+    assert p.kind == "oft"
+    assert p.protocol.image_size == 256 and p.protocol.rotate_180
+    assert p.protocol.cameras == ("agentview", "robot0_eye_in_hand")  # third-person first, then the wrist
+    assert p.protocol.state == ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+    assert p.protocol.wait_steps == 10 and p.protocol.wait_action == (0, 0, 0, 0, 0, 0, -1)
+    assert p.protocol.max_steps is None  # the suite's: 220 / 280 / 300 / 520 (TASK_MAX_STEPS)
+    assert (p.protocol.env_seed, p.protocol.layouts, p.protocol.reference_loop, p.protocol.simulator) == (
+        0, "reference", "openvla", "robosuite-1.4.1")
+    assert p.model["chunk"] == 8 and p.model["center_crop"] and p.model["numerics"] == "strict"
+    assert (p.ivra.layers, p.ivra.position, p.ivra.lam, p.ivra.source, p.ivra.clip_negative) == (
+        (20,), "P0", 0.3, "dino:-2", True)
+    assert p.checkpoint_for(load_suite("90")) is None
+    goal = p.checkpoint_for(load_suite("goal"))
+    assert goal == ("moojink/openvla-7b-oft-finetuned-libero-goal" if name == "oft"
+                    else "moojink/openvla-7b-oft-finetuned-libero-spatial-object-goal-10")
+
+
+def test_protocol_state_is_stated_only_when_read():
+    """Protocols without robot state keep the stored form (and so the hashes) they had before it existed."""
+    assert "state" not in load_policy_preset("openvla").protocol.to_dict()
+    oft = load_policy_preset("oft").protocol
+    assert Protocol.from_dict(oft.to_dict()) == oft
+
+
+@pytest.mark.parametrize("state", ['["robot0_eef_pos", "robot0_eef_pos"]', '["object-state"]', '"robot0_eef_pos"'])
+def test_protocol_state_must_name_distinct_robot_observations(tmp_path, state):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('kind = "zero"\n[protocol]\nimage_size = 128\ncameras = ["agentview"]\nrotate_180 = false\n'
+                   f"wait_steps = 0\nwait_action = [0, 0, 0, 0, 0, 0, 0]\nstate = {state}\n")
+    with pytest.raises(UserError, match="state"):
+        load_policy_preset(str(bad))
 
 
 def test_presets_found_by_name_and_by_path(tmp_path):

@@ -1,10 +1,13 @@
 """The policy contract the episode loop talks to.
 
 The loop knows nothing about models. The policy preset's protocol decides which cameras are
-rendered, at what size and orientation; a policy is built from that protocol (its ``cameras``
-and ``image_size`` echo it) and receives exactly those frames as ``{camera_name: HxWx3 uint8}``. Each env slot is reset at the start of
-an episode with a seed derived from the episode key; ``act`` receives the observations of
-all slots that need an action this step and returns one 7-D action per slot.
+rendered, at what size and orientation, and which robot state goes with them; a policy is built
+from that protocol (its ``cameras``, ``image_size`` and ``state_keys`` echo it) and receives
+exactly those as one mapping per slot: ``{camera_name: HxWx3 uint8, state_name: float64
+vector}`` (``libero_ivra.frames``), the state read from the observation the images come from.
+Each env slot is reset at the start of an episode with a seed derived from the episode key;
+``act`` receives the observations of all slots that need an action this step and returns one
+7-D action per slot.
 
 Rendering is most of a simulator step, so frames are rendered only when read: after ``reset``
 and after each ``act`` the loop asks ``observes_next(slot)`` whether the next ``act`` will read
@@ -31,6 +34,8 @@ class Policy(abc.ABC):
     cameras: tuple[str, ...] = ("agentview",)
     #: square render size in pixels, from its protocol.
     image_size: int = 256
+    #: robot-state observations the policy reads with the frames, from its protocol, e.g. ("robot0_eef_pos",).
+    state_keys: tuple[str, ...] = ()
 
     @abc.abstractmethod
     def reset(self, slot: int, seed: int) -> None:

@@ -120,6 +120,9 @@ class Protocol:
     layouts: str = "reference"  # "reference": trial k gets the reference loop's layout; "first": trial 0's
     reference_loop: str = "openvla"  # whose eval loop "reference" reproduces: "openvla" or "flower"
     simulator: str = "robosuite-1.4.0"  # the robosuite the reference ran on
+    #: Robot-state observations handed to the policy with the frames (read at the same step), by
+    #: robosuite name, e.g. ``("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")``.
+    state: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("layouts", self.layouts, LAYOUTS), ("reference_loop", self.reference_loop, REFERENCE_LOOPS),
@@ -139,13 +142,16 @@ class Protocol:
             "layouts": self.layouts,
             "reference_loop": self.reference_loop,
             "simulator": self.simulator,
+            # Stated only when a policy reads robot state, so protocols without it keep their hashes.
+            **({"state": list(self.state)} if self.state else {}),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Protocol":
         """The inverse of ``to_dict`` (a stored run's protocol; one stored before the layout and
         simulator settings existed ran as ``RECORDED_BEFORE_SETTINGS`` says)."""
-        return cls(**{**RECORDED_BEFORE_SETTINGS, **d, "cameras": tuple(d["cameras"]), "wait_action": tuple(d["wait_action"])})
+        return cls(**{**RECORDED_BEFORE_SETTINGS, **d, "cameras": tuple(d["cameras"]), "wait_action": tuple(d["wait_action"]),
+                      "state": tuple(d.get("state", ()))})
 
     @property
     def settings(self) -> dict[str, str]:
@@ -240,6 +246,10 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 #: Cameras every LIBERO scene defines (its arenas add ``agentview`` and ``galleryview``, the Panda
 #: robot ``robot0_eye_in_hand`` and ``robot0_robotview``); other views exist in some scenes only.
 CAMERAS = ("agentview", "galleryview", "robot0_eye_in_hand", "robot0_robotview")
+#: Robot-state observations a protocol can hand a policy (robosuite's proprioception observables
+#: of the Panda, by their observation names; every LIBERO scene has them).
+STATE_KEYS = ("robot0_joint_pos", "robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_joint_vel",
+              "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_gripper_qvel")
 
 
 def check_name(value: Any, what: str) -> str:
@@ -296,6 +306,9 @@ def _protocol(p: dict[str, Any], what: str) -> Protocol:
     unknown = [c for c in cameras if c not in CAMERAS]
     if not cameras or unknown:
         raise UserError(f"{what}: cameras must be a non-empty list of {', '.join(CAMERAS)}, got {cameras!r}")
+    state = _typed(p, "state", list, what, default=[])
+    if any(k not in STATE_KEYS for k in state) or len(set(state)) != len(state):
+        raise UserError(f"{what}: state must list distinct robot observations of {', '.join(STATE_KEYS)}, got {state!r}")
     wait_action = _typed(p, "wait_action", list, what)
     if len(wait_action) != 7 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in wait_action):
         raise UserError(f"{what}: wait_action must have 7 values")
@@ -312,6 +325,7 @@ def _protocol(p: dict[str, Any], what: str) -> Protocol:
             layouts=_typed(p, "layouts", str, what, default="reference"),
             reference_loop=_typed(p, "reference_loop", str, what, default="openvla"),
             simulator=_typed(p, "simulator", str, what, default="robosuite-1.4.0"),
+            state=tuple(state),
         )
     except ValueError as e:
         raise UserError(f"{what}: {e}") from None

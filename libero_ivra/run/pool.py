@@ -71,7 +71,7 @@ class EnvSlot:
         try:
             env = self._env_for(key)
             frames = env.start(key.trial)
-            first = frame_digest(frames)
+            first = frame_digest(frames, self.protocol.cameras)
             # Settle phase: the protocol's wait action; ``done`` is not checked (run_libero_eval.py).
             last = self.protocol.wait_steps - 1
             for i in range(self.protocol.wait_steps):

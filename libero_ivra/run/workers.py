@@ -8,7 +8,8 @@ at random (vla-eval ``docs/render-backends.md``), so they never share one.
 
 Frames travel through one shared-memory block per worker, sized from the protocol
 (slots x cameras x size x size x 3 bytes), written only for the slots whose frames were
-rendered (those the scheduler said it would read); the pipe carries only small messages. Commands go
+rendered (those the scheduler said it would read); the pipe carries only small messages (and
+the robot state the protocol asks for, read with those frames). Commands go
 to every worker first and replies are collected afterwards, so workers step concurrently.
 
 A worker that dies (segfault, driver abort, out-of-memory kill) is noticed through its
@@ -144,9 +145,13 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
     frames_out = np.ndarray(_frame_shape(protocol, n_slots), dtype=np.uint8, buffer=shm.buf)
     slots = [EnvSlot(protocol, render_every_step) for _ in range(n_slots)]
 
-    def put(local: int, frames) -> None:
+    def put(local: int, frames) -> dict[str, np.ndarray] | None:
+        """Images into the shared block; the robot state (a few floats) goes with the reply. None: not rendered."""
+        if frames is None:
+            return None
         for c, cam in enumerate(protocol.cameras):
             frames_out[local, c] = frames[cam]
+        return {name: frames[name] for name in protocol.state}
 
     conn.send(("ready", os.getpid()))
     try:
@@ -156,16 +161,12 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
                 reply = {}
                 for local, (key, observe) in payload.items():
                     res = slots[local].start(key, observe)
-                    if res.frames is not None:
-                        put(local, res.frames)
-                    reply[local] = (res.instruction, res.first_frame_hash, res.error, res.frames is not None)
+                    reply[local] = (res.instruction, res.first_frame_hash, res.error, put(local, res.frames))
             elif op == "step":
                 reply = {}
                 for local, (action, observe) in payload.items():
                     res = slots[local].step(action, observe)
-                    if res.frames is not None:
-                        put(local, res.frames)
-                    reply[local] = (res.done, res.error, res.frames is not None)
+                    reply[local] = (res.done, res.error, put(local, res.frames))
             else:
                 break
             conn.send(reply)
@@ -344,9 +345,12 @@ class ProcessPool:
                         del waiting[i]
         return replies, dead
 
-    def _frames(self, slot: int) -> dict[str, np.ndarray]:
+    def _frames(self, slot: int, state: dict[str, np.ndarray] | None) -> dict[str, np.ndarray] | None:
+        """A slot's rendered images from the shared block and the state that came with the reply (None: not rendered)."""
+        if state is None:
+            return None
         w, local = self._place(slot)
-        return {cam: w.frames[local, c].copy() for c, cam in enumerate(self.protocol.cameras)}
+        return {**{cam: w.frames[local, c].copy() for c, cam in enumerate(self.protocol.cameras)}, **state}
 
     def start(self, assignments: dict[int, EpisodeKey], observe: Collection[int]) -> dict[int, StartResult]:
         for slot in assignments:
@@ -361,9 +365,9 @@ class ProcessPool:
             if w.index in dead:
                 out[slot] = StartResult(None, "", None, dead[w.index], lost=True)
                 continue
-            instruction, first, error, rendered = replies[w.index][local]
+            instruction, first, error, state = replies[w.index][local]
             self._generation[slot] = w.generation
-            out[slot] = StartResult(self._frames(slot) if rendered else None, instruction, first, error)
+            out[slot] = StartResult(self._frames(slot, state), instruction, first, error)
         return out
 
     def step(self, actions: dict[int, np.ndarray], observe: Collection[int]) -> dict[int, StepResult]:
@@ -381,8 +385,8 @@ class ProcessPool:
             if w.index in dead:
                 out[slot] = StepResult(None, False, dead[w.index], lost=True)
                 continue
-            done, error, rendered = replies[w.index][local]
-            out[slot] = StepResult(self._frames(slot) if rendered else None, done, error)
+            done, error, state = replies[w.index][local]
+            out[slot] = StepResult(self._frames(slot, state), done, error)
         return out
 
     def close(self) -> None:

@@ -75,10 +75,10 @@ def task_infos(benchmark: str) -> list[TaskInfo]:
     return infos
 
 
-def frame_digest(frames: Frames) -> str:
-    """Hash of the rendered frames: a rendering-drift canary (e.g. the MuJoCo 3.3.3 floor change)."""
+def frame_digest(frames: Frames, cameras) -> str:
+    """Hash of the rendered images of ``cameras``: a rendering-drift canary (e.g. the MuJoCo 3.3.3 floor change)."""
     h = hashlib.sha256()
-    for cam in sorted(frames):
+    for cam in sorted(cameras):
         h.update(cam.encode())
         h.update(np.ascontiguousarray(frames[cam]).tobytes())
     return h.hexdigest()[:16]
@@ -163,15 +163,20 @@ class LiberoTaskEnv:
         self._cameras = CameraGate(self._env.env, protocol)
 
     def frames(self, obs: dict) -> Frames:
-        """The policy's view of an observation: requested cameras, rotated 180 degrees if the preset says so.
+        """The policy's view of an observation: requested cameras, rotated 180 degrees if the preset says so,
+        and the requested robot state from the same observation.
 
         robosuite 1.4 returns OpenGL (bottom-up) rows; OpenVLA rotates both axes (``img[::-1, ::-1]``)
-        to match its training data, FLOWER uses the raw frames.
+        to match its training data, FLOWER uses the raw frames. The state is robosuite's own value
+        (e.g. OpenVLA-OFT reads ``robot0_eef_pos``, ``robot0_eef_quat``, ``robot0_gripper_qpos``
+        from the observation its images come from, run_libero_eval.py ``prepare_observation``).
         """
         out = {}
         for cam in self.protocol.cameras:
             img = obs[f"{cam}_image"]
             out[cam] = np.ascontiguousarray(img[::-1, ::-1] if self.protocol.rotate_180 else img)
+        for name in self.protocol.state:
+            out[name] = np.array(obs[name], dtype=np.float64)
         return out
 
     def start(self, trial: int) -> Frames:
