@@ -119,6 +119,17 @@ def test_published_reference_columns(tmp_path):
     assert "published, not measured here" in md and "79.2%" in md and "81.2%" in md
 
 
+def test_published_rates_of_openvla_oft():
+    """Per-suite OFT checkpoints have published rates; the combined one (another checkpoint of the kind) has none."""
+    from libero_ivra.report.published import published_rate
+
+    assert [published_rate("oft", "oft", False, b) for b in ("libero_spatial", "libero_object", "libero_goal",
+                                                             "libero_10", "libero_90")] == [97.6, 98.4, 97.9, 94.5, None]
+    assert published_rate("oft_combined", "oft", False, "libero_goal") is None
+    assert published_rate("oft", "oft", True, "libero_goal") is None  # no IVRA result on OFT is published
+    assert published_rate("my_openvla", "openvla", False, "libero_goal") == 79.2  # a custom preset of a kind
+
+
 def test_cli_compare_runs_writes_reports_and_rerenders(tmp_path, capsys):
     store, a, b = _planted(tmp_path)
     store.close()

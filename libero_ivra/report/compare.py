@@ -143,7 +143,7 @@ class RunInfo:
 
     @property
     def published(self) -> float | None:
-        return published_rate(self.kind, self.ivra_enabled, self.benchmark)
+        return published_rate(self.model, self.kind, self.ivra_enabled, self.benchmark)
 
     def to_dict(self) -> dict[str, Any]:
         return {

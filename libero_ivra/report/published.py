@@ -1,8 +1,11 @@
 """Published LIBERO success rates (percent) for reference columns: published, not measured here.
 
 They are full-protocol numbers (all tasks, 50 trials per task, standard step limits) from the
-OpenVLA and FLOWER papers and the IVRA paper; a run on fewer tasks, trials or steps is not
-comparable to them.
+OpenVLA, FLOWER and OpenVLA-OFT papers and the IVRA paper; a run on fewer tasks, trials or steps
+is not comparable to them. OpenVLA-OFT: the per-suite checkpoints, paper Table I (arXiv
+2502.19645; average 97.1, moojink/openvla-oft LIBERO.md); the combined checkpoint's per-suite
+numbers were not read (its published average is 96.8), so ``oft_combined`` shows none. No IVRA
+result on OpenVLA-OFT is published.
 """
 
 from __future__ import annotations
@@ -16,12 +19,16 @@ _TABLE: dict[tuple[str, bool], tuple[float, ...]] = {
     ("openvla", True): (85.5, 89.6, 81.2, 54.2),
     ("flower", False): (97.2, 99.3, 96.9, 94.5, 93.4),
     ("flower", True): (97.3, 99.9, 97.6, 94.9, 96.0),
+    ("oft", False): (97.6, 98.4, 97.9, 94.5),
+    ("oft_combined", False): (),
 }
 
 
-def published_rate(model_kind: str, ivra: bool, benchmark: str) -> float | None:
-    """The published success rate in percent, or None when there is none for this combination."""
-    values = _TABLE.get((model_kind, ivra))
+def published_rate(model: str, model_kind: str, ivra: bool, benchmark: str) -> float | None:
+    """The published success rate in percent, or None when there is none for this combination.
+
+    A preset listed by name (another checkpoint of the same kind) takes precedence over its kind."""
+    values = _TABLE[(model, ivra)] if (model, ivra) in _TABLE else _TABLE.get((model_kind, ivra))
     if values is None or benchmark not in _SUITES:
         return None
     index = _SUITES.index(benchmark)
