@@ -91,11 +91,23 @@ def test_filmed_episode_renders_every_step():
 
 
 def test_unrendered_steps_leave_physics_and_later_frames_unchanged():
-    """Same actions with every step rendered and with only a few: same states, done flags and frames."""
-    protocol = replace(load_policy_preset("flower").protocol, image_size=64, wait_steps=0)
+    """Same actions with every step rendered and with only a few: same states, done flags and frames.
+
+    On OpenVLA-OFT's protocol (two rotated cameras and robot state): what a rendered step hands the
+    policy is robosuite's own observation of that step, images rotated 180 degrees, state as is.
+    """
+    protocol = replace(load_policy_preset("oft").protocol, image_size=64, wait_steps=0)
     actions = np.random.default_rng(0).uniform(-1, 1, (12, 7))
     rendered = {3, 10, 11}
     env = LiberoTaskEnv("libero_goal", 0, protocol)
+    robosuite_step, raw = env._env.step, []
+
+    def recording_step(action):
+        result = robosuite_step(action)
+        raw.append(result[0])  # the observation dict robosuite returned for this step
+        return result
+
+    env._env.step = recording_step
     try:
         runs = []
         for every in (True, False):
@@ -108,6 +120,10 @@ def test_unrendered_steps_leave_physics_and_later_frames_unchanged():
                 dones.append(done)
                 if obs is not None:
                     frames[i] = obs
+                    for cam in protocol.cameras:
+                        np.testing.assert_array_equal(obs[cam], raw[-1][f"{cam}_image"][::-1, ::-1])
+                    for name in protocol.state:
+                        np.testing.assert_array_equal(obs[name], raw[-1][name])
             runs.append((np.stack(states), frames, dones, env._cameras.renders - renders))
     finally:
         env.close()
@@ -116,8 +132,9 @@ def test_unrendered_steps_leave_physics_and_later_frames_unchanged():
     assert dones_a == dones_b
     assert sorted(frames_b) == [0, *sorted(rendered)]
     for i, frames in frames_b.items():
-        for cam in protocol.cameras:
-            np.testing.assert_array_equal(frames[cam], frames_a[i][cam])
+        assert sorted(frames) == sorted([*protocol.cameras, *protocol.state])
+        for name in frames:
+            np.testing.assert_array_equal(frames[name], frames_a[i][name])
     assert (renders_a, renders_b) == (2 * (1 + len(actions)), 2 * (1 + len(rendered)))  # first frame + steps, 2 cameras
 
 

@@ -34,7 +34,9 @@ class RecordingPolicy(Policy):
 @pytest.mark.parametrize(
     "suite, preset, shape_by_camera",
     [
-        ("libero_goal", "openvla", {"agentview": (256, 256, 3)}),
+        # OpenVLA-OFT: both cameras at 256 and the robot state it reads (float64, robosuite's shapes).
+        ("libero_goal", "oft", {"agentview": (256, 256, 3), "robot0_eye_in_hand": (256, 256, 3),
+                                "robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,)}),
         ("libero_spatial", "flower", {"agentview": (224, 224, 3), "robot0_eye_in_hand": (224, 224, 3)}),
     ],
 )
@@ -54,7 +56,8 @@ def test_policy_sees_requested_cameras_at_requested_size(suite, preset, shape_by
     assert len(policy.frames) == 3 and len(rec.first_frame_hash) == 16
     for frames in policy.frames:
         assert {cam: img.shape for cam, img in frames.items()} == shape_by_camera
-        assert all(img.dtype == np.uint8 for img in frames.values())
+        assert all(frames[cam].dtype == np.uint8 for cam in protocol.cameras)
+        assert all(frames[name].dtype == np.float64 for name in protocol.state)
     assert policy.instructions[0] and len(set(policy.instructions)) == 1
 
 
