@@ -25,9 +25,8 @@ def main(argv: list[str]) -> None:
     from safetensors.torch import load_file
 
     from libero_ivra.policies.openvla import OpenVLA
-    from libero_ivra.policies.openvla.loading import (
-        default_dtype, from_official_key, load_config, load_from_folder, resolve_checkpoint, weight_files,
-    )
+    from libero_ivra.policies.openvla.loading import load_config, load_from_folder, resolve_checkpoint
+    from libero_ivra.policies.prismatic.loading import default_dtype, from_official_key, weight_files
 
     source = argv[0] if argv else load_policy_preset("openvla").checkpoints["libero_goal"]
     folder, local = resolve_checkpoint(source)

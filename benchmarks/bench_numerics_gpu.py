@@ -36,12 +36,13 @@ import torch
 
 from libero_ivra.errors import UserError
 from libero_ivra.presets import load_policy_preset, load_suite
-from libero_ivra.policies.openvla import OpenVLA, OpenVLAProcessor, make_tiny_checkpoint
+from libero_ivra.policies.openvla import OpenVLA, make_tiny_checkpoint
 from libero_ivra.policies import hub
 from libero_ivra.policies.openvla import HUB_PATTERNS
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import numerics_attention
-from libero_ivra.policies.openvla.observation import libero_preprocess
+from libero_ivra.policies.prismatic.observation import libero_preprocess
+from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 
 SUITE = "goal"
 FIXTURE = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "openvla_preprocess" / "preprocess.npz"
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> None:
         folder, local = checkpoint.folder, checkpoint.local
     frames, instructions = (rendered_frames if args.frames == "render" else fixture_frames)(args.samples)
     model = load_from_folder(folder, load_config(folder, local), device=device, dtype=dtype)
-    processor = OpenVLAProcessor.from_pretrained(folder)
+    processor = PrismaticProcessor.from_pretrained(folder)
     ids = processor.input_ids(instructions)
     pixel_values = processor.pixel_values([libero_preprocess(f, crop=True) for f in frames])
 

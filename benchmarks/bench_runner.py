@@ -134,10 +134,9 @@ def load_times(scratch: Path) -> dict[str, tuple[float, float]]:
     from libero_ivra.policies.flower import keymap
     from libero_ivra.policies.flower.config import flower_config, read_hydra_config
     from libero_ivra.policies.flower.loading import _config_file, _read_weights, load_flower
-    from libero_ivra.policies.openvla.loading import (
-        default_dtype, from_official_key, load_config, load_from_folder, weight_files,
-    )
-    from libero_ivra.policies.openvla.processing import empty_token_id, has_tokenizer, load_tokenizer
+    from libero_ivra.policies.openvla.loading import load_config, load_from_folder
+    from libero_ivra.policies.prismatic.loading import default_dtype, from_official_key, weight_files
+    from libero_ivra.policies.prismatic.processing import empty_token_id, has_tokenizer, load_tokenizer
     from safetensors.torch import load_file
 
     torch.set_num_threads(1)

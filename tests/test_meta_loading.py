@@ -9,7 +9,8 @@ from safetensors.torch import load_file
 from libero_ivra.policies import flower, openvla
 from libero_ivra.policies.flower import keymap
 from libero_ivra.policies.flower.loading import _read_weights, load_flower
-from libero_ivra.policies.openvla.loading import from_official_key, load_config, load_from_folder
+from libero_ivra.policies.openvla.loading import load_config, load_from_folder
+from libero_ivra.policies.prismatic.loading import from_official_key
 
 
 def draws_random_numbers(build) -> bool:

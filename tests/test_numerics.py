@@ -15,8 +15,9 @@ from libero_ivra.cli import main
 from libero_ivra.errors import UserError
 from libero_ivra.policies import build_policy
 from libero_ivra.policies.flower import make_tiny_checkpoint as make_tiny_flower
-from libero_ivra.policies.openvla import OpenVLA, OpenVLAProcessor
+from libero_ivra.policies.openvla import OpenVLA, load_openvla
 from libero_ivra.policies.openvla import make_tiny_checkpoint as make_tiny_openvla
+from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.presets import load_policy_preset
 from libero_ivra.report.compare import compare_runs
@@ -48,12 +49,12 @@ def openvla_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def openvla(openvla_dir) -> OpenVLA:
-    return OpenVLA.from_pretrained(openvla_dir)
+    return load_openvla(openvla_dir)
 
 
 @pytest.fixture(scope="module")
 def openvla_batch(openvla_dir):
-    processor = OpenVLAProcessor.from_pretrained(openvla_dir)
+    processor = PrismaticProcessor.from_pretrained(openvla_dir)
     rng = np.random.default_rng(3)
     images = [rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in INSTRUCTIONS]
     ids = processor.input_ids(INSTRUCTIONS)

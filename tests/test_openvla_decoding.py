@@ -8,7 +8,8 @@ import torch
 
 from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig
-from libero_ivra.policies.openvla import OpenVLA, OpenVLAProcessor, make_tiny_checkpoint
+from libero_ivra.policies.openvla import OpenVLA, load_openvla, make_tiny_checkpoint
+from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 
 INSTRUCTIONS = [
     "open the middle drawer of the cabinet",
@@ -28,7 +29,7 @@ def tiny(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loaded(tiny) -> OpenVLA:
-    return OpenVLA.from_pretrained(tiny)
+    return load_openvla(tiny)
 
 
 @pytest.fixture()
@@ -40,7 +41,7 @@ def model(loaded) -> OpenVLA:
 
 @pytest.fixture(scope="module")
 def batch(tiny):
-    processor = OpenVLAProcessor.from_pretrained(tiny)
+    processor = PrismaticProcessor.from_pretrained(tiny)
     rng = np.random.default_rng(7)
     images = [rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in INSTRUCTIONS]
     return processor.input_ids(INSTRUCTIONS), processor.pixel_values(images)

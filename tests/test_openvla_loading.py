@@ -15,10 +15,10 @@ from safetensors.torch import load_file, save_file
 from libero_ivra.errors import UserError
 from libero_ivra.policies import build_policy as build_any_policy
 from libero_ivra.policies.hub import Checkpoint
-from libero_ivra.policies.openvla import OpenVLA, OpenVLAPolicy, OpenVLAProcessor, build_policy, make_tiny_checkpoint
+from libero_ivra.policies.openvla import OpenVLAPolicy, build_policy, load_openvla, make_tiny_checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key, tokens_to_normalized
-from libero_ivra.policies.openvla.config import text_config_effective
-from libero_ivra.policies.openvla.processing import ImageProcessor, prompt_for
+from libero_ivra.policies.prismatic.config import text_config_effective
+from libero_ivra.policies.prismatic.processing import ImageProcessor, PrismaticProcessor, prompt_for
 from libero_ivra.presets import load_policy_preset, load_suite
 from libero_ivra.spec import build_spec
 
@@ -59,19 +59,19 @@ def test_tiny_checkpoint_has_the_official_layout(tiny):
 
 
 def test_tiny_checkpoint_round_trips(tiny):
-    model = OpenVLA.from_pretrained(tiny)
+    model = load_openvla(tiny)
     saved = load_file(str(tiny / "model.safetensors"))
     ours = model.state_dict()
     assert torch.equal(ours["vision_backbone.featurizer.blocks.1.ls2.gamma"],
                        saved["vision_backbone.featurizer.blocks.1.ls2.scale_factor"])
     assert all(torch.equal(ours[k], saved[k]) for k in saved if "scale_factor" not in k)
     assert model.language_model.config.vocab_size == 32064 and len(model.language_model.model.layers) == 32
-    assert model.empty_token_id == OpenVLAProcessor.from_pretrained(tiny).empty_token_id != 29871
+    assert model.empty_token_id == PrismaticProcessor.from_pretrained(tiny).empty_token_id != 29871
 
 
 def test_bf16_load_keeps_rotary_frequencies_in_float32(tiny):
     """As ``from_pretrained(torch_dtype=bfloat16)`` in the reference: weights bf16, inv_freq float32."""
-    model = OpenVLA.from_pretrained(tiny, dtype=torch.bfloat16)
+    model = load_openvla(tiny, dtype=torch.bfloat16)
     assert {p.dtype for p in model.parameters()} == {torch.bfloat16}
     assert model.language_model.model.rotary_emb.inv_freq.dtype == torch.float32
     tokens = model.predict_tokens([torch.tensor([1, 5, 6])], torch.zeros(1, 6, 224, 224))
@@ -113,14 +113,14 @@ def one_line(error: pytest.ExceptionInfo) -> str:
 def test_missing_config(copy):
     (copy / "config.json").unlink()
     with pytest.raises(UserError, match="config.json") as e:
-        OpenVLA.from_pretrained(copy)
+        load_openvla(copy)
     one_line(e)
 
 
 def test_missing_weights(copy):
     (copy / "model.safetensors").unlink()
     with pytest.raises(UserError, match="no model.safetensors") as e:
-        OpenVLA.from_pretrained(copy)
+        load_openvla(copy)
     one_line(e)
 
 
@@ -128,7 +128,7 @@ def test_missing_shard(copy):
     index = {"weight_map": {"projector.fc1.weight": "model-00001-of-00002.safetensors"}}
     (copy / "model.safetensors.index.json").write_text(json.dumps(index))
     with pytest.raises(UserError, match="shard missing"):
-        OpenVLA.from_pretrained(copy)
+        load_openvla(copy)
 
 
 def test_missing_tensor(copy):
@@ -136,25 +136,25 @@ def test_missing_tensor(copy):
     del tensors["projector.fc2.bias"]
     save_file(tensors, str(copy / "model.safetensors"))
     with pytest.raises(UserError, match="lacks 1 tensors, e.g. projector.fc2.bias") as e:
-        OpenVLA.from_pretrained(copy)
+        load_openvla(copy)
     one_line(e)
 
 
 def test_shape_mismatch(copy):
     edit_config(copy, intermediate_size=96)
     with pytest.raises(UserError, match=r"mlp\.\w+_proj\.weight has shape \[\d+, \d+\] but the config implies") as e:
-        OpenVLA.from_pretrained(copy)
+        load_openvla(copy)
     one_line(e)
 
 
 def test_unsupported_architecture(copy):
     edit_config(copy, arch_specifier="gelu-mlp")
     with pytest.raises(UserError, match="arch_specifier"):
-        OpenVLA.from_pretrained(copy)
+        load_openvla(copy)
 
 
 def test_unknown_unnorm_key(tiny):
-    model = OpenVLA.from_pretrained(tiny)
+    model = load_openvla(tiny)
     with pytest.raises(UserError, match="known unnorm keys: libero_10, libero_goal, libero_object, libero_spatial") as e:
         model.predict_action([torch.tensor([1])], torch.zeros(1, 6, 224, 224), unnorm_key="libero_90")
     one_line(e)
@@ -182,14 +182,14 @@ def test_offline_hub_id_not_cached(preset, monkeypatch, tmp_path):
 
 def test_neither_folder_nor_hub_id(tmp_path):
     with pytest.raises(UserError, match="neither a folder nor a Hugging Face hub id"):
-        OpenVLA.from_pretrained(tmp_path / "missing" / "folder")
+        load_openvla(tmp_path / "missing" / "folder")
 
 
 # ----------------------------------------------------------------------------- processor
 
 
 def test_prompt_and_empty_token(tiny):
-    processor = OpenVLAProcessor.from_pretrained(tiny)
+    processor = PrismaticProcessor.from_pretrained(tiny)
     assert prompt_for("Open The Drawer") == "In: What action should the robot take to open the drawer?\nOut:"
     (ids,) = processor.input_ids(["Open the drawer"])
     assert int(ids[0]) == 1 and int(ids[-1]) == processor.empty_token_id
@@ -257,5 +257,5 @@ def test_malformed_config_is_one_line(copy, content, message):
         content = config
     (copy / "config.json").write_text(json.dumps(content))
     with pytest.raises(UserError, match=message) as e:
-        OpenVLA.from_pretrained(copy)
+        load_openvla(copy)
     one_line(e)

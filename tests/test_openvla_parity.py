@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from libero_ivra.policies.openvla import OpenVLA
-from libero_ivra.policies.openvla.processing import ImageProcessor
+from libero_ivra.policies.openvla import OpenVLA, load_openvla
+from libero_ivra.policies.prismatic.processing import ImageProcessor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "openvla_tiny"
 
@@ -33,7 +33,7 @@ def checkpoint(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def model(checkpoint) -> OpenVLA:
-    return OpenVLA.from_pretrained(checkpoint)
+    return load_openvla(checkpoint)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_vision_and_projector_features_match(model, inputs, expected):
 
 @pytest.mark.parametrize("attn_implementation", ["sdpa", "eager"])
 def test_logits_and_hidden_states_match(checkpoint, inputs, expected, attn_implementation):
-    model = OpenVLA.from_pretrained(checkpoint, attn_implementation=attn_implementation)
+    model = load_openvla(checkpoint, attn_implementation=attn_implementation)
     ids = torch.from_numpy(inputs["input_ids_with_29871"])[None].repeat(4, 1)
     out = model(ids, torch.from_numpy(inputs["pixel_values"]), output_hidden_states=True, logits_to_keep=1)
     assert out.hidden_states[0].shape == (4, 278, 64) and out.logits.shape == (4, 1, 32064)

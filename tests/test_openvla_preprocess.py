@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from libero_ivra.policies.openvla.observation import (
+from libero_ivra.policies.prismatic.observation import (
     center_crop,
     crop_box,
     jpeg_round_trip,

@@ -13,7 +13,7 @@ import torch
 from libero_ivra.affinity import AffinityView, capture_block, ivra_layer
 from libero_ivra.presets import IVRAConfig
 from libero_ivra.policies.openvla.policy import OpenVLAPolicy
-from libero_ivra.policies.openvla.observation import libero_preprocess
+from libero_ivra.policies.prismatic.observation import libero_preprocess
 
 
 @torch.no_grad()
@@ -40,4 +40,4 @@ def affinity_views(policy: OpenVLAPolicy, frames: Mapping[str, np.ndarray], inst
             tokens[enabled] = captured[0][0, 1 : 1 + n].numpy()  # one unpadded prompt: patches right after BOS
     finally:
         model.configure_ivra(None)
-    return [AffinityView(camera, image, grid, tapped[backbone][0].float().cpu().numpy(), tokens[False], tokens[True])]
+    return [AffinityView(camera, image, grid, tapped[backbone][0, 0].float().cpu().numpy(), tokens[False], tokens[True])]

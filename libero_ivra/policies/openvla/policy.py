@@ -21,8 +21,8 @@ from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
-from libero_ivra.policies.openvla.observation import libero_preprocess
-from libero_ivra.policies.openvla.processing import OpenVLAProcessor
+from libero_ivra.policies.prismatic.observation import libero_preprocess
+from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 
 _MODEL_SETTINGS = ("center_crop", "numerics")
 
@@ -33,7 +33,7 @@ class OpenVLAPolicy(Policy):
     def __init__(
         self,
         model: OpenVLA,
-        processor: OpenVLAProcessor,
+        processor: PrismaticProcessor,
         protocol: Protocol,
         unnorm_key: str,
         center_crop: bool = True,
@@ -89,7 +89,7 @@ def build_policy(
     folder = checkpoint.folder
     config = load_config(folder, checkpoint.local)
     unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
-    processor = OpenVLAProcessor.from_pretrained(folder)
+    processor = PrismaticProcessor.from_pretrained(folder)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     model = load_from_folder(folder, config, device=device, dtype=dtype, attn_implementation="sdpa")
     model.set_numerics(preset.numerics)

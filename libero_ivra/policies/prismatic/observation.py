@@ -1,8 +1,10 @@
-"""The LIBERO observation pipeline of the OpenVLA evaluation, without TensorFlow.
+"""The LIBERO observation pipeline of the OpenVLA and OpenVLA-OFT evaluations, without TensorFlow.
 
 Reference: openvla/openvla ``experiments/robot/libero/libero_utils.py`` (``resize_image``:
 JPEG round trip, then lanczos3 resize with antialias) and ``experiments/robot/openvla_utils.py``
 (``crop_and_resize`` with area 0.9). The 180-degree rotation happens in the environment layer.
+OpenVLA-OFT runs the same steps on each of its two cameras (moojink/openvla-oft
+``openvla_utils.py``: ``resize_image_for_policy``, then ``center_crop_image``).
 
 Each step reproduces the TensorFlow op it replaces (measured against TensorFlow 2.22 outputs in
 tests/fixtures/openvla_preprocess):
@@ -82,6 +84,6 @@ def center_crop(image: np.ndarray, area: float = CROP_AREA) -> np.ndarray:
 
 
 def libero_preprocess(image: np.ndarray, crop: bool = True) -> np.ndarray:
-    """Rotated 256x256 agentview frame -> the 224x224 image the OpenVLA processor receives."""
+    """A rotated 256x256 camera frame -> the 224x224 image the Prismatic processor receives."""
     resized = lanczos_resize(jpeg_round_trip(image))
     return center_crop(resized) if crop else resized

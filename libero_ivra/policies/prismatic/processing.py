@@ -1,8 +1,10 @@
-"""The OpenVLA processor: prompt, tokenizer and per-backbone image normalization.
+"""The Prismatic processor of OpenVLA and OpenVLA-OFT: prompt, tokenizer and per-backbone image
+normalization.
 
 Mirrors openvla/openvla ``prismatic/extern/hf/processing_prismatic.py``
-(``PrismaticImageProcessor``, ``PrismaticProcessor``) and the LIBERO prompt of
-``experiments/robot/openvla_utils.py::get_vla_action``.
+(``PrismaticImageProcessor``, ``PrismaticProcessor``; moojink/openvla-oft ships the same file)
+and the LIBERO prompt of ``experiments/robot/openvla_utils.py::get_vla_action`` (the same in
+both repositories).
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ class ImageProcessor:
         return torch.stack([self._one(im) for im in pil])
 
 
-class OpenVLAProcessor:
+class PrismaticProcessor:
     """Prompts -> id sequences (BOS first, empty token last) and images -> pixel values."""
 
     def __init__(self, tokenizer: PreTrainedTokenizerBase, image_processor: ImageProcessor) -> None:
@@ -123,7 +125,7 @@ class OpenVLAProcessor:
         self.empty_token_id = empty_token_id(tokenizer)
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path) -> "OpenVLAProcessor":
+    def from_pretrained(cls, folder: str | Path) -> "PrismaticProcessor":
         folder = Path(folder)
         return cls(load_tokenizer(folder), ImageProcessor.from_pretrained(folder))
 

@@ -1,10 +1,10 @@
-"""OpenVLA checkpoint configuration: the fields of the released ``config.json`` we use.
+"""Prismatic checkpoint configuration: the fields of the released ``config.json`` we use.
 
-The released checkpoints are written by ``OpenVLAConfig`` (openvla/openvla
-``prismatic/extern/hf/configuration_prismatic.py``) under transformers 4.40.1. Its nested
-``text_config`` omits every field equal to the transformers 4.40.1 ``LlamaConfig`` default,
-so those defaults are filled in here explicitly rather than taken from the installed
-transformers (whose defaults may differ).
+OpenVLA and OpenVLA-OFT checkpoints are both written by ``OpenVLAConfig`` (openvla/openvla and
+moojink/openvla-oft ``prismatic/extern/hf/configuration_prismatic.py``) under transformers
+4.40.1. Its nested ``text_config`` omits every field equal to the transformers 4.40.1
+``LlamaConfig`` default, so those defaults are filled in here explicitly rather than taken from
+the installed transformers (whose defaults may differ).
 """
 
 from __future__ import annotations
