@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from golden import golden_checkpoint
 
 from libero_ivra.policies.openvla import OpenVLA, load_openvla
 from libero_ivra.policies.prismatic.processing import ImageProcessor
@@ -21,14 +20,8 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
-    """The fixture checkpoint unchanged, with fixture_meta.json's timm sizes merged into config.json."""
-    folder = tmp_path_factory.mktemp("openvla_golden")
-    for name in ("config.json", "model.safetensors", "dataset_statistics.json", "generation_config.json"):
-        shutil.copy(FIXTURE / name, folder / name)
-    config = json.loads((FIXTURE / "config.json").read_text())
-    config["timm_overrides"] = json.loads((FIXTURE / "fixture_meta.json").read_text())["timm_overrides"]
-    (folder / "config.json").write_text(json.dumps(config))
-    return folder
+    names = ("config.json", "model.safetensors", "dataset_statistics.json", "generation_config.json")
+    return golden_checkpoint(FIXTURE, names, tmp_path_factory.mktemp("openvla_golden"))
 
 
 @pytest.fixture(scope="module")

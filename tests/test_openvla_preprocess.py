@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from golden import assert_close_uint8
 
 from libero_ivra.policies.prismatic.observation import (
     center_crop,
@@ -22,14 +23,6 @@ IMAGES = range(5)  # LIBERO agentview, LIBERO wrist, gradient, noise, checkerboa
 @pytest.fixture(scope="module")
 def reference() -> dict[str, np.ndarray]:
     return dict(np.load(FIXTURE))
-
-
-def assert_close_uint8(ours: np.ndarray, theirs: np.ndarray) -> None:
-    """Within one intensity level, on at most 0.1% of the values."""
-    assert ours.dtype == np.uint8 and ours.shape == theirs.shape
-    diff = np.abs(ours.astype(np.int16) - theirs.astype(np.int16))
-    assert diff.max() <= 1
-    assert np.count_nonzero(diff) <= 0.001 * diff.size
 
 
 def test_crop_box_is_the_reference_float32_box(reference):

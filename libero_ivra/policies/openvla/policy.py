@@ -14,7 +14,6 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import Frames, Policy
 from libero_ivra.policies.hub import Checkpoint
@@ -22,6 +21,7 @@ from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_un
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.prismatic.observation import libero_preprocess
+from libero_ivra.policies.prismatic.policy import check_settings, release_model
 from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 
 _MODEL_SETTINGS = ("center_crop", "numerics")
@@ -66,26 +66,14 @@ class OpenVLAPolicy(Policy):
 
     def close(self) -> None:
         """Detach IVRA and drop the model, returning its GPU memory."""
-        model, self.model = self.model, None
-        if model is not None:
-            model.configure_ivra(None)
-            on_cuda = model.device.type == "cuda"
-            del model
-            if on_cuda:
-                torch.cuda.empty_cache()
+        release_model(self)
 
 
 def build_policy(
     preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> OpenVLAPolicy:
     """The OpenVLA policy for a suite: bf16 on CUDA, float32 on CPU, in the preset's numerics mode."""
-    unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
-    if unknown:
-        raise UserError(f"model preset {preset.name!r}: unknown OpenVLA settings {', '.join(unknown)}")
-    if ivra.enabled and ivra.spans != "patches":
-        # "released" names the span layout of FLOWER's released IVRA code; OpenVLA's image is one
-        # block of patch tokens, so only "patches" means anything here.
-        raise UserError(f"OpenVLA IVRA spans must be 'patches' (its image tokens are all patches), got {ivra.spans!r}")
+    check_settings(preset, ivra, _MODEL_SETTINGS, "OpenVLA")
     folder = checkpoint.folder
     config = load_config(folder, checkpoint.local)
     unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)

@@ -13,10 +13,9 @@ from pathlib import Path
 import torch
 
 from libero_ivra.policies.openvla.modeling import OpenVLA
-from libero_ivra.policies.prismatic.config import OpenVLAConfig
 from libero_ivra.policies.prismatic.loading import save_weights
 from libero_ivra.policies.prismatic.tiny import (
-    LIBERO_SUITES, TINY_ACTION_STATS, initialise, tiny_config_dict, write_support_files,
+    LIBERO_SUITES, TINY_ACTION_STATS, random_tiny, tiny_config_dict, write_support_files,
 )
 
 _ACTION_TOKENS = slice(31744, 32000)
@@ -29,11 +28,7 @@ def make_tiny_checkpoint(directory: str | Path, seed: int = 0) -> Path:
     stats = {"action": TINY_ACTION_STATS, "num_trajectories": 1, "num_transitions": 1}
     norm_stats = {key: stats for key in LIBERO_SUITES}
     config = tiny_config_dict(norm_stats)
-    generator = torch.Generator().manual_seed(seed)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        model = OpenVLA(OpenVLAConfig.from_dict(config))
-    initialise(model, generator)
+    model, generator = random_tiny(OpenVLA, config, seed)
     with torch.no_grad():  # greedy decoding lands on action tokens
         head = model.language_model.lm_head.weight
         head[_ACTION_TOKENS] += torch.randn(head[_ACTION_TOKENS].shape, generator=generator) * 0.6

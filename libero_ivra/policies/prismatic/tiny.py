@@ -11,14 +11,18 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 from tokenizers import Tokenizer, decoders, models, normalizers, processors
 from torch import nn
 from transformers import PreTrainedTokenizerFast
 
-from libero_ivra.policies.prismatic.config import DINOSIGLIP_TIMM_IDS, FUSED_ARCH_SPECIFIER
+from libero_ivra.policies.prismatic.config import DINOSIGLIP_TIMM_IDS, FUSED_ARCH_SPECIFIER, OpenVLAConfig
+
+Model = TypeVar("Model", bound=nn.Module)
 
 TINY_TIMM_OVERRIDES = {
     DINOSIGLIP_TIMM_IDS[0]: {"embed_dim": 32, "depth": 3, "num_heads": 2},
@@ -103,6 +107,17 @@ def initialise(model: nn.Module, generator: torch.Generator) -> None:
                 normal(param, 0.5)
             elif name.endswith("gamma"):
                 param.fill_(0.1)
+
+
+def random_tiny(build: Callable[[OpenVLAConfig], Model], config: dict, seed: int) -> tuple[Model, torch.Generator]:
+    """``build(config)`` under ``seed`` (the global RNG left as it was), then ``initialise``d from a
+    generator seeded alike; the generator is returned for any further draws."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = build(OpenVLAConfig.from_dict(config))
+    initialise(model, generator)
+    return model, generator
 
 
 def tiny_tokenizer() -> PreTrainedTokenizerFast:
