@@ -9,6 +9,8 @@ from safetensors.torch import load_file
 from libero_ivra.policies import flower, openvla
 from libero_ivra.policies.flower import keymap
 from libero_ivra.policies.flower.loading import _read_weights, load_flower
+from libero_ivra.policies.oft import OpenVLAOFT, load_oft
+from libero_ivra.policies.oft.loading import HEADS, head_file
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.prismatic.loading import from_official_key
 
@@ -61,3 +63,22 @@ def test_load_draws_no_random_numbers_and_gives_the_former_tensors(kind, tiny_ch
     for name, buffer in computed.items():  # non-persistent buffers, computed at construction
             torch.testing.assert_close(dict(model.named_buffers())[name], buffer, rtol=0, atol=0, msg=name)
     assert all(t.device.type == "cpu" for t in [*model.parameters(), *model.buffers()])
+
+
+def test_oft_load_draws_no_random_numbers_and_gives_the_files_tensors(tiny_checkpoints, torch_one_thread):
+    """The Prismatic network from model.safetensors and both heads from their .pt files, all built on meta."""
+    folder = tiny_checkpoints / "oft"
+    built = {}
+    assert not draws_random_numbers(lambda: built.setdefault("loaded", load_oft(folder)))
+    model = built["loaded"]
+    assert draws_random_numbers(lambda: built.setdefault("normal", OpenVLAOFT(model.config)))  # the check can fail
+    files = {from_official_key(k): v for k, v in load_file(str(folder / "model.safetensors")).items()}
+    for head in HEADS:
+        state = torch.load(head_file(folder, head), weights_only=True)
+        files.update({f"{head}.{k.removeprefix('module.')}": v for k, v in state.items()})
+    got = model.state_dict()
+    assert set(got) == set(files) and any(k.startswith("action_head.") for k in got)
+    for name, tensor in files.items():
+        torch.testing.assert_close(got[name], tensor, rtol=0, atol=0, msg=name)
+    rotary = [m.language_model.model.rotary_emb.inv_freq for m in (model, built["normal"])]
+    torch.testing.assert_close(*rotary, rtol=0, atol=0)  # computed at construction, as in a normal build

@@ -15,6 +15,7 @@ from libero_ivra.cli import main
 from libero_ivra.errors import UserError
 from libero_ivra.policies import build_policy
 from libero_ivra.policies.flower import make_tiny_checkpoint as make_tiny_flower
+from libero_ivra.policies.oft import load_oft
 from libero_ivra.policies.openvla import OpenVLA, load_openvla
 from libero_ivra.policies.openvla import make_tiny_checkpoint as make_tiny_openvla
 from libero_ivra.policies.prismatic.processing import PrismaticProcessor
@@ -161,12 +162,68 @@ def test_flower_fast_batch_is_not_batch_invariant(flower_dir):
     np.testing.assert_allclose(batched, alone, rtol=0, atol=1e-4)
 
 
+# -------------------------------------------------------------------------------- OpenVLA-OFT
+
+
+@pytest.fixture(scope="module")
+def oft_chunks(tiny_checkpoints):
+    """Normalised chunks of three samples: alone, in a strict batch, in a strict batch in another order,
+    and in one fast (right-padded) batch."""
+    policy = model_policy("oft", tiny_checkpoints / "oft", "strict")
+    rng = np.random.default_rng(3)
+    frames = [{"agentview": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+               "robot0_eye_in_hand": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+               "robot0_eef_pos": rng.uniform(-0.3, 0.3, 3) + [0, 0, 1], "robot0_eef_quat": np.array([1.0, 0, 0, 0]),
+               "robot0_gripper_qpos": np.array([0.02, -0.02])} for _ in INSTRUCTIONS]
+    ids = [policy.input_ids(text) for text in INSTRUCTIONS]
+    assert len({len(i) for i in ids}) == len(ids)
+    pixel_values, proprio = policy.pixel_values(frames), policy.proprio(frames)
+    model, order = policy.model, [2, 0, 1]
+    chunks = {
+        "alone": torch.cat([model.predict_normalized([i], pixel_values[b : b + 1], proprio[b : b + 1])
+                            for b, i in enumerate(ids)]),
+        "strict": model.predict_normalized(ids, pixel_values, proprio),
+        "strict_reordered": model.predict_normalized([ids[b] for b in order], pixel_values[order], proprio[order]),
+    }
+    model.set_numerics("fast")
+    chunks["fast"] = model.predict_normalized(ids, pixel_values, proprio)
+    policy.close()
+    return chunks, order, (ids, pixel_values, proprio)
+
+
+def test_oft_strict_chunks_are_bit_identical_alone_and_in_any_batch(oft_chunks):
+    chunks, order, _ = oft_chunks
+    assert chunks["alone"].shape == (3, 8, 7)
+    assert torch.equal(chunks["strict"], chunks["alone"])
+    assert torch.equal(chunks["strict_reordered"], chunks["alone"][order])
+
+
+def test_oft_fast_batch_computes_batch_one_up_to_rounding(oft_chunks, tiny_checkpoints):
+    """One right-padded forward, pad keys masked. In float32 its rounding differs from batch 1's, and this
+    random 32-layer model amplifies that (measured up to 3.3e-3 on the chunk); in float64 the padded batch
+    gives batch 1's chunk to 1e-12, so the padding itself changes nothing."""
+    chunks, _, (ids, pixel_values, proprio) = oft_chunks
+    assert not torch.equal(chunks["fast"], chunks["alone"])
+    model = load_oft(tiny_checkpoints / "oft", dtype=torch.float64)
+    model.set_numerics("fast")
+    alone = torch.cat([model.predict_normalized([i], pixel_values[b : b + 1], proprio[b : b + 1]) for b, i in enumerate(ids)])
+    torch.testing.assert_close(model.predict_normalized(ids, pixel_values, proprio), alone, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("numerics", ["strict", "fast"])
+def test_oft_policy_takes_the_spec_numerics(tiny_checkpoints, numerics):
+    policy = model_policy("oft", tiny_checkpoints / "oft", numerics)
+    assert policy.model.numerics == numerics
+    policy.close()
+
+
 # ------------------------------------------------------------------------- settings and hashes
 
 
 def test_model_presets_default_to_strict_and_plumbing_has_none():
     assert load_policy_preset("openvla").numerics == "strict"
     assert load_policy_preset("flower").numerics == "strict"
+    assert load_policy_preset("oft").numerics == load_policy_preset("oft_combined").numerics == "strict"
     assert load_policy_preset("random").numerics is None
     assert "numerics" not in load_policy_preset("random").with_numerics("fast").model
 

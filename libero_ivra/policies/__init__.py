@@ -21,7 +21,7 @@ from libero_ivra.presets import PLUMBING_KINDS
 if TYPE_CHECKING:
     from libero_ivra.spec import RunSpec
 
-MODEL_KINDS = ("openvla", "flower")
+MODEL_KINDS = ("openvla", "flower", "oft")
 
 
 def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Policy:
