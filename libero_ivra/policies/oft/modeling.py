@@ -47,13 +47,13 @@ from transformers.masking_utils import create_bidirectional_mask
 from libero_ivra.policies.oft.actions import ACTION_DIM, PROPRIO_DIM
 from libero_ivra.policies.prismatic.config import OpenVLAConfig
 from libero_ivra.policies.prismatic.modeling import PrismaticVLA
+from libero_ivra.presets import NUMERICS_MODES
 
 #: NUM_ACTIONS_CHUNK of the LIBERO constants (prismatic/vla/constants.py).
 NUM_ACTIONS_CHUNK = 8
 ACTION_PLACEHOLDERS = ACTION_DIM * NUM_ACTIONS_CHUNK
 #: STOP_INDEX (constants.py): ``</s>``, appended after the placeholders.
 STOP_TOKEN_ID = 2
-NUMERICS = ("strict", "fast")
 
 
 class ProprioProjector(nn.Module):
@@ -144,7 +144,7 @@ class OpenVLAOFT(PrismaticVLA):
 
     def set_numerics(self, numerics: str) -> None:
         """``strict``: one sample per forward; ``fast``: one right-padded batch. Both sdpa."""
-        if numerics not in NUMERICS:
+        if numerics not in NUMERICS_MODES:
             raise ValueError(f"numerics must be 'strict' or 'fast', got {numerics!r}")
         self.numerics = numerics
 
