@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from golden import golden_checkpoint
 
-from libero_ivra.policies.openvla import OpenVLA
-from libero_ivra.policies.openvla.processing import ImageProcessor
+from libero_ivra.policies.openvla import OpenVLA, load_openvla
+from libero_ivra.policies.prismatic.processing import ImageProcessor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "openvla_tiny"
 
@@ -21,19 +20,13 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
-    """The fixture checkpoint unchanged, with fixture_meta.json's timm sizes merged into config.json."""
-    folder = tmp_path_factory.mktemp("openvla_golden")
-    for name in ("config.json", "model.safetensors", "dataset_statistics.json", "generation_config.json"):
-        shutil.copy(FIXTURE / name, folder / name)
-    config = json.loads((FIXTURE / "config.json").read_text())
-    config["timm_overrides"] = json.loads((FIXTURE / "fixture_meta.json").read_text())["timm_overrides"]
-    (folder / "config.json").write_text(json.dumps(config))
-    return folder
+    names = ("config.json", "model.safetensors", "dataset_statistics.json", "generation_config.json")
+    return golden_checkpoint(FIXTURE, names, tmp_path_factory.mktemp("openvla_golden"))
 
 
 @pytest.fixture(scope="module")
 def model(checkpoint) -> OpenVLA:
-    return OpenVLA.from_pretrained(checkpoint)
+    return load_openvla(checkpoint)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +68,7 @@ def test_vision_and_projector_features_match(model, inputs, expected):
 
 @pytest.mark.parametrize("attn_implementation", ["sdpa", "eager"])
 def test_logits_and_hidden_states_match(checkpoint, inputs, expected, attn_implementation):
-    model = OpenVLA.from_pretrained(checkpoint, attn_implementation=attn_implementation)
+    model = load_openvla(checkpoint, attn_implementation=attn_implementation)
     ids = torch.from_numpy(inputs["input_ids_with_29871"])[None].repeat(4, 1)
     out = model(ids, torch.from_numpy(inputs["pixel_values"]), output_hidden_states=True, logits_to_keep=1)
     assert out.hidden_states[0].shape == (4, 278, 64) and out.logits.shape == (4, 1, 32064)
