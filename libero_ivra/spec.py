@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies import locate_checkpoint
 from libero_ivra.policies.hub import Unavailable, is_hub_id, locate_weights
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
@@ -214,9 +215,9 @@ def resolve_checkpoint(value: str | None) -> str | None:
 def resolve_flow_embedding_source(value: str) -> str:
     """The located base table (its stable identity), or the checkpoint stand-in with a warning.
 
-    Resolved when the spec is built, so the policy hash and the run record name the table
-    actually used. A source that cannot be had falls back to the stand-in; a local path that
-    exists but holds no weights is an error.
+    Resolved when the spec is built, once its checkpoint is there, so the policy hash and the
+    run record name the table actually used. A source that cannot be had falls back to the
+    stand-in; a local path that exists but holds no weights is an error.
     """
     if value in ("", FLOW_EMBEDDING_STAND_IN):
         return FLOW_EMBEDDING_STAND_IN
@@ -227,15 +228,23 @@ def resolve_flow_embedding_source(value: str) -> str:
         return FLOW_EMBEDDING_STAND_IN
 
 
-def _model_settings(preset: PolicyPreset, flow_embedding_source: str | None) -> PolicyPreset:
-    settings = dict(preset.model)
-    if flow_embedding_source is not None:
-        if preset.kind != "flower":
-            raise UserError(f"--flow-embedding-source applies to FLOWER only, not to {preset.kind!r}")
-        settings[FLOW_EMBEDDING_SETTING] = flow_embedding_source
-    if FLOW_EMBEDDING_SETTING in settings:
-        settings[FLOW_EMBEDDING_SETTING] = resolve_flow_embedding_source(str(settings[FLOW_EMBEDDING_SETTING]))
-    return replace(preset, model=settings)
+def _with_flow_embedding_source(preset: PolicyPreset, flow_embedding_source: str | None) -> PolicyPreset:
+    if flow_embedding_source is None:
+        return preset
+    if preset.kind != "flower":
+        raise UserError(f"--flow-embedding-source applies to FLOWER only, not to {preset.kind!r}")
+    return replace(preset, model={**preset.model, FLOW_EMBEDDING_SETTING: flow_embedding_source})
+
+
+def _with_sources_located(spec: RunSpec) -> RunSpec:
+    """``spec`` once what it loads is there: its checkpoint first (a missing one is the first and only
+    error), then the ``<Flow>`` embedding source, named by the table it locates."""
+    locate_checkpoint(spec.preset, spec.suite, spec.checkpoint)
+    settings = spec.preset.model
+    if FLOW_EMBEDDING_SETTING not in settings:
+        return spec
+    source = resolve_flow_embedding_source(str(settings[FLOW_EMBEDDING_SETTING]))
+    return replace(spec, preset=replace(spec.preset, model={**settings, FLOW_EMBEDDING_SETTING: source}))
 
 
 def build_spec(
@@ -259,6 +268,10 @@ def build_spec(
 ) -> RunSpec:
     """Build and validate a run spec from names and command-line overrides.
 
+    Once the inputs are valid, the model's checkpoint is located (``policies.locate_checkpoint``:
+    a folder, or a hub id from the cache or fetched), before anything that depends on it, so a
+    missing checkpoint is a command's first and only error; then FLOWER's ``<Flow>`` table.
+
     numerics: ``strict`` or ``fast``, overriding the preset's ``[model] numerics`` (a policy
     setting, so it is in the policy hash); plumbing policies have no numerics and ignore it.
     """
@@ -266,7 +279,7 @@ def build_spec(
 
     suite_p = load_suite(suite)
     check_suite(suite_p)
-    preset = _model_settings(load_policy_preset(model), flow_embedding_source)
+    preset = _with_flow_embedding_source(load_policy_preset(model), flow_embedding_source)
     if numerics is not None:
         preset = preset.with_numerics(numerics)
     overrides = {
@@ -284,7 +297,7 @@ def build_spec(
         raise UserError(str(e)) from None
     checkpoint = resolve_checkpoint(checkpoint)
     plumbing = preset.kind in ("zero", "random")  # they load nothing, so their runs ignore it
-    return RunSpec(
+    return _with_sources_located(RunSpec(
         suite=suite_p,
         preset=preset,
         checkpoint=None if plumbing else checkpoint,
@@ -293,4 +306,4 @@ def build_spec(
         trials=trials if trials is not None else suite_p.trials,
         max_steps=max_steps if max_steps is not None else (preset.protocol.max_steps or suite_p.max_steps),
         seed=seed,
-    )
+    ))

@@ -23,6 +23,9 @@ FINGERPRINT = {
     "mujoco_gl": "egl",
 }
 
+#: Any folder: a planted model run names a checkpoint, and a spec needs it there, but nothing loads it.
+PLANTED_CHECKPOINT = str(Path(__file__).parent)
+
 _names = itertools.count()
 
 Outcome = Callable[[EpisodeKey], bool]
@@ -72,7 +75,7 @@ def fake_executor(outcome: Outcome, fp: dict | None = None,
 def add_sweep(store: Store, cells: list[tuple[dict, Outcome]], baseline: Outcome, suite: str = "goal",
               tasks: tuple[int, ...] = (0, 1), trials: int = 10) -> tuple[str, list[str]]:
     """A planted sweep of the openvla preset: the baseline run and one run per ``(IVRA keywords, outcome)``."""
-    common = dict(suite=suite, model="openvla", checkpoint="org/tiny", tasks=tasks, trials=trials, max_steps=20)
+    common = dict(suite=suite, model="openvla", checkpoint=PLANTED_CHECKPOINT, tasks=tasks, trials=trials, max_steps=20)
     base = add_run(store, build_spec(**common, ivra=False), baseline)
     runs = [add_run(store, build_spec(**common, ivra=True, **ivra), outcome) for ivra, outcome in cells]
     return base, runs

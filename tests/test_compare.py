@@ -6,7 +6,7 @@ import json
 from dataclasses import replace
 
 import pytest
-from planted_stores import add_run, fingerprint, open_store, spec
+from planted_stores import PLANTED_CHECKPOINT, add_run, fingerprint, open_store, spec
 
 from libero_ivra.cli import main
 from libero_ivra.errors import UserError
@@ -110,8 +110,8 @@ def test_drift_warnings_for_fingerprint_and_first_frames(tmp_path):
 
 def test_published_reference_columns(tmp_path):
     store = open_store(tmp_path)
-    a = add_run(store, spec(model="openvla", checkpoint="org/tiny"), lambda k: True)
-    b = add_run(store, spec(model="openvla", checkpoint="org/tiny", ivra=True), lambda k: True)
+    a = add_run(store, spec(model="openvla", checkpoint=PLANTED_CHECKPOINT), lambda k: True)
+    b = add_run(store, spec(model="openvla", checkpoint=PLANTED_CHECKPOINT, ivra=True), lambda k: True)
     c = compare(store, [(a, b)])
     assert (c.pairs[0].a.published, c.pairs[0].b.published) == (79.2, 81.2)
     write_comparison(tmp_path / "report", tmp_path / STORE_NAME, c)

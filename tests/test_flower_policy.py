@@ -190,11 +190,12 @@ def test_the_preset_reproduces_the_released_ivra_setting(checkpoint, preset, tmp
     assert mixed_positions(model, pixels, ids) == list(range(1, 1 + n)) + list(range(2 + n, 2 + 2 * n))
 
 
-def test_spans_reach_the_spec_hash_and_the_report_text():
+def test_spans_reach_the_spec_hash_and_the_report_text(checkpoint):
     from libero_ivra.spec import policy_text
 
-    released = build_spec(suite="goal", model="flower", ivra=True, flow_embedding_source="checkpoint")
-    patches = build_spec(suite="goal", model="flower", ivra=True, ivra_spans="patches", flow_embedding_source="checkpoint")
+    common = dict(suite="goal", model="flower", checkpoint=str(checkpoint), ivra=True, flow_embedding_source="checkpoint")
+    released = build_spec(**common)
+    patches = build_spec(**common, ivra_spans="patches")
     assert released.policy_config()["ivra"]["spans"] == "released" and patches.ivra.spans == "patches"
     assert released.policy_hash != patches.policy_hash
     assert policy_text("flower", released.ivra) == (
@@ -209,7 +210,7 @@ def test_openvla_refuses_the_released_spans(tmp_path):
 
     openvla = load_policy_preset("openvla")
     ivra = dataclasses.replace(openvla.ivra, enabled=True, spans="released")
-    spec = build_spec(suite="goal", model="openvla")
+    spec = build_spec(suite="goal", model="openvla", checkpoint=str(tmp_path))
     with pytest.raises(UserError, match="OpenVLA IVRA spans must be 'patches'"):
         build_openvla(openvla, suite=spec.suite, checkpoint=Checkpoint(tmp_path, True), ivra=ivra,
                       device=torch.device("cpu"))
@@ -223,9 +224,9 @@ def test_ivra_settings_are_validated(checkpoint, preset):
     assert ivra_policy(checkpoint, preset, layers=(-1,), position="P3").model.ivra.position == "P3"
 
 
-def test_build_policy_needs_a_checkpoint():
-    spec = build_spec(suite="goal", model="flower", tasks=(0,), trials=1)
-    spec = dataclasses.replace(spec, suite=dataclasses.replace(spec.suite, benchmark="libero_unknown"))
+def test_build_policy_needs_a_checkpoint(checkpoint):
+    spec = build_spec(suite="goal", model="flower", tasks=(0,), trials=1, checkpoint=str(checkpoint))
+    spec = dataclasses.replace(spec, checkpoint=None, suite=dataclasses.replace(spec.suite, benchmark="libero_unknown"))
     with pytest.raises(UserError, match="no released flower checkpoint for libero_unknown"):
         build_policy(spec)
 

@@ -170,10 +170,10 @@ def test_model_presets_default_to_strict_and_plumbing_has_none():
     assert "numerics" not in load_policy_preset("random").with_numerics("fast").model
 
 
-def test_numerics_is_in_the_policy_hash():
-    default = build_spec(suite="goal", model="openvla")
-    strict = build_spec(suite="goal", model="openvla", numerics="strict")
-    fast = build_spec(suite="goal", model="openvla", numerics="fast")
+def test_numerics_is_in_the_policy_hash(tmp_path):
+    default = build_spec(suite="goal", model="openvla", checkpoint=str(tmp_path))
+    strict = build_spec(suite="goal", model="openvla", checkpoint=str(tmp_path), numerics="strict")
+    fast = build_spec(suite="goal", model="openvla", checkpoint=str(tmp_path), numerics="fast")
     assert default.policy_hash == strict.policy_hash and default.spec_hash == strict.spec_hash
     assert fast.policy_hash != strict.policy_hash and fast.spec_hash != strict.spec_hash
     assert fast.protocol_hash == strict.protocol_hash
@@ -195,7 +195,8 @@ def test_runs_differing_in_numerics_are_refused_as_a_pair(tmp_path):
     store = open_store(tmp_path)
 
     def run(**kwargs):
-        return add_run(store, build_spec(suite="goal", model="openvla", tasks=(0,), trials=3, **kwargs), lambda k: True)
+        return add_run(store, build_spec(suite="goal", model="openvla", tasks=(0,), trials=3, checkpoint=str(tmp_path),
+                                         **kwargs), lambda k: True)
 
     strict_off, strict_on, fast_on = run(), run(ivra=True), run(ivra=True, numerics="fast")
     assert compare_runs(store, strict_off, strict_on).a.numerics == "strict"

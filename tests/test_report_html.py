@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from PIL import Image, ImageStat
-from planted_stores import add_run, add_sweep, fake_executor, open_store, spec
+from planted_stores import PLANTED_CHECKPOINT, add_run, add_sweep, fake_executor, open_store, spec
 
 from libero_ivra.campaigns.baselines import accept, latest_runs
 from libero_ivra.campaigns.nightly import load_config, night, write_night
@@ -58,9 +58,10 @@ def _comparison_report(tmp_path: Path) -> tuple[Path, set[str]]:
     video = lambda k: f"videos/{k.suite}-{k.task_id}-{k.trial}.mp4" if k.task_id == 0 and k.trial < 2 else None  # noqa: E731
     pairs = []
     for suite, shift in (("goal", 2), ("spatial", -1)):
-        a = add_run(store, spec(suite=suite, model="openvla", checkpoint="org/tiny", tasks=(0, 1, 2), trials=20),
+        a = add_run(store, spec(suite=suite, model="openvla", checkpoint=PLANTED_CHECKPOINT, tasks=(0, 1, 2),
+                                trials=20),
                     lambda k: k.trial < 15 - 4 * k.task_id, video=video)
-        b = add_run(store, spec(suite=suite, model="openvla", checkpoint="org/tiny", tasks=(0, 1, 2), trials=20,
+        b = add_run(store, spec(suite=suite, model="openvla", checkpoint=PLANTED_CHECKPOINT, tasks=(0, 1, 2), trials=20,
                                 ivra=True),
                     lambda k, s=shift: k.trial != 0 and k.trial < 15 - 4 * k.task_id + 3 * (2 - k.task_id) + s,
                     video=video)

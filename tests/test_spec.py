@@ -42,10 +42,11 @@ def test_layout_and_simulator_settings_are_part_of_the_protocol_hash(setting, va
     assert other.to_dict()["protocol"][setting] == value
 
 
-def test_step_limit_comes_from_suite_or_preset_override():
-    assert build_spec(suite="goal", model="openvla").max_steps == 300
-    assert build_spec(suite="spatial", model="openvla").max_steps == 220
-    assert build_spec(suite="spatial", model="flower").max_steps == 520
+def test_step_limit_comes_from_suite_or_preset_override(tmp_path):
+    checkpoint = str(tmp_path)  # a model's spec needs its checkpoint there; nothing loads it here
+    assert build_spec(suite="goal", model="openvla", checkpoint=checkpoint).max_steps == 300
+    assert build_spec(suite="spatial", model="openvla", checkpoint=checkpoint).max_steps == 220
+    assert build_spec(suite="spatial", model="flower", checkpoint=checkpoint).max_steps == 520
     assert build_spec(suite="goal", model="zero", max_steps=7).max_steps == 7
 
 
@@ -75,17 +76,18 @@ def test_checkpoint_resolution(tmp_path):
             resolve_checkpoint(missing)
 
 
-def test_stored_spec_reads_back_what_run_spec_wrote():
+def test_stored_spec_reads_back_what_run_spec_wrote(tmp_path):
     from libero_ivra.spec import StoredSpec
 
-    spec = build_spec(suite="goal", model="openvla", tasks=(1, 3), trials=4, checkpoint=None, ivra=True,
+    spec = build_spec(suite="goal", model="openvla", tasks=(1, 3), trials=4, checkpoint=str(tmp_path), ivra=True,
                       ivra_lambda=0.5)
     stored = StoredSpec.from_dict(spec.to_dict())
     assert stored.protocol == spec.preset.protocol and stored.ivra == spec.ivra
     assert (stored.suite_name, stored.benchmark, stored.tasks, stored.trials) == ("goal", "libero_goal", (1, 3), 4)
     assert stored.label == spec.label == "goal openvla+IVRA"
     assert stored.policy_text == "openvla + IVRA (layers 20, P0, lambda 0.5, dino:-2, clip, patches spans)"
-    off = StoredSpec.from_dict(build_spec(suite="goal", model="openvla", tasks=(0,), trials=1).to_dict())
+    off = StoredSpec.from_dict(build_spec(suite="goal", model="openvla", tasks=(0,), trials=1,
+                                          checkpoint=str(tmp_path)).to_dict())
     assert not off.ivra.enabled and off.policy_text == "openvla" and off.label == "goal openvla"
 
 

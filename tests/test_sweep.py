@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from planted_stores import add_sweep, fake_executor, open_store
+from planted_stores import PLANTED_CHECKPOINT, add_sweep, fake_executor, open_store
 
 from libero_ivra.campaigns.reports import rerender
 from libero_ivra.cli import main
@@ -18,7 +18,8 @@ from libero_ivra.store import STORE_NAME
 
 
 def _specs(grid: SweepGrid, suites=("goal",)):
-    return sweep_specs(list(suites), "openvla", grid, tasks=(0, 1), trials=3, max_steps=10, checkpoint="org/tiny")
+    return sweep_specs(list(suites), "openvla", grid, tasks=(0, 1), trials=3, max_steps=10,
+                       checkpoint=PLANTED_CHECKPOINT)
 
 
 def test_grid_is_the_product_of_its_axes_paired_on_one_baseline():

@@ -39,8 +39,8 @@ def _store_run(store: Store, spec, outcomes: dict) -> str:
 
 def main() -> None:
     rng = np.random.default_rng(0)
-    common = dict(suite="goal", model="openvla", checkpoint="openvla/openvla-7b-finetuned-libero-goal")
     folder = Path(tempfile.mkdtemp(prefix="sweep-planted-"))
+    common = dict(suite="goal", model="openvla", checkpoint=str(folder))  # named by the runs, never loaded
     with Store.open(folder / STORE_NAME, create=True) as store:
         base_spec = build_spec(**common)
         base = {k: bool(rng.random() < 0.79) for k in base_spec.episode_keys()}  # the published 79.2 %

@@ -1,11 +1,13 @@
 """Policies: the contract (base.py), built-in plumbing policies, and the model wrappers.
 
-``build_policy(spec, options)`` is the one entry point. It resolves, for every model kind, the
-device (``auto`` -> CUDA when available) and the checkpoint (the spec's, else the preset's for
-the suite; a local folder or a hub id through the Hugging Face cache), then calls the model
-package's ``build_policy(preset, *, suite, checkpoint, ivra, device)`` with a resolved
-``hub.Checkpoint`` and ``torch.device``; each package lists the files it needs in
-``HUB_PATTERNS``.
+``locate_checkpoint(preset, suite, checkpoint)`` is the one place that turns a checkpoint value
+(the run's, else the preset's for the suite; a local folder or a hub id through the Hugging
+Face cache) into a folder, for every model kind and without importing model code: the run
+spec calls it before anything that depends on the checkpoint, ``build_policy`` to load it.
+``build_policy(spec, options)`` is the one entry point to a policy. It resolves the device
+(``auto`` -> CUDA when available) and the checkpoint, then calls the model package's
+``build_policy(preset, *, suite, checkpoint, ivra, device)`` with a resolved
+``hub.Checkpoint`` and ``torch.device``.
 """
 
 from __future__ import annotations
@@ -15,13 +17,34 @@ from typing import TYPE_CHECKING
 
 from libero_ivra.errors import UserError
 from libero_ivra.options import ExecutionOptions
+from libero_ivra.policies import hub
 from libero_ivra.policies.base import Policy
-from libero_ivra.presets import PLUMBING_KINDS
+from libero_ivra.presets import PLUMBING_KINDS, PolicyPreset, Suite
 
 if TYPE_CHECKING:
     from libero_ivra.spec import RunSpec
 
-MODEL_KINDS = ("openvla", "flower")
+#: The model kinds, each with the files its checkpoints need from the hub (no remote code, no
+#: pickles). Declared here, free of model code, so a checkpoint resolves before torch is imported.
+CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
+    "openvla": ("*.json", "*.safetensors", "tokenizer.model"),
+    "flower": ("model.safetensors", "config.yaml", "config.json", "florence2_config.json", "tokenizer.json"),
+}
+MODEL_KINDS = tuple(CHECKPOINT_FILES)
+
+
+def locate_checkpoint(preset: PolicyPreset, suite: Suite, checkpoint: str | None) -> hub.Checkpoint | None:
+    """The folder of the checkpoint a policy loads (``checkpoint``, else the preset's for ``suite``); None
+    for the plumbing policies, which load nothing. A hub id comes from the cache or is fetched."""
+    if preset.kind in PLUMBING_KINDS:
+        return None
+    if preset.kind not in CHECKPOINT_FILES:
+        raise UserError(f"model preset {preset.name!r} has unknown kind {preset.kind!r}")
+    source = checkpoint or preset.checkpoint_for(suite)
+    if not source:
+        raise UserError(f"there is no released {preset.name} checkpoint for {suite.checkpoint_suite}; "
+                        "pass --checkpoint")
+    return hub.resolve(source, CHECKPOINT_FILES[preset.kind])
 
 
 def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Policy:
@@ -31,16 +54,9 @@ def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Poli
         from libero_ivra.policies.plumbing import RandomPolicy, ZeroPolicy
 
         return (ZeroPolicy if preset.kind == "zero" else RandomPolicy)(preset.protocol)
-    if preset.kind not in MODEL_KINDS:
-        raise UserError(f"model preset {preset.name!r} has unknown kind {preset.kind!r}")
-    source = spec.checkpoint or preset.checkpoint_for(spec.suite)
-    if not source:
-        raise UserError(f"there is no released {preset.name} checkpoint for {spec.suite.checkpoint_suite}; "
-                        "pass --checkpoint")
-    from libero_ivra.policies import hub
+    checkpoint = locate_checkpoint(preset, spec.suite, spec.checkpoint)
     from libero_ivra.policies.device import resolve_device
 
     device = resolve_device((options or ExecutionOptions()).device)
     module = importlib.import_module(f"libero_ivra.policies.{preset.kind}")
-    checkpoint = hub.resolve(source, module.HUB_PATTERNS)
     return module.build_policy(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra, device=device)

@@ -24,7 +24,7 @@ from tokenizers import Tokenizer
 from tokenizers.processors import RobertaProcessing
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies import hub
+from libero_ivra.policies import CHECKPOINT_FILES, hub
 from libero_ivra.policies.device import resolve_device
 from libero_ivra.policies.flower import keymap
 from libero_ivra.policies.flower.config import PROMPT_MAX_TOKENS, FlowerConfig, flower_config, read_hydra_config
@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 
 WEIGHTS = "model.safetensors"
 CONFIG_NAMES = ("config.yaml", "config.json")
-HUB_PATTERNS = [WEIGHTS, *CONFIG_NAMES, "florence2_config.json", "tokenizer.json"]
+HUB_PATTERNS = CHECKPOINT_FILES["flower"]
 TOKENIZER_REPO = "microsoft/Florence-2-large"
 #: Buffers that are pure functions of the config; computed when a checkpoint lacks them.
 COMPUTED_BUFFERS = ("visual_temporal_embed.pos_idx_to_embed",)

@@ -22,7 +22,7 @@ from libero_ivra.policies.hub import Checkpoint
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
 from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER
-from libero_ivra.spec import FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN, resolve_flow_embedding_source
+from libero_ivra.spec import FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN
 
 
 def policy_prompt(instruction: str) -> str:
@@ -128,18 +128,18 @@ _MODEL_SETTINGS = ("sampling_steps", "chunk", "numerics", "flow_embedding_source
 
 
 def flow_table(source: str) -> Path | None:
-    """The base Florence-2 weights file for ``<Flow>`` (a located source), or None for the stand-in.
+    """The base Florence-2 weights file for ``<Flow>``, or None for the stand-in.
 
-    The spec resolves the preset's source once (``spec.resolve_flow_embedding_source``); a
-    source that is not yet located is resolved the same way here.
+    ``source`` is what the spec located (``spec.resolve_flow_embedding_source``) and hashed, so
+    it is looked up as is: a table that is no longer there is an error, never a silent stand-in
+    that the run's record would not name.
     """
-    resolved = resolve_flow_embedding_source(source)
-    if resolved == FLOW_EMBEDDING_STAND_IN:
+    if source == FLOW_EMBEDDING_STAND_IN:
         return None
     try:
-        return hub.locate_weights(resolved).path
+        return hub.locate_weights(source).path
     except hub.Unavailable as e:
-        raise UserError(f"<Flow> embedding source {resolved}: {e}") from None
+        raise UserError(f"<Flow> embedding source {source}: {e}") from None
 
 
 def build_policy(

@@ -21,14 +21,13 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies import hub
+from libero_ivra.policies import CHECKPOINT_FILES, hub
 from libero_ivra.policies.meta_init import assign_tensors, check_materialised, check_untied, parameters_on_meta
 from libero_ivra.policies.openvla.config import OpenVLAConfig
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.openvla.processing import empty_token_id, has_tokenizer, load_tokenizer
 
-#: What a checkpoint snapshot needs from the hub (no remote code, no pickles).
-HUB_PATTERNS = ["*.json", "*.safetensors", "tokenizer.model"]
+HUB_PATTERNS = CHECKPOINT_FILES["openvla"]
 _LAYERSCALE = re.compile(r"\.(ls[12])\.scale_factor$")
 _GAMMA = re.compile(r"\.(ls[12])\.gamma$")
 
