@@ -19,7 +19,22 @@ from rich.console import Console
 from libero_ivra.errors import Stopped, UserError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="LIBERO benchmark runner for IVRA on VLA policies.")
-console = Console()
+
+#: The line width of output that is not a terminal: enough for any table and line this tool prints.
+LOG_WIDTH = 10_000
+
+
+def _output_console() -> Console:
+    """The console of command output. A terminal keeps its width; anything else (a log, ``| tee``, cron
+    mail) gets lines as long as their content, so tables keep every column (rich would lay them out
+    at 80 and elide) and long lines stay whole."""
+    out = Console()
+    if not out.is_terminal:
+        out.width = LOG_WIDTH
+    return out
+
+
+console = _output_console()
 err_console = Console(stderr=True)
 
 

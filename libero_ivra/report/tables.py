@@ -58,27 +58,21 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}%"
 
 
-def _task_table(summary: dict[str, Any], instructions: dict[int, str] | None = None) -> Table:
+def _task_table(summary: dict[str, Any]) -> Table:
     numerics = f", {summary['numerics']} numerics" if summary["numerics"] else ""
     title = f"{summary['run']}  ({summary['policy']}{numerics})"
     table = Table(title=title, caption=summary["settings_text"])
     for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
                          ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
         table.add_column(col, justify=justify)
-    if instructions:
-        table.add_column("instruction")
     for t in summary["tasks"]:
         lo, hi = t["ci95"]
-        row = [t["suite"], str(t["task_id"]), f"{t['successes']}/{t['episodes']}", _pct(t["success_rate"]),
-               f"{100 * lo:.1f}-{100 * hi:.1f}", str(t["errors"]), f"{t['mean_steps']:.1f}"]
-        if instructions:
-            row.append(instructions.get(t["task_id"], ""))
-        table.add_row(*row)
+        table.add_row(t["suite"], str(t["task_id"]), f"{t['successes']}/{t['episodes']}", _pct(t["success_rate"]),
+                      f"{100 * lo:.1f}-{100 * hi:.1f}", str(t["errors"]), f"{t['mean_steps']:.1f}")
     for suite, s in summary["suites"].items():
         lo, hi = s["ci95"]
         table.add_row(f"[bold]{suite}[/]", "all", f"{s['successes']}/{s['episodes']}", _pct(s["success_rate"]),
-                      f"{100 * lo:.1f}-{100 * hi:.1f}", str(s["errors"]), f"{s['mean_steps']:.1f}",
-                      *([""] if instructions else []), end_section=True)
+                      f"{100 * lo:.1f}-{100 * hi:.1f}", str(s["errors"]), f"{s['mean_steps']:.1f}", end_section=True)
     return table
 
 
