@@ -136,6 +136,7 @@ class _Down(http.server.BaseHTTPRequestHandler):
 
 
 def test_the_first_failed_request_is_the_only_one(tmp_path, planted_flower_pair):
+    _Down.requests.clear()
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Down)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
