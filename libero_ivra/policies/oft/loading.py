@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies import hub
+from libero_ivra.policies import CHECKPOINT_FILES, hub
 from libero_ivra.policies.meta_init import assign_tensors, check_materialised
 from libero_ivra.policies.oft.modeling import OpenVLAOFT
 from libero_ivra.policies.prismatic.loading import build_on_meta, load_weights, read_config, read_json, weight_files
@@ -36,7 +36,7 @@ from libero_ivra.policies.prismatic.processing import PrismaticProcessor, empty_
 #: The heads shipped beside the weights: module attribute = the name their files carry.
 HEADS = ("action_head", "proprio_projector")
 #: What a checkpoint snapshot needs from the hub (no remote code); the heads are pickles, read weights-only.
-HUB_PATTERNS = ["*.json", "*.safetensors", "tokenizer.model", *(f"*{head}*checkpoint*" for head in HEADS)]
+HUB_PATTERNS = CHECKPOINT_FILES["oft"]
 STATISTICS = "dataset_statistics.json"
 PREPROCESSOR = "preprocessor_config.json"
 _DDP_PREFIX = "module."

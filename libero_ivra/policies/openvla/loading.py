@@ -12,15 +12,14 @@ from pathlib import Path
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies import hub
+from libero_ivra.policies import CHECKPOINT_FILES, hub
 from libero_ivra.policies.meta_init import check_materialised
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.prismatic.config import OpenVLAConfig
 from libero_ivra.policies.prismatic.loading import build_on_meta, load_weights, read_config, read_json, weight_files
 from libero_ivra.policies.prismatic.processing import empty_token_id, has_tokenizer, load_tokenizer
 
-#: What a checkpoint snapshot needs from the hub (no remote code, no pickles).
-HUB_PATTERNS = ["*.json", "*.safetensors", "tokenizer.model"]
+HUB_PATTERNS = CHECKPOINT_FILES["openvla"]
 
 
 def resolve_checkpoint(path_or_id: str | Path) -> tuple[Path, bool]:
