@@ -1,5 +1,13 @@
 """Errors a user can fix: the CLI prints them as one line and exits with status 2."""
 
+#: Longest value a message repeats in full; longer ones are cut (a 5,000-character name says nothing more).
+SHOWN_CHARS = 80
+
+
+def shorten(value: str, limit: int = SHOWN_CHARS) -> str:
+    """``value`` as a message shows it: cut to ``limit`` characters, marking the cut."""
+    return value if len(value) <= limit else f"{value[:limit - 3]}..."
+
 
 class UserError(Exception):
     """Bad input or missing resources: reported as one line, exit code 2, no traceback."""
@@ -9,10 +17,11 @@ class Stopped(BaseException):
     """SIGINT (Ctrl-C) or SIGTERM: the command stops, exit status 128 + the signal number.
 
     A BaseException, like KeyboardInterrupt, so that no ``except Exception`` on the way takes it
-    for an episode's failure. ``stored`` says what the interrupted run left in its store.
+    for an episode's failure. ``stored`` says what the interrupted command left in its store.
     """
 
-    def __init__(self, signum: int, stored: str = "") -> None:
+    def __init__(self, signum: int, stored: str = "", runs: tuple[str, ...] = ()) -> None:
         super().__init__(signum, stored)
         self.signum = signum
         self.stored = stored
+        self.runs = runs  # the runs the stopped work was writing

@@ -20,9 +20,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import UserError, shorten
 from libero_ivra.policies.hub import Unavailable, is_hub_id, locate_weights
-from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
+from libero_ivra.presets import MAX_STEPS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,8 @@ class RunSpec:
             )
         if self.max_steps <= 0:
             raise UserError(f"max steps must be positive, got {self.max_steps}")
+        if self.max_steps > MAX_STEPS:
+            raise UserError(f"max steps must be at most {MAX_STEPS} (the longest LIBERO limit is 520), got {self.max_steps}")
 
     def policy_config(self) -> dict[str, Any]:
         return {
@@ -204,10 +206,13 @@ def resolve_checkpoint(value: str | None) -> str | None:
     if value is None or value.strip() == "":
         return None
     path = Path(value).expanduser()
-    if path.exists():
-        return str(path.resolve())
+    try:
+        if path.exists():
+            return str(path.resolve())
+    except OSError as e:  # e.g. a name longer than the file system allows
+        raise UserError(f"checkpoint {shorten(value)!r} is no usable path: {e.strerror}") from None
     if not is_hub_id(value):
-        raise UserError(f"checkpoint path not found: {value}")
+        raise UserError(f"checkpoint path not found: {shorten(value)}")
     return value
 
 
@@ -218,13 +223,20 @@ def resolve_flow_embedding_source(value: str) -> str:
     actually used. A source that cannot be had falls back to the stand-in; a local path that
     exists but holds no weights is an error.
     """
-    if value in ("", FLOW_EMBEDDING_STAND_IN):
+    if value == FLOW_EMBEDDING_STAND_IN:
         return FLOW_EMBEDDING_STAND_IN
+    if not value.strip():
+        raise UserError(f"the <Flow> embedding source must name base Florence-2 weights (a folder, a file or a hub id) "
+                        f"or be {FLOW_EMBEDDING_STAND_IN!r}, got {value!r}")
     try:
         return locate_weights(value).identity
     except Unavailable as e:
         log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
         return FLOW_EMBEDDING_STAND_IN
+    except (OSError, ValueError) as e:  # a name too long for a path, or no valid hub id (huggingface_hub's check)
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e).splitlines()[0]
+        raise UserError(f"the <Flow> embedding source {shorten(value)!r} is neither a file, a folder nor a hub id "
+                        f"(owner/name): {shorten(reason, 120)}") from None
 
 
 def _model_settings(preset: PolicyPreset, flow_embedding_source: str | None) -> PolicyPreset:
@@ -263,10 +275,12 @@ def build_spec(
     setting, so it is in the policy hash); plumbing policies have no numerics and ignore it.
     """
     from libero_ivra.sim.benchmarks import check_suite
+    from libero_ivra.sim.layouts import check_layout_stream
 
     suite_p = load_suite(suite)
     check_suite(suite_p)
     preset = _model_settings(load_policy_preset(model), flow_embedding_source)
+    check_layout_stream(preset.protocol, suite_p.benchmark, suite_p.n_tasks)
     if numerics is not None:
         preset = preset.with_numerics(numerics)
     overrides = {

@@ -211,6 +211,8 @@ def _critical_count(d: int, alpha: float, two_sided: bool) -> int:
 
 
 def _check_rates(discordance: float, effect: float, alpha: float) -> None:
+    if not math.isfinite(effect):
+        raise UserError(f"the effect must be a finite number of points, got {100 * effect:g}")
     if not 0.0 < discordance <= 1.0:
         raise UserError(f"the discordance rate must lie in (0, 1], got {discordance}")
     if not 0.0 < alpha < 1.0:

@@ -8,17 +8,21 @@ reports and the simulator workers read these objects without paying for it.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import UserError, shorten
 
 
 POSITIONS = ("P0", "P1", "P2", "P3", "P4", "output")
+#: Cameras every LIBERO scene defines (its arenas add ``agentview`` and ``galleryview``, the Panda
+#: robot ``robot0_eye_in_hand`` and ``robot0_robotview``); other views exist in some scenes only.
+CAMERAS = ("agentview", "galleryview", "robot0_eye_in_hand", "robot0_robotview")
 LAYOUTS = ("reference", "first")  # see libero_ivra/sim/layouts.py
 REFERENCE_LOOPS = ("openvla", "flower")
 SIMULATORS = ("robosuite-1.4.1", "robosuite-1.4.0")  # see libero_ivra/sim/simulator.py
@@ -29,6 +33,14 @@ RECORDED_BEFORE_SETTINGS = {"layouts": "first", "reference_loop": "openvla", "si
 #: i.e. each view's pooled token included and the spans shifted; only FLOWER has that layout).
 SPANS = ("patches", "released")
 
+#: Bounds of the protocol values, so that a value no run can use is refused when the spec is built
+#: rather than inside every simulator worker. The reference protocols render 224-256 px, settle for
+#: 5-10 steps and stop after at most 520 policy steps; seeds are NumPy's (``np.random.seed``).
+MAX_IMAGE_SIZE = 1024
+MAX_WAIT_STEPS = 1000
+MAX_STEPS = 10_000
+MAX_SEED = 2**32 - 1
+
 #: Built-in policies that load no model (tests, benchmarks); model settings do not apply to them.
 PLUMBING_KINDS = ("zero", "random")
 #: Numerics modes of a model policy (``[model] numerics``): ``strict`` decodes every sample in a
@@ -37,6 +49,13 @@ PLUMBING_KINDS = ("zero", "random")
 #: padded forward.
 NUMERICS_MODES = ("strict", "fast")
 DEFAULT_NUMERICS = "strict"
+
+
+def check_range(value: int, low: int, high: int, what: str) -> int:
+    """``value`` if it is an integer in ``[low, high]``, else a ValueError naming ``what``."""
+    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+        raise ValueError(f"{what} must be an integer from {low} to {high}, got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -203,18 +222,33 @@ def _read_toml(source: Any, what: str) -> dict[str, Any]:
         return tomllib.loads(source.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"{what} {source} is not valid TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{what} {source} is not a UTF-8 text file") from None
+    except OSError as e:
+        raise UserError(f"cannot read {what} {source}: {e.strerror}") from None
 
 
 def _resolve(name_or_path: str, kind: str, what: str) -> tuple[str, dict[str, Any]]:
     path = Path(name_or_path)
-    if name_or_path.endswith(".toml") or path.is_file():
-        if not path.is_file():
-            raise UserError(f"{what} file not found: {name_or_path}")
+    try:
+        is_file = path.is_file()
+    except OSError as e:  # e.g. a name longer than the file system allows
+        raise UserError(f"{what} {shorten(name_or_path)!r} is neither a known {what} nor a file: {e.strerror}") from None
+    if name_or_path.endswith(".toml") or is_file:
+        if not is_file:
+            raise UserError(f"{what} file not found: {shorten(name_or_path)}")
         return path.stem, _read_toml(path, what)
     files = _package_files(kind)
     if name_or_path not in files:
-        raise UserError(f"unknown {what} {name_or_path!r}; known: {', '.join(sorted(files, key=_natural))}")
+        raise UserError(f"unknown {what} {shorten(name_or_path)!r}; known: {', '.join(sorted(files, key=_natural))}")
     return name_or_path, _read_toml(files[name_or_path], what)
+
+
+def _check_keys(d: dict[str, Any], known: Any, what: str) -> None:
+    """Refuse keys a table does not define (a misspelt key would otherwise be ignored silently)."""
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+        raise UserError(f"{what}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
 
 
 STANDARD_SUITES = ("spatial", "object", "goal", "long", "90")
@@ -234,18 +268,16 @@ def policy_names() -> list[str]:
     return sorted(_package_files("policies"))
 
 
-#: A name that becomes part of file paths (run names, video folders): letters, digits, ``_ . + -``.
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
-
-#: Cameras every LIBERO scene defines (its arenas add ``agentview`` and ``galleryview``, the Panda
-#: robot ``robot0_eye_in_hand`` and ``robot0_robotview``); other views exist in some scenes only.
-CAMERAS = ("agentview", "galleryview", "robot0_eye_in_hand", "robot0_robotview")
+#: A name that becomes part of file paths (run names, video folders): letters, digits, ``_ . + -``,
+#: short enough that a run name built from a suite and a model name fits a file name.
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
 
 
 def check_name(value: Any, what: str) -> str:
-    """A name safe to use in a path component (no separators, no ``..``), else a UserError."""
+    """A name safe to use in a path component (no separators, no ``..``, at most 64 characters), else a UserError."""
     if not isinstance(value, str) or not _NAME.fullmatch(value) or ".." in value:
-        raise UserError(f"{what} must be letters, digits and _ . + - (no path separators), got {value!r}")
+        shown = shorten(value) if isinstance(value, str) else value
+        raise UserError(f"{what} must be letters, digits and _ . + - (at most 64, no path separators), got {shown!r}")
     return value
 
 
@@ -265,17 +297,27 @@ def _typed(d: dict[str, Any], key: str, kind: type, what: str, default: Any = No
     return v
 
 
+SUITE_KEYS = ("name", "benchmark", "n_tasks", "max_steps", "trials", "base")
+
+
 def load_suite(name_or_path: str) -> Suite:
     """A suite protocol with its fields type-checked (the benchmark itself is checked by ``check_suite``)."""
     name, d = _resolve(name_or_path, "suites", "suite")
-    what = f"suite {name_or_path!r}"
+    what = f"suite {shorten(name_or_path)!r}"
+    _check_keys(d, SUITE_KEYS, what)
+    max_steps = _typed(d, "max_steps", int, what, minimum=1)
+    try:
+        check_range(max_steps, 1, MAX_STEPS, "max_steps")
+    except ValueError as e:
+        raise UserError(f"{what}: {e}") from None
+    base = _typed(d, "base", str, what, default="")
     return Suite(
         name=check_name(_typed(d, "name", str, what, default=name), f"{what}: 'name'"),
         benchmark=check_name(_typed(d, "benchmark", str, what), f"{what}: 'benchmark'"),
         n_tasks=_typed(d, "n_tasks", int, what, minimum=1),
-        max_steps=_typed(d, "max_steps", int, what, minimum=1),
+        max_steps=max_steps,
         trials=_typed(d, "trials", int, what, default=50, minimum=1),
-        base=_typed(d, "base", str, what, default=""),
+        base=check_name(base, f"{what}: 'base'") if base else "",
     )
 
 
@@ -290,25 +332,31 @@ def benchmark_name(suite_or_benchmark: str) -> str:
     return suite_or_benchmark
 
 
+PRESET_KEYS = ("name", "kind", "protocol", "checkpoints", "ivra", "model")
+
+
 def _protocol(p: dict[str, Any], what: str) -> Protocol:
-    """A preset's ``[protocol]`` table, every field type-checked."""
+    """A preset's ``[protocol]`` table, every field type-checked (and its values by ``Protocol``)."""
+    _check_keys(p, [f.name for f in fields(Protocol)], f"{what}: [protocol]")
     cameras = _typed(p, "cameras", list, what)
-    unknown = [c for c in cameras if c not in CAMERAS]
-    if not cameras or unknown:
-        raise UserError(f"{what}: cameras must be a non-empty list of {', '.join(CAMERAS)}, got {cameras!r}")
+    if not cameras or any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
+        raise UserError(f"{what}: cameras must be a non-empty list of {', '.join(CAMERAS)}, each at most once, "
+                        f"got {cameras!r}")
     wait_action = _typed(p, "wait_action", list, what)
-    if len(wait_action) != 7 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in wait_action):
-        raise UserError(f"{what}: wait_action must have 7 values")
+    if len(wait_action) != 7 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                                        for x in wait_action):
+        raise UserError(f"{what}: wait_action must be 7 finite numbers, got {wait_action!r}")
     max_steps = p.get("max_steps")
     try:
         return Protocol(
-            image_size=_typed(p, "image_size", int, what, minimum=1),
+            image_size=check_range(_typed(p, "image_size", int, what, minimum=1), 1, MAX_IMAGE_SIZE, "image_size"),
             cameras=tuple(cameras),
             rotate_180=_typed(p, "rotate_180", bool, what),
-            wait_steps=_typed(p, "wait_steps", int, what, minimum=0),
+            wait_steps=check_range(_typed(p, "wait_steps", int, what, minimum=0), 0, MAX_WAIT_STEPS, "wait_steps"),
             wait_action=tuple(float(x) for x in wait_action),
-            max_steps=None if max_steps is None else _typed(p, "max_steps", int, what, minimum=1),
-            env_seed=_typed(p, "env_seed", int, what, default=0),
+            max_steps=None if max_steps is None else check_range(_typed(p, "max_steps", int, what, minimum=1),
+                                                                 1, MAX_STEPS, "max_steps"),
+            env_seed=check_range(_typed(p, "env_seed", int, what, default=0), 0, MAX_SEED, "env_seed"),
             layouts=_typed(p, "layouts", str, what, default="reference"),
             reference_loop=_typed(p, "reference_loop", str, what, default="openvla"),
             simulator=_typed(p, "simulator", str, what, default="robosuite-1.4.0"),
@@ -319,8 +367,12 @@ def _protocol(p: dict[str, Any], what: str) -> Protocol:
 
 def load_policy_preset(name_or_path: str) -> PolicyPreset:
     name, d = _resolve(name_or_path, "policies", "model")
-    what = f"model preset {name_or_path!r}"
+    what = f"model preset {shorten(name_or_path)!r}"
+    _check_keys(d, PRESET_KEYS, what)
     protocol = _protocol(_typed(d, "protocol", dict, what), what)
+    checkpoints = dict(_typed(d, "checkpoints", dict, what, default={}))
+    if not all(isinstance(v, str) and v for v in checkpoints.values()):
+        raise UserError(f"{what}: [checkpoints] maps benchmark names to checkpoint folders or hub ids")
     try:
         kind = _typed(d, "kind", str, what, default=name)
         model = dict(_typed(d, "model", dict, what, default={}))
@@ -331,7 +383,7 @@ def load_policy_preset(name_or_path: str) -> PolicyPreset:
             name=check_name(_typed(d, "name", str, what, default=name), f"{what}: 'name'"),
             kind=kind,
             protocol=protocol,
-            checkpoints=dict(_typed(d, "checkpoints", dict, what, default={})),
+            checkpoints=checkpoints,
             ivra=IVRAConfig.from_dict(_typed(d, "ivra", dict, what, default={})),
             model=model,
         )

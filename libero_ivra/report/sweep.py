@@ -112,6 +112,8 @@ class Sweep:
 
 def sweep(store: Store, suites: list[tuple[str, list[str]]], alpha: float = ALPHA) -> Sweep:
     """Pair every cell run with its suite's baseline run (``(baseline, [cells])`` per suite)."""
+    if not 0.0 < alpha < 1.0:  # also refuses nan
+        raise UserError(f"the significance level alpha must lie strictly between 0 and 1, got {alpha}")
     if not suites or not all(cells for _, cells in suites):
         raise UserError("a sweep needs a baseline and at least one grid point per suite")
     out = []

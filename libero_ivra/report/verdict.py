@@ -32,8 +32,8 @@ class Thresholds:
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:
             raise UserError(f"alpha must lie strictly between 0 and 1, got {self.alpha}")
-        if self.min_effect < 0:
-            raise UserError(f"the minimum effect must not be negative, got {self.min_effect}")
+        if not 0 <= self.min_effect <= 100:  # also refuses nan: "at least nan points" judges nothing
+            raise UserError(f"the minimum effect must be from 0 to 100 percentage points, got {self.min_effect}")
 
     def describe(self) -> str:
         return (f"one-sided exact McNemar test at alpha = {self.alpha:g} on the paired episodes, "

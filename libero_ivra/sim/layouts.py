@@ -81,14 +81,40 @@ def flower_stream_file(benchmark: str):
     return resources.files("libero_ivra.sim").joinpath("layout_streams", f"flower_{benchmark}.npz")
 
 
-def _flower_task_state(benchmark: str, task_id: int) -> tuple:
+_STREAM_FIELDS = ("keys", "pos", "has_gauss", "cached_gaussian")
+
+
+def _flower_stream_states(benchmark: str, n_tasks: int | None = None) -> dict[str, np.ndarray]:
+    """The shipped per-task RNG states of ``benchmark``, checked whole; a missing or damaged file is a UserError."""
     path = flower_stream_file(benchmark)
+    make = f"'python benchmarks/make_layout_streams.py {benchmark}'"
     if not path.is_file():
-        raise UserError(f"no FLOWER layout stream for {benchmark}: make it with "
-                        f"'python benchmarks/make_layout_streams.py {benchmark}', or use a preset with layouts = \"first\"")
-    with path.open("rb") as f, np.load(f) as d:
-        return ("MT19937", d["keys"][task_id].copy(), int(d["pos"][task_id]), int(d["has_gauss"][task_id]),
-                float(d["cached_gaussian"][task_id]))
+        raise UserError(f"no FLOWER layout stream for {benchmark}: make it with {make}, "
+                        "or use a preset with layouts = \"first\"")
+    try:
+        with path.open("rb") as f, np.load(f) as d:
+            states = {k: d[k] for k in _STREAM_FIELDS}
+        tasks = len(states["keys"])
+        if states["keys"].shape != (tasks, 624) or any(states[k].shape != (tasks,) for k in _STREAM_FIELDS[1:]):
+            raise ValueError("inconsistent array shapes")
+        if n_tasks is not None and tasks < n_tasks:
+            raise ValueError(f"{tasks} task states for {n_tasks} tasks")
+    except Exception as e:  # noqa: BLE001 - a truncated zip, missing arrays, wrong shapes: the same fix
+        raise UserError(f"the FLOWER layout stream {path.name} is damaged ({type(e).__name__}: {e}); "
+                        f"reinstall libero-ivra or make it again with {make}") from None
+    return states
+
+
+def check_layout_stream(protocol, benchmark: str, n_tasks: int) -> None:
+    """Refuse, before anything runs, reference layouts whose shipped stream is missing or damaged."""
+    if protocol.layouts == "reference" and protocol.reference_loop == "flower":
+        _flower_stream_states(benchmark, n_tasks)
+
+
+def _flower_task_state(benchmark: str, task_id: int) -> tuple:
+    d = _flower_stream_states(benchmark)
+    return ("MT19937", d["keys"][task_id].copy(), int(d["pos"][task_id]), int(d["has_gauss"][task_id]),
+            float(d["cached_gaussian"][task_id]))
 
 
 def place_rng(env, protocol, benchmark: str, task_id: int, trial: int) -> None:
