@@ -10,9 +10,14 @@ Tables:
 
 One process writes a store at a time: a writer holds ``results.sqlite.lock`` (an ``flock``
 that the kernel releases when the process ends, however it ends; the file names the holder).
-A new store is built under a temporary name and linked into place, so no reader ever sees a
-half-created one. SQLite failures are told apart: a full disk, a read-only file and a corrupt
-file each get their own one-line message.
+A new store is built under a temporary name (in rollback-journal mode, so that every byte of it
+is in the one file when its transaction commits) and linked into place, so no reader ever sees a
+half-created one; a creation that fails, a full disk included, leaves nothing behind. SQLite
+failures are told apart: a full disk, a read-only file, an empty file and a corrupt file each
+get their own one-line message.
+
+An episode stored with an error is not done: resuming runs it again, and the new attempt takes
+its place. An episode stored without an error is never overwritten.
 
 The store never sees torch.
 """
@@ -30,7 +35,7 @@ import sqlite3
 import time
 import uuid
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -178,24 +183,31 @@ def store_error(path: Path, exc: BaseException) -> UserError:
 
 
 @contextmanager
-def writer_lock(path: Path, wait: bool = False) -> Iterator[None]:
+def writer_lock(path: Path, wait: bool = False, on_wait: Callable[[str], None] | None = None) -> Iterator[None]:
     """Hold the store's writer lock; another holder is a UserError naming it (or, with ``wait``, awaited).
 
-    The holder removes the lock file before it lets go, so a folder is left as it was found; a
-    process that locked a file already removed tries again on the new one.
+    ``on_wait`` hears, once, whom a waiting writer waits for. The holder removes the lock file
+    before it lets go, so a folder is left as it was found; a process that locked a file already
+    removed tries again on the new one.
     """
     lock = path.with_name(path.name + ".lock")
+    told = False
     while True:
         try:
             fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as e:
             raise store_error(lock, e) from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
-        except BlockingIOError:
-            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-            os.close(fd)
-            raise UserError(f"{path} is being written by {holder}; wait for it to finish, or pass --wait") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+                if not wait:
+                    raise UserError(f"{path} is being written by {holder}; wait for it to finish, or pass --wait") from None
+                if on_wait and not told:
+                    on_wait(f"waiting for {holder} to finish writing {path}")
+                    told = True
+                fcntl.flock(fd, fcntl.LOCK_EX)
         except BaseException:
             os.close(fd)
             raise
@@ -218,12 +230,18 @@ def writer_lock(path: Path, wait: bool = False) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
+def _remove_with_journals(path: Path) -> None:
+    for name in (path.name, f"{path.name}-journal", f"{path.name}-wal", f"{path.name}-shm"):
+        path.with_name(name).unlink(missing_ok=True)
+
+
 class Store:
     """A libero-ivra results database. Open with :meth:`open` (validates) or :meth:`create`."""
 
-    def __init__(self, conn: sqlite3.Connection, path: Path) -> None:
+    def __init__(self, conn: sqlite3.Connection, path: Path, created: bool = False) -> None:
         self._conn = conn
         self.path = path
+        self._created = created  # this handle made the file (see discard)
 
     @classmethod
     def open(cls, path: str | Path, create: bool = False) -> "Store":
@@ -233,21 +251,34 @@ class Store:
         damaged page, is refused with a UserError and left untouched.
         """
         path = Path(path)
+        created = False
         if not path.exists():
             if not create:
                 raise UserError(f"no results store at {path}")
-            cls._initialise(path)
-        cls._check_foreign(path)
+            created = cls._initialise(path)
         try:
-            conn = sqlite3.connect(path, timeout=30.0)
-            conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA foreign_keys=ON")
-        except sqlite3.DatabaseError as e:
-            raise store_error(path, e) from None
-        return cls(conn, path)
+            cls._check_foreign(path)
+            try:
+                conn = sqlite3.connect(path, timeout=30.0)
+                conn.execute("PRAGMA journal_mode=WAL")
+                conn.execute("PRAGMA foreign_keys=ON")
+            except sqlite3.DatabaseError as e:
+                raise store_error(path, e) from None
+        except BaseException:
+            if created:  # nobody has used the store this call linked into place: leave nothing behind
+                _remove_with_journals(path)
+            raise
+        return cls(conn, path, created)
 
     @staticmethod
     def _check_foreign(path: Path) -> None:
+        try:
+            empty = path.stat().st_size == 0
+        except OSError as e:
+            raise store_error(path, e) from None
+        if empty:
+            raise UserError(f"{path} is an empty file (as `sqlite3 {path.name}` leaves one), not a libero-ivra "
+                            "results store; remove it or choose another --out")
         try:
             conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
             try:
@@ -269,17 +300,18 @@ class Store:
             raise UserError(f"{path} has store schema version {version and version[0]}, expected {SCHEMA_VERSION}")
 
     @staticmethod
-    def _initialise(path: Path) -> None:
+    def _initialise(path: Path) -> bool:
         """Build a new store under a temporary name, then link it into place (never replacing one).
 
-        A concurrent creator that links first wins and its store is used; a failure (a full disk)
-        leaves nothing behind.
+        The new file is written in rollback-journal mode: its commit fails loudly when the disk is
+        full, where closing a WAL database would checkpoint into a full disk and lose the schema
+        silently. A concurrent creator that links first wins and its store is used (False is
+        returned); a failure leaves nothing behind.
         """
         tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
         try:
             conn = sqlite3.connect(tmp)
             try:
-                conn.execute("PRAGMA journal_mode=WAL")
                 with conn:
                     conn.executescript(_DDL)
                     conn.executemany(
@@ -290,16 +322,27 @@ class Store:
                 conn.close()
             try:
                 os.link(tmp, path)
+                return True
             except FileExistsError:
-                pass
+                return False
         except (sqlite3.Error, OSError) as e:
             raise store_error(path, e) from None
         finally:
-            for leftover in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
-                leftover.unlink(missing_ok=True)
+            _remove_with_journals(tmp)
 
     def close(self) -> None:
         self._conn.close()
+
+    def discard(self) -> None:
+        """Close, and remove the file when this handle created it and it holds no run (a run that
+        stopped before its first episode, or whose first commit failed, leaves no store behind)."""
+        try:
+            empty = self._created and self._conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 0
+        except sqlite3.Error:
+            empty = self._created
+        self.close()
+        if empty:
+            _remove_with_journals(self.path)
 
     def __enter__(self) -> "Store":
         return self
@@ -310,7 +353,9 @@ class Store:
     # -- runs ---------------------------------------------------------------------------------
 
     def create_run(self, run: str, spec: dict[str, Any], spec_hash: str, policy_hash: str, protocol_hash: str,
-                   fingerprint: dict[str, Any]) -> None:
+                   fingerprint: dict[str, Any], first: EpisodeRecord | None = None) -> None:
+        """Add a run; with ``first``, together with its first episode (one transaction: a run row
+        never exists without an episode when the first commit fails)."""
         with self._conn:
             self._conn.execute(
                 "INSERT INTO runs (run, spec, spec_hash, policy_hash, protocol_hash, fingerprint, started_at)"
@@ -318,6 +363,8 @@ class Store:
                 (run, json.dumps(spec, sort_keys=True), spec_hash, policy_hash, protocol_hash,
                  json.dumps(fingerprint, sort_keys=True), time.time()),
             )
+            if first is not None:
+                self._insert_episode(run, first)
 
     def latest_run(self, spec_hash: str) -> str | None:
         row = self._conn.execute(
@@ -352,19 +399,33 @@ class Store:
     # -- episodes -----------------------------------------------------------------------------
 
     def finished_keys(self, run: str) -> set[EpisodeKey]:
+        """Every stored episode of ``run``, error episodes included."""
         rows = self._conn.execute("SELECT suite, task_id, trial FROM episodes WHERE run=?", (run,))
         return {EpisodeKey(s, t, i) for s, t, i in rows}
 
+    def done_keys(self, run: str) -> set[EpisodeKey]:
+        """The episodes of ``run`` stored without an error: those a resumed run skips."""
+        rows = self._conn.execute("SELECT suite, task_id, trial FROM episodes WHERE run=? AND error IS NULL", (run,))
+        return {EpisodeKey(s, t, i) for s, t, i in rows}
+
     def add_episode(self, run: str, rec: EpisodeRecord) -> None:
-        """Commit one finished episode. A key already stored for this run is an error, never overwritten."""
+        """Commit one finished episode, in place of a stored error of the same key.
+
+        A key already stored for this run without an error is an IntegrityError, never overwritten.
+        """
         with self._conn:
-            self._conn.execute(
-                "INSERT INTO episodes (run, suite, task_id, trial, success, steps, wall_s, error, seed, actions,"
-                " action_digest, first_frame_hash, video_path, finished_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                (run, rec.key.suite, rec.key.task_id, rec.key.trial, int(rec.success), rec.steps, rec.wall_s,
-                 rec.error, rec.seed, encode_actions(rec.actions), rec.digest, rec.first_frame_hash,
-                 rec.video_path, time.time()),
-            )
+            self._insert_episode(run, rec)
+
+    def _insert_episode(self, run: str, rec: EpisodeRecord) -> None:
+        self._conn.execute("DELETE FROM episodes WHERE run=? AND suite=? AND task_id=? AND trial=? AND error IS NOT NULL",
+                           (run, rec.key.suite, rec.key.task_id, rec.key.trial))
+        self._conn.execute(
+            "INSERT INTO episodes (run, suite, task_id, trial, success, steps, wall_s, error, seed, actions,"
+            " action_digest, first_frame_hash, video_path, finished_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+            (run, rec.key.suite, rec.key.task_id, rec.key.trial, int(rec.success), rec.steps, rec.wall_s,
+             rec.error, rec.seed, encode_actions(rec.actions), rec.digest, rec.first_frame_hash,
+             rec.video_path, time.time()),
+        )
 
     def episodes(self, run: str) -> list[EpisodeRow]:
         rows = self._conn.execute(
@@ -383,3 +444,35 @@ class Store:
             raise UserError(f"run {run!r} has no episode {key.suite} task {key.task_id} trial {key.trial}")
         return decode_actions(row[0])
 
+
+
+def stored_counts(path: Path, runs: list[str]) -> dict[str, int] | None:
+    """How many episodes each of ``runs`` holds in the store at ``path`` (read-only; None when it cannot be read)."""
+    if not runs or not path.exists():
+        return {r: 0 for r in runs}
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
+        try:
+            marks = ",".join("?" * len(runs))
+            counts = dict(conn.execute(f"SELECT run, COUNT(*) FROM episodes WHERE run IN ({marks}) GROUP BY run", runs))
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return None
+    return {r: counts.get(r, 0) for r in runs}
+
+
+def stored_text(path: Path, runs: list[str]) -> str:
+    """What ``runs`` hold, for the line a stopped command prints: ``3 episodes of run R``, ``""`` when nothing."""
+    counts = stored_counts(path, runs)
+    if counts is None:
+        return "the episodes committed before" + (f" of run {runs[0]}" if len(runs) == 1 else "")
+    held = [(r, n) for r, n in counts.items() if n]
+    if not held:
+        return ""
+    if len(held) == 1:
+        (run, n), = held
+        return f"{n} episode{'s' if n != 1 else ''} of run {run}"
+    total = sum(n for _, n in held)
+    names = [r for r, _ in held]
+    return f"{total} episodes of runs {', '.join(names[:-1])} and {names[-1]}"
