@@ -8,7 +8,10 @@ unless the pool renders every step (the slower path, kept to show that results a
 
 A result with ``lost`` set means the process serving the slot died (segfault, driver abort,
 out-of-memory kill): the episode itself is not at fault and may be run again from its start.
-An ``error`` without ``lost`` is the episode's own failure and is stored as such.
+A start result with ``setup`` set means the slot could not be set up at all (the task's env did
+not build, or the protocol asked for something the simulator cannot give, a ``UserError``): that
+failure would hit every episode, so it stops the run instead of being stored. Any other
+``error`` is the episode's own failure and is stored as such.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from libero_ivra.errors import UserError
 from libero_ivra.presets import Protocol
 from libero_ivra.sim.libero_env import Frames, LiberoTaskEnv, frame_digest
 from libero_ivra.spec import EpisodeKey
@@ -30,6 +34,7 @@ class StartResult:
     first_frame_hash: str | None
     error: str | None = None
     lost: bool = False
+    setup: bool = False  # the error is a set-up failure that every episode would meet
 
 
 @dataclass
@@ -38,6 +43,10 @@ class StepResult:
     done: bool
     error: str | None = None
     lost: bool = False
+
+
+class SetupFailure(UserError):
+    """A slot could not be set up (see ``StartResult.setup``): the run stops with this one line."""
 
 
 def describe(exc: BaseException) -> str:
@@ -70,6 +79,10 @@ class EnvSlot:
         """
         try:
             env = self._env_for(key)
+        except Exception as e:  # noqa: BLE001 - the task's env does not build: a set-up failure
+            self.close()
+            return StartResult(None, "", None, describe(e), setup=True)
+        try:
             frames = env.start(key.trial)
             first = frame_digest(frames)
             # Settle phase: the protocol's wait action; ``done`` is not checked (run_libero_eval.py).
@@ -77,6 +90,9 @@ class EnvSlot:
             for i in range(self.protocol.wait_steps):
                 frames, _ = env.step(np.asarray(self.protocol.wait_action), self._renders(observe and i == last))
             return StartResult(frames if observe or self.render_every_step else None, env.instruction, first)
+        except UserError as e:  # e.g. a layout stream that cannot be read: no episode could start
+            self.close()
+            return StartResult(None, "", None, str(e), setup=True)
         except Exception as e:  # noqa: BLE001 - stored with the episode, the run goes on
             self.close()
             return StartResult(None, "", None, describe(e))

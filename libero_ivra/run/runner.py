@@ -1,17 +1,21 @@
 """A run from spec to stored episodes: validate, resume, build the policy, evaluate, commit.
 
-Nothing is written before the inputs are known to be good: the layout, the output folder, an
-existing store, the Ray cluster, EGL (probed inside the simulator workers) and the policy
-(checkpoint) are all checked first.
+Nothing is written before the inputs are known to be good: the layout, the worker deadline, the
+output folder, an existing store, the Ray cluster, EGL (probed inside the simulator workers) and
+the policy (checkpoint) are all checked first. A new run's row is created with its first
+episode, and a new store that no run was written to is removed again, so a run that stops before
+its first episode leaves nothing behind.
 
 Locally the policy stays in this process and the simulators run in worker processes
 (``libero_ivra.run.workers``); with the Ray backend the episode keys are sharded over actors
 and this process only commits what they send back. Either way this process is the only
 writer of the store, and it holds the store's writer lock from planning to the end.
 
-A run that stops early (Ctrl-C, SIGTERM, a full disk, a store that cannot be written) keeps
-every episode committed so far, is not marked ended, and resumes on the next identical
-command; the message says how many episodes are stored.
+A run that stops early (Ctrl-C, SIGTERM, a full disk, a store that cannot be written, a
+simulator that cannot be set up) keeps every episode committed so far, is not marked ended, and
+resumes on the next identical command; the message says how many episodes are stored. Episodes
+stored with an error are run again by that command too; a run is marked ended once every one of
+its episodes is stored without an error.
 """
 
 from __future__ import annotations
@@ -29,11 +33,10 @@ from libero_ivra.fingerprint import environment_fingerprint, fingerprint_changes
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy
 from libero_ivra.run.scheduler import evaluate
-from libero_ivra.run.workers import ProcessPool, layout
+from libero_ivra.run.workers import ProcessPool, layout, step_deadline_s
 from libero_ivra.spec import EpisodeKey, RunSpec
-from libero_ivra.store import STORE_NAME, EpisodeRecord, Store, no_space, store_error, writer_lock
+from libero_ivra.store import STORE_NAME, EpisodeRecord, Store, no_space, store_error, stored_text, writer_lock
 from libero_ivra.video import VideoRecorder
-
 
 
 @dataclass(frozen=True)
@@ -71,7 +74,7 @@ def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
         return RunPlan(None, keys, len(keys))
     with Store.open(path) as store:
         run = store.latest_run(spec.spec_hash)
-        done = store.finished_keys(run) if run else set()
+        done = store.done_keys(run) if run else set()  # an error episode is run again
         recorded = store.get_run(run).fingerprint if run else None
     todo = [k for k in keys if k not in done]
     if run and todo:
@@ -99,47 +102,55 @@ def execute(
     *,
     fresh: bool = False,
     wait: bool = False,
+    on_wait: Callable[[str], None] | None = None,
     on_start: Callable[[str, RunPlan], None] | None = None,
     on_episode: Callable[[EpisodeRecord], None] | None = None,
 ) -> tuple[str, RunPlan]:
-    """Run the episodes of ``spec`` that ``out/results.sqlite`` does not hold yet.
+    """Run the episodes of ``spec`` that ``out/results.sqlite`` does not hold yet (or holds as errors).
 
     ``options`` decide how (device, simulator processes, env slots per policy call, backend,
     video, rendering every step), never what: the episodes are the same under any of them. Another
-    process writing the same store is a UserError naming it, or with ``wait`` is waited for.
+    process writing the same store is a UserError naming it, or with ``wait`` is waited for
+    (``on_wait`` hears whom for). An interrupt raises ``Stopped`` saying what the run has stored.
     """
     options = options or ExecutionOptions()
+    step_deadline_s()  # a bad $LIBERO_IVRA_WORKER_TIMEOUT_S is refused before anything starts
     check_out_dir(out)
-    with writer_lock(out / STORE_NAME, wait=wait):
-        return _execute(spec, out, options, fresh, on_start, on_episode)
+    with writer_lock(out / STORE_NAME, wait=wait, on_wait=on_wait):
+        todo = plan(spec, out, fresh)
+        run = todo.run or new_run_name(spec)
+        if not todo.todo:
+            if on_start:
+                on_start(run, todo)
+            return run, todo
+        try:
+            _execute(spec, out, options, run, todo, on_start, on_episode)
+        except (KeyboardInterrupt, Stopped) as e:
+            signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
+            held = stored_text(out / STORE_NAME, [run])
+            raise Stopped(signum, f"{held} stored in {out}, rerun to resume" if held else "", (run,)) from None
+        return run, todo
 
 
 def _execute(
     spec: RunSpec,
     out: Path,
     options: ExecutionOptions,
-    fresh: bool,
+    run: str,
+    todo: RunPlan,
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
-) -> tuple[str, RunPlan]:
-    todo = plan(spec, out, fresh)
-    if not todo.todo:
-        if on_start:
-            on_start(todo.run or "", todo)
-        return todo.run or "", todo
-
+) -> None:
     if options.backend == "ray":
         from libero_ivra.run import ray_backend
 
         cluster = ray_backend.connect(options.ray_address)
-
-        def sharded(run: str, commit: Callable[[EpisodeRecord], None]) -> None:
-            ray_backend.run_sharded(cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run))
-
         try:
-            return _run_and_commit(spec, out, todo, on_start, on_episode, sharded)
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, lambda commit: ray_backend.run_sharded(
+                cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run)))
         finally:
             cluster.shutdown()
+        return
 
     processes, slots = layout(options.n_workers, options.batch_size, len(todo.todo))
     pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes,
@@ -147,12 +158,12 @@ def _execute(
     try:
         policy = build_policy(spec, options)
         try:
-            def local(run: str, commit: Callable[[EpisodeRecord], None]) -> None:
+            def local(commit: Callable[[EpisodeRecord], None]) -> None:
                 recorder = VideoRecorder.for_run(out, video_folder(run), options.video, spec.preset.protocol)
                 evaluate(pool, policy, todo.todo, max_steps=spec.max_steps, base_seed=spec.seed,
                          on_episode=commit, recorder=recorder)
 
-            return _run_and_commit(spec, out, todo, on_start, on_episode, local)
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, local)
         finally:
             policy.close()
     finally:
@@ -162,48 +173,49 @@ def _execute(
 def _run_and_commit(
     spec: RunSpec,
     out: Path,
+    run: str,
     todo: RunPlan,
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
-    body: Callable[[str, Callable[[EpisodeRecord], None]], None],
-) -> tuple[str, RunPlan]:
-    """Open the store, create or continue the run, and let ``body`` feed it finished episodes.
+    body: Callable[[Callable[[EpisodeRecord], None]], None],
+) -> None:
+    """Open (or create) the store and let ``body`` feed it finished episodes; a new run's row comes with its first.
 
-    An interrupt or a failed commit ends the run early with one line saying what is stored.
+    A failed commit, or a set-up failure the body raises, ends the run early with one line saying
+    what is stored; a store this run created and never wrote to is removed again.
     """
     path = out / STORE_NAME
-    store = Store.open(path, create=True)
-    run = todo.run
-    try:
-        if run is None:
-            run = new_run_name(spec)
-            store.create_run(run, spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash,
-                             environment_fingerprint(spec.preset.protocol.simulator))
-        if on_start:
-            on_start(run, todo)
+    exists = todo.run is not None
 
-        def commit(rec: EpisodeRecord) -> None:
+    def commit(rec: EpisodeRecord) -> None:
+        nonlocal exists
+        if exists:
             store.add_episode(run, rec)
-            if on_episode:
-                on_episode(rec)
+        else:
+            store.create_run(run, spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash,
+                             environment_fingerprint(spec.preset.protocol.simulator), first=rec)
+            exists = True
+        if on_episode:
+            on_episode(rec)
 
-        body(run, commit)
-        store.mark_ended(run)
-    except (KeyboardInterrupt, Stopped) as e:
-        signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
-        raise Stopped(signum, f"{_stored(store, run)} stored in {out}, rerun to resume") from None
+    try:
+        store = Store.open(path, create=True)
+        try:
+            if on_start:
+                on_start(run, todo)
+            body(commit)
+            if store.done_keys(run) == store.finished_keys(run):
+                store.mark_ended(run)
+        finally:
+            store.discard()
     except (OSError, sqlite3.Error) as e:
         if isinstance(e, OSError) and not no_space(e):
             raise
-        raise UserError(f"{store_error(path, e)} ({_stored(store, run)} stored; rerunning resumes)") from None
-    finally:
-        store.close()
-    return run, todo
+        raise UserError(f"{store_error(path, e)} ({_held(path, run)})") from None
+    except UserError as e:  # a set-up failure, a store that cannot be created, a lost Ray actor
+        raise UserError(f"{e} ({_held(path, run)})") from None
 
 
-def _stored(store: Store, run: str | None) -> str:
-    try:
-        n = len(store.finished_keys(run)) if run else 0
-    except sqlite3.Error:
-        return "the episodes committed before" + (f" of run {run}" if run else "")
-    return f"{n} episode{'s' if n != 1 else ''}" + (f" of run {run}" if run else "")
+def _held(path: Path, run: str) -> str:
+    held = stored_text(path, [run])
+    return f"{held} stored; rerunning resumes" if held else "nothing stored"

@@ -12,7 +12,8 @@ start). A step after which an episode ends for want of steps is never read by th
 An episode whose simulator process died is put back at the head of the queue and run again
 from its start (same seed, same initial state, so the retry reproduces what the lost attempt
 would have done), up to ``MAX_RETRIES`` times; after that it is stored as an error naming
-the cause.
+the cause. A slot that cannot be set up at all (its task's env does not build) stops the loop
+with a ``SetupFailure``: that is no episode's result, and every episode would meet it.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from libero_ivra.policies.base import Policy
-from libero_ivra.run.pool import describe
+from libero_ivra.run.pool import SetupFailure, describe
 from libero_ivra.sim.libero_env import Frames
 from libero_ivra.spec import EpisodeKey
 from libero_ivra.store import EpisodeRecord
@@ -80,7 +81,8 @@ def evaluate(
     """Run every key to completion and hand each finished episode to ``on_episode``.
 
     An episode succeeds on the first ``done``; running out of ``max_steps`` policy steps is a
-    failure; an exception in the env or the policy is recorded as an error with its message.
+    failure; an exception in the env or the policy is recorded as an error with its message. A
+    set-up failure raises ``SetupFailure`` (the episodes in flight are not recorded).
     """
     stats = LoopStats()
     loop_started = time.monotonic()
@@ -117,6 +119,9 @@ def evaluate(
             results = pool.start(assignments, {s for s, ep in episodes.items() if ep.filmed or policy.observes_next(s)})
             stats.sim_s += time.monotonic() - started
             for slot, res in results.items():
+                if res.setup:
+                    key = assignments[slot]
+                    raise SetupFailure(f"cannot set up {key.suite} task {key.task_id}: {res.error}")
                 ep = active[slot] = episodes[slot]
                 ep.first_frame_hash = res.first_frame_hash
                 if res.lost:

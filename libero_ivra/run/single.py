@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from libero_ivra.presets import Protocol
-from libero_ivra.run.pool import StartResult, StepResult
+from libero_ivra.run.pool import SetupFailure, StartResult, StepResult
 from libero_ivra.run.workers import ProcessPool
 from libero_ivra.spec import EpisodeKey
 
@@ -21,6 +21,8 @@ class SingleEpisode:
     def start(self, key: EpisodeKey) -> StartResult:
         """Reset to the key's initial state and settle; the frames are those the policy sees first."""
         result = self._pool.start({0: key}, observe={0})[0]
+        if result.setup:
+            raise SetupFailure(f"cannot set up {key.suite} task {key.task_id}: {result.error}")
         if result.error:
             raise RuntimeError(f"{key.suite} task {key.task_id} trial {key.trial} could not start: {result.error}")
         return result

@@ -15,10 +15,14 @@ A worker that dies (segfault, driver abort, out-of-memory kill) is noticed throu
 process sentinel; its slots' results come back ``lost`` with the cause, and the worker is
 replaced on the next start in one of its slots. A worker that does not answer a call within
 its deadline (frozen in the driver, stopped) is killed and treated the same way.
+
+A worker whose parent is gone (killed with SIGKILL) notices it on its pipe, closes its envs,
+frees the shared frame block the parent can no longer free, and exits without a word.
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -40,21 +44,29 @@ _READY_TIMEOUT_S = 300.0  # a cold start imports robosuite and probes EGL; slow 
 
 #: Seconds a worker may take per slot to answer a step (a rendered CPU step takes ~0.15 s);
 #: a start may build the task's env (seconds on a CPU) and gets ``_START_FACTOR`` times as long.
+#: Settable from 1 s (below, a loaded CPU machine misses deadlines) to a day.
 TIMEOUT_ENV = "LIBERO_IVRA_WORKER_TIMEOUT_S"
 _STEP_TIMEOUT_S = 60.0
+_TIMEOUT_RANGE_S = (1.0, 86400.0)
 _START_FACTOR = 10
 
 
-def call_deadline_s(op: str, n_slots: int) -> float:
-    """How long one worker may take to answer ``op`` for ``n_slots`` slots (``$LIBERO_IVRA_WORKER_TIMEOUT_S`` per step)."""
+def step_deadline_s() -> float:
+    """Seconds a worker may take per slot to answer a step: ``$LIBERO_IVRA_WORKER_TIMEOUT_S``, checked."""
     text = os.environ.get(TIMEOUT_ENV, "").strip()
     try:
         step = float(text) if text else _STEP_TIMEOUT_S
     except ValueError:
-        step = -1.0
-    if not step > 0:
-        raise UserError(f"{TIMEOUT_ENV} must be a positive number of seconds, got {text!r}")
-    return step * n_slots * (_START_FACTOR if op == "start" else 1)
+        step = math.nan
+    low, high = _TIMEOUT_RANGE_S
+    if not low <= step <= high:  # also refuses nan and inf
+        raise UserError(f"{TIMEOUT_ENV} must be a number of seconds from {low:g} to {high:g}, got {text!r}")
+    return step
+
+
+def call_deadline_s(op: str, n_slots: int) -> float:
+    """How long one worker may take to answer ``op`` for ``n_slots`` slots (``$LIBERO_IVRA_WORKER_TIMEOUT_S`` per step)."""
+    return step_deadline_s() * n_slots * (_START_FACTOR if op == "start" else 1)
 
 _SIGNAL_HINTS = {
     signal.SIGKILL: "out-of-memory killer or kill -9",
@@ -136,7 +148,10 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
     try:
         check_egl()
     except UserError as e:
-        conn.send(("failed", str(e)))
+        try:
+            conn.send(("failed", str(e)))
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the parent is gone; it created the frame block and its tracker frees it
         return
     from libero_ivra.run.pool import EnvSlot
 
@@ -148,8 +163,9 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
         for c, cam in enumerate(protocol.cameras):
             frames_out[local, c] = frames[cam]
 
-    conn.send(("ready", os.getpid()))
+    orphaned = False
     try:
+        conn.send(("ready", os.getpid()))
         while True:
             op, payload = conn.recv()
             if op == "start":
@@ -158,7 +174,7 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
                     res = slots[local].start(key, observe)
                     if res.frames is not None:
                         put(local, res.frames)
-                    reply[local] = (res.instruction, res.first_frame_hash, res.error, res.frames is not None)
+                    reply[local] = (res.instruction, res.first_frame_hash, res.error, res.frames is not None, res.setup)
             elif op == "step":
                 reply = {}
                 for local, (action, observe) in payload.items():
@@ -170,12 +186,19 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
                 break
             conn.send(reply)
     except (BrokenPipeError, ConnectionResetError, EOFError):
-        pass  # the parent stopped listening (it is closing the pool, or gone): nothing left to answer
+        # The parent stopped listening without a "close": it is gone (killed), and nobody else will
+        # free the frame block (its resource tracker would, warning of a leak).
+        orphaned = True
     finally:
         for slot in slots:
             slot.close()
         del frames_out
         shm.close()
+        if orphaned:
+            try:
+                shm.unlink()
+            except FileNotFoundError:  # the parent freed it before it went
+                pass
 
 
 class _Worker:
@@ -191,7 +214,7 @@ class _Worker:
         self._render_every_step = render_every_step
         shape = _frame_shape(protocol, n_slots)
         self.shm = SharedMemory(create=True, size=int(np.prod(shape)))
-        self.frames = np.ndarray(shape, dtype=np.uint8, buffer=self.shm.buf)
+        self.frames: np.ndarray | None = np.ndarray(shape, dtype=np.uint8, buffer=self.shm.buf)
         self.proc: mp.process.BaseProcess | None = None
         self.conn: Connection | None = None
         self.generation = 0  # which launch of this worker; an episode lives in one generation
@@ -258,11 +281,16 @@ class _Worker:
                 self.proc.join(5)
             self.proc = None
 
-    def release(self) -> None:
-        self.stop()
-        del self.frames
+    def free(self) -> None:
+        """Free the shared frame block (at once: an interrupted ``stop`` must not leak it)."""
+        if self.frames is None:
+            return
+        self.frames = None
         self.shm.close()
-        self.shm.unlink()
+        try:
+            self.shm.unlink()
+        except FileNotFoundError:  # a worker that lost its pipe freed it
+            pass
 
 
 class ProcessPool:
@@ -284,11 +312,11 @@ class ProcessPool:
         self._generation: dict[int, int] = {}  # slot -> worker generation its episode started in
         devices = egl_device_ids or egl_devices()
         ctx = mp.get_context(start_method)
-        self._workers = [
-            _Worker(ctx, protocol, i, len(range(i, n_slots, n_workers)), devices[i % len(devices)], render_every_step)
-            for i in range(n_workers)
-        ]
+        self._workers: list[_Worker] = []
         try:
+            for i in range(n_workers):
+                self._workers.append(_Worker(ctx, protocol, i, len(range(i, n_slots, n_workers)),
+                                             devices[i % len(devices)], render_every_step))
             for w in self._workers:
                 w.launch()
             for w in self._workers:
@@ -361,9 +389,9 @@ class ProcessPool:
             if w.index in dead:
                 out[slot] = StartResult(None, "", None, dead[w.index], lost=True)
                 continue
-            instruction, first, error, rendered = replies[w.index][local]
+            instruction, first, error, rendered, setup = replies[w.index][local]
             self._generation[slot] = w.generation
-            out[slot] = StartResult(self._frames(slot) if rendered else None, instruction, first, error)
+            out[slot] = StartResult(self._frames(slot) if rendered else None, instruction, first, error, setup=setup)
         return out
 
     def step(self, actions: dict[int, np.ndarray], observe: Collection[int]) -> dict[int, StepResult]:
@@ -386,8 +414,13 @@ class ProcessPool:
         return out
 
     def close(self) -> None:
-        for w in self._workers:
-            w.release()
+        """Stop every worker, then free every frame block, even when an interrupt cuts the stopping short."""
+        try:
+            for w in self._workers:
+                w.stop()
+        finally:
+            for w in self._workers:
+                w.free()
 
     def __enter__(self) -> "ProcessPool":
         return self
