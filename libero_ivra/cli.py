@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import inspect
 import json
+import re
 import signal
 import sys
 from collections.abc import Callable
@@ -23,32 +24,48 @@ console = Console()
 err_console = Console(stderr=True)
 
 
-def _parse_ints(value: str | None, what: str) -> tuple[int, ...] | None:
-    """None when the option is absent; a given but empty list is an error (it would mean "all")."""
+_INTEGER = re.compile(r"[+-]?[0-9]+")  # ASCII digits only: int() would also take "٣" or "1_0"
+_NUMBER = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")  # finite: no nan, no inf
+
+
+def _entries(value: str | None, what: str) -> list[str] | None:
+    """The comma-separated entries of an option; None when it is absent. A given list must be whole:
+    no list at all would mean "all", and an empty entry between commas is a typo, never skipped."""
     if value is None:
         return None
-    try:
-        values = tuple(int(v) for v in value.split(",") if v.strip() != "")
-    except ValueError:
-        raise UserError(f"{what} must be a comma-separated list of integers, got {value!r}") from None
-    if not values:
+    entries = [v.strip() for v in value.split(",")]
+    if not any(entries):
         raise UserError(f"{what} must list at least one value, got {value!r}")
-    return values
+    if "" in entries:
+        raise UserError(f"{what} has an empty entry between its commas: {value!r}")
+    return entries
+
+
+def _parse_numbers(value: str | None, what: str, pattern: re.Pattern, kind: type, plural: str) -> tuple | None:
+    entries = _entries(value, what)
+    if entries is None:
+        return None
+    if not all(pattern.fullmatch(e) for e in entries):
+        raise UserError(f"{what} must be a comma-separated list of {plural}, got {value!r}")
+    return tuple(kind(e) for e in entries)
+
+
+def _parse_ints(value: str | None, what: str) -> tuple[int, ...] | None:
+    return _parse_numbers(value, what, _INTEGER, int, "integers")
 
 
 def _parse_floats(value: str | None, what: str) -> tuple[float, ...] | None:
-    if value is None or value.strip() == "":
-        return None
-    try:
-        return tuple(float(v) for v in value.split(",") if v.strip() != "")
-    except ValueError:
-        raise UserError(f"{what} must be a comma-separated list of numbers, got {value!r}") from None
+    return _parse_numbers(value, what, _NUMBER, float, "numbers")
 
 
-def _parse_names(value: str | None) -> tuple[str, ...] | None:
-    if value is None or value.strip() == "":
+def _parse_names(value: str | None, what: str) -> tuple[str, ...] | None:
+    entries = _entries(value, what)
+    if entries is None:
         return None
-    return tuple(v.strip() for v in value.split(",") if v.strip())
+    repeated = sorted({e for e in entries if entries.count(e) > 1})
+    if repeated:
+        raise UserError(f"{what} lists {repeated[0]!r} more than once")
+    return tuple(entries)
 
 
 # Options shared by every command that runs episodes or builds an IVRA configuration: each is
@@ -167,18 +184,16 @@ def run(
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
     from libero_ivra.report.tables import print_run_table
-    from libero_ivra.run.progress import RunProgress
-    from libero_ivra.run.runner import execute
     from libero_ivra.spec import build_spec
     from libero_ivra.store import STORE_NAME
 
     spec = build_spec(suite=suite, model=model, tasks=_parse_ints(tasks, "--tasks"), trials=trials,
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
                       flow_embedding_source=flow_embedding_source, **ivra_overrides)
-    with RunProgress(console) as progress:
-        run_name, todo = execute(spec, out, options, fresh=fresh, wait=wait, on_start=progress.start,
-                                 on_episode=progress.advance)
-    print_run_table(console, out / STORE_NAME, run_name, spec)
+    with _Executor(options, fresh=fresh, wait=wait) as execute:
+        run_name = execute(spec, out)
+        print_run_table(console, out / STORE_NAME, run_name, spec)
+    execute.exit_on_errors()
 
 
 @app.command()
@@ -248,18 +263,101 @@ def make_tiny(
     console.print(f"wrote a tiny random {model} checkpoint to {out}")
 
 
-def _ab_executor(options, fresh: bool, wait: bool):
-    """An executor for the A/B and nightly matrices: one progress bar per run, then the run's name."""
-    from libero_ivra.run.progress import RunProgress
-    from libero_ivra.run.runner import execute
+#: Exit status of a command whose runs finished with episodes that ended in an error (stored as
+#: errors and run again by the same command); 1 stays the nightly's "regression", 2 a user error.
+ERRORS_EXIT = 3
 
-    def run_one(spec, out: Path) -> str:
-        with RunProgress(console) as progress:
-            name, _ = execute(spec, out, options, fresh=fresh, wait=wait, on_start=progress.start,
-                              on_episode=progress.advance)
+
+@dataclass(frozen=True)
+class _Hints:
+    """What a command's last line tells the user to do after an interrupt, and after error episodes."""
+
+    interrupted: str
+    errors: str
+
+
+RESUMING = _Hints("rerun to resume", "the same command runs them again")
+RESUMING_FRESH = _Hints("rerun without --fresh to resume", "the same command without --fresh runs them again")
+NIGHTLY = _Hints("the night wrote no report", "they count as failures in tonight's verdicts")
+
+
+class _Executor:
+    """Executes the runs of one command, one progress bar each, and remembers them.
+
+    Inside ``with``, an interrupt anywhere (a run, its start-up, the report after the runs) says
+    what every run of the command has stored; ``exit_on_errors`` ends a command whose runs hold
+    error episodes with one line saying so and exit status ``ERRORS_EXIT``.
+    """
+
+    def __init__(self, options, fresh: bool, wait: bool, hints: _Hints | None = None) -> None:
+        self._options, self._fresh, self._wait = options, fresh, wait
+        self._hints = hints or (RESUMING_FRESH if fresh else RESUMING)
+        self.runs: list[tuple[Path, str]] = []
+
+    def __call__(self, spec, out: Path) -> str:
+        try:
+            name = self._run(spec, out)
+        except Stopped as e:
+            self._remember(out, e.runs)
+            raise
+        self._remember(out, (name,))
         return name
 
-    return run_one
+    def _run(self, spec, out: Path) -> str:
+        from libero_ivra.run.progress import RunProgress
+        from libero_ivra.run.runner import execute
+
+        with RunProgress(console) as progress:
+            name, _ = execute(spec, out, self._options, fresh=self._fresh, wait=self._wait, on_wait=_note,
+                              on_start=progress.start, on_episode=progress.advance)
+        return name
+
+    def _remember(self, out: Path, runs: tuple[str, ...]) -> None:
+        self.runs += [(out, r) for r in runs if (out, r) not in self.runs]
+
+    def __enter__(self) -> "_Executor":
+        return self
+
+    def __exit__(self, _kind: object, exc: BaseException | None, _tb: object) -> None:
+        if isinstance(exc, Stopped):
+            exc.stored = self._stored()
+
+    def _stored(self) -> str:
+        from libero_ivra.store import STORE_NAME, stored_text
+
+        parts = []
+        for out in dict.fromkeys(o for o, _ in self.runs):
+            held = stored_text(out / STORE_NAME, [r for o, r in self.runs if o == out])
+            if held:
+                parts.append(f"{held} stored in {out}")
+        return f"{'; '.join(parts)}, {self._hints.interrupted}" if parts else ""
+
+    def _error_line(self) -> str | None:
+        """One line on the error episodes of the command's runs, or None when there are none."""
+        from libero_ivra.errors import shorten
+        from libero_ivra.store import STORE_NAME, Store
+
+        errors, total = [], 0
+        for out, run in self.runs:
+            with Store.open(out / STORE_NAME) as store:
+                rows = store.episodes(run)
+            total += len(rows)
+            errors += [r for r in rows if r.error]
+        if not errors:
+            return None
+        e = errors[0]
+        return (f"{len(errors)} of {total} episodes ended with an error and are stored as errors; "
+                f"{self._hints.errors} (first: {e.suite} task {e.task_id} trial {e.trial}: {shorten(e.error, 160)})")
+
+    def exit_on_errors(self) -> None:
+        line = self._error_line()
+        if line:
+            err_console.print(f"error: {line}", markup=False, highlight=False, soft_wrap=True)
+            sys.exit(ERRORS_EXIT)
+
+
+def _note(text: str) -> None:
+    err_console.print(text, markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -288,20 +386,22 @@ def compare(
 
     if runs and (suite or model):
         raise UserError("give either --runs A B or --suite and --model, not both")
-    if runs:
-        pairs = [runs]
-    elif suite and model:
-        specs = ab_specs([s.strip() for s in suite.split(",") if s.strip()], model, tasks=_parse_ints(tasks, "--tasks"),
-                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
-                         **ivra_overrides)
-        pairs = run_ab(specs, out, _ab_executor(options, fresh=fresh, wait=wait))
-    else:
+    if not runs and not (suite and model):
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
-    store_path = out / STORE_NAME
-    with Store.open(store_path) as store:
-        comparison = compare_pairs(store, pairs)
-    html = write_comparison(out / "report", store_path, comparison)
-    print_comparison(console, comparison, html)
+    with _Executor(options, fresh=fresh, wait=wait) as execute:
+        if runs:
+            pairs = [runs]
+        else:
+            specs = ab_specs(list(_parse_names(suite, "--suite")), model, tasks=_parse_ints(tasks, "--tasks"),
+                             trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
+                             **ivra_overrides)
+            pairs = run_ab(specs, out, execute)
+        store_path = out / STORE_NAME
+        with Store.open(store_path) as store:
+            comparison = compare_pairs(store, pairs)
+        html = write_comparison(out / "report", store_path, comparison)
+        print_comparison(console, comparison, html)
+    execute.exit_on_errors()
 
 
 @app.command()
@@ -338,18 +438,21 @@ def sweep(
 
     grid = SweepGrid(first_layers=_parse_ints(ivra_layer, "--ivra-layer"),
                      layer_counts=_parse_ints(ivra_layer_count, "--ivra-layer-count"),
-                     lambdas=_parse_floats(ivra_lambda, "--ivra-lambda"), positions=_parse_names(ivra_position))
-    plans = sweep_specs(list(_parse_names(suite) or ()), model, grid, tasks=_parse_ints(tasks, "--tasks"),
+                     lambdas=_parse_floats(ivra_lambda, "--ivra-lambda"),
+                     positions=_parse_names(ivra_position, "--ivra-position"))
+    plans = sweep_specs(list(_parse_names(suite, "--suite")), model, grid, tasks=_parse_ints(tasks, "--tasks"),
                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
                         ivra_clip=ivra_clip)
     for plan in plans:
         console.print(f"{plan.baseline.suite.name}: {len(plan.baseline.episode_keys())} episodes x "
                       f"({len(plan.cells)} cells + 1 baseline) = {plan.episodes} episodes", highlight=False)
-    runs = run_sweep(plans, out, _ab_executor(options, fresh=fresh, wait=wait))
-    store_path = out / STORE_NAME
-    with Store.open(store_path) as store:
-        result = sweep_report(store, runs)
-    print_sweep(console, result, write_sweep(out / "sweep", store_path, result))
+    with _Executor(options, fresh=fresh, wait=wait) as execute:
+        runs = run_sweep(plans, out, execute)
+        store_path = out / STORE_NAME
+        with Store.open(store_path) as store:
+            result = sweep_report(store, runs)
+        print_sweep(console, result, write_sweep(out / "sweep", store_path, result))
+    execute.exit_on_errors()
 
 
 @app.command()
@@ -373,7 +476,7 @@ def plan(
 
     if (discordance is None) == (from_runs is None):
         raise UserError("give either --discordance RATE or --from RUN_A RUN_B")
-    suites = list(_parse_names(suite) or STANDARD_SUITES)
+    suites = list(_parse_names(suite, "--suite") or STANDARD_SUITES)
     source = "given"
     if from_runs is not None:
         from libero_ivra.report.compare import compare_runs
@@ -401,11 +504,12 @@ def plan(
 def report(
     folder: Path = typer.Argument(..., help="A report folder (holding report.json) or the folder above it."),
 ) -> None:
-    """Re-render a comparison or nightly report from the stored runs its report.json names."""
+    """Re-render a comparison, sweep or nightly report from the stored runs its report.json names."""
     from libero_ivra.campaigns.reports import rerender
 
     target = folder / "report" if not (folder / "report.json").exists() and (folder / "report").is_dir() else folder
-    console.print(f"re-rendered {rerender(target)}", highlight=False)
+    for path in rerender(target):
+        console.print(f"re-rendered {path}", highlight=False, markup=False, soft_wrap=True)
 
 
 @app.command()
@@ -417,13 +521,16 @@ def nightly(
 ) -> None:
     """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression.
 
-    A night that does not finish (interrupted, or failed) writes no report."""
+    A night that does not finish (interrupted, or failed) writes no report; a night whose episodes
+    ended with errors exits 3 after its report."""
     from libero_ivra.campaigns.nightly import load_config, night, write_night
     from libero_ivra.report.terminal import print_nightly
 
     cfg = load_config(config, store)
-    result = night(cfg, _ab_executor(cfg.execution, fresh=True, wait=wait))
-    print_nightly(console, result, write_night(cfg.report, result))
+    with _Executor(cfg.execution, fresh=True, wait=wait, hints=NIGHTLY) as execute:
+        result = night(cfg, execute)
+        print_nightly(console, result, write_night(cfg.report, result))
+    execute.exit_on_errors()  # a night with error episodes measured the infrastructure, not (only) the policy
     sys.exit(result.exit_code)  # a return value would be dropped by main()'s standalone_mode=False
 
 
@@ -548,14 +655,19 @@ def affinity(
 
     from libero_ivra.affinity import draw_figure, grid_points, observation_at
     from libero_ivra.policies import MODEL_KINDS, build_policy
-    from libero_ivra.spec import build_spec
+    from libero_ivra.spec import EpisodeKey, build_spec
 
-    spec = build_spec(suite=suite, model=model, tasks=(task,), trials=trial + 1, checkpoint=checkpoint, ivra=True,
-                      **ivra_overrides)
+    spec = build_spec(suite=suite, model=model, tasks=(task,), checkpoint=checkpoint, ivra=True, **ivra_overrides)
     if spec.preset.kind not in MODEL_KINDS:
         raise UserError(f"affinity maps need a model with a vision encoder ({', '.join(MODEL_KINDS)}), got {model!r}")
+    if not 0 <= trial < spec.trials:
+        raise UserError(f"--trial must be from 0 to {spec.trials - 1} (the fixed initial states of a task), got {trial}")
     if step < 0:
         raise UserError(f"--step must be 0 or more, got {step}")
+    if out.is_dir():
+        raise UserError(f"--out {out} is a folder; name the PNG file to write, e.g. {out / 'affinity.png'}")
+    if out.suffix.lower() != ".png":
+        raise UserError(f"--out must name a .png file, got {out}")
     out_dir = out.parent if str(out.parent) else Path(".")
     from libero_ivra.run.runner import check_out_dir
 
@@ -565,7 +677,7 @@ def affinity(
     ivra_off = dataclasses.replace(spec, ivra=dataclasses.replace(spec.ivra, enabled=False))
     policy = build_policy(ivra_off, ExecutionOptions(device=device))
     try:
-        (key,) = [k for k in spec.episode_keys() if k.trial == trial]
+        key = EpisodeKey(spec.suite.benchmark, task, trial)
         frames, instruction = observation_at(policy, spec.preset.protocol, key, step)
         adapter = importlib.import_module(f"libero_ivra.policies.{spec.preset.kind}.affinity")
         views = adapter.affinity_views(policy, frames, instruction, spec.ivra)

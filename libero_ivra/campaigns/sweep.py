@@ -80,5 +80,17 @@ def sweep_specs(suites: list[str], model: str, grid: SweepGrid, *, tasks: tuple[
 
 def run_sweep(plans: list[SuiteSweepPlan], out: Path,
               execute: Callable[[RunSpec, Path], str]) -> list[tuple[str, list[str]]]:
-    """Run (or resume) each suite's baseline once, then every grid point; returns the run names."""
-    return [(execute(plan.baseline, out), [execute(cell, out) for cell in plan.cells]) for plan in plans]
+    """Run (or resume) each suite's baseline once, then every grid point; returns the run names.
+
+    The grid point with the deepest IVRA layer runs first: building its policy is what refuses a
+    layer past the model's depth (only the model knows it), and every other value of the grid was
+    checked when the specs were built, so a bad grid stops before the baseline or any other run
+    spends an episode. The order changes no result: every run is paired on the same episode keys.
+    """
+    deepest = max((cell for plan in plans for cell in plan.cells), key=lambda cell: max(cell.ivra.layers))
+    names = {id(deepest): execute(deepest, out)}
+
+    def run(spec: RunSpec) -> str:
+        return names[id(spec)] if id(spec) in names else execute(spec, out)
+
+    return [(run(plan.baseline), [run(cell) for cell in plan.cells]) for plan in plans]
