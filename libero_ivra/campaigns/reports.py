@@ -10,35 +10,42 @@ from libero_ivra.errors import UserError
 from libero_ivra.report.compare import compare
 from libero_ivra.report.verdict import Thresholds
 from libero_ivra.report.sweep import sweep
-from libero_ivra.report.writer import write_comparison, write_sweep
+from libero_ivra.report.writer import NIGHTLY_FILES, REPORT_FILES, stored_at, write_comparison, write_sweep
 from libero_ivra.store import Store
 
 
-def rerender(report_dir: Path) -> Path:
-    """Rebuild a report folder from the runs its ``report.json`` names; returns the HTML path."""
+def rerender(report_dir: Path) -> list[Path]:
+    """Rebuild a report folder from the runs its ``report.json`` names; returns every file written.
+
+    The store is found relative to the report folder (see ``report.writer.relative_store``).
+    """
     path = report_dir / "report.json"
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
         kind, source = doc["kind"], doc["source"]
     except FileNotFoundError:
         raise UserError(f"no report.json in {report_dir}") from None
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
         raise UserError(f"{path} is not a libero-ivra report") from None
     try:
         if kind == "compare":
-            store_path = Path(source["store"])
+            store_path = stored_at(source["store"], report_dir)
             with Store.open(store_path) as store:
                 comparison = compare(store, [tuple(p) for p in source["pairs"]], tuple(source["labels"]))
-            return write_comparison(report_dir, store_path, comparison)
+            write_comparison(report_dir, store_path, comparison)
+            return [report_dir / name for name in REPORT_FILES]
         if kind == "sweep":
-            store_path = Path(source["store"])
+            store_path = stored_at(source["store"], report_dir)
             with Store.open(store_path) as store:
                 result = sweep(store, [(base, list(cells)) for base, cells in source["suites"]], source["alpha"])
-            return write_sweep(report_dir, store_path, result)
+            write_sweep(report_dir, store_path, result)
+            return [report_dir / name for name in REPORT_FILES]
         if kind == "nightly":
-            report = build_report(Path(source["store"]), source["night"], [tuple(c) for c in source["checks"]],
+            report = build_report(stored_at(source["store"], report_dir), source["night"],
+                                  [tuple(c) for c in source["checks"]],
                                   Thresholds(source["alpha"], source["min_effect"]), source["fail_on_drift"])
-            return write_night(report_dir, report)
+            write_night(report_dir, report)
+            return [report_dir / name for name in NIGHTLY_FILES]
     except (KeyError, TypeError, ValueError) as e:  # an edited or damaged report.json
         raise UserError(f"{path} does not name stored runs in the expected form ({type(e).__name__}: {e}); "
                         "rebuild the report with the command that made it") from None

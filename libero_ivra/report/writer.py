@@ -2,7 +2,9 @@
 for paired comparisons, nightly runs and IVRA sweeps.
 
 ``report.json`` records where its figures come from (the store and the run pairs), so the
-folder can be rebuilt from the stored episodes at any time (``campaigns.reports.rerender``).
+folder can be rebuilt from the stored episodes at any time (``campaigns.reports.rerender``). The
+store is named relative to the report folder, so an output folder that is moved or copied whole
+re-renders from its own store.
 """
 
 from __future__ import annotations
@@ -23,6 +25,17 @@ from libero_ivra.report.sweep import Sweep
 from libero_ivra.report.verdict import NightlyReport
 
 REPORT_FILES = ("report.md", "report.json", "report.html")
+NIGHTLY_FILES = (*REPORT_FILES, "history.html")
+
+
+def relative_store(store: Path, report_dir: Path) -> str:
+    """How ``report.json`` names a store (its file or folder): relative to the report folder."""
+    return Path(os.path.relpath(store.resolve(), report_dir.resolve())).as_posix()
+
+
+def stored_at(source: str, report_dir: Path) -> Path:
+    """The store a ``report.json`` names; relative names (absolute ones in older reports) from the report folder."""
+    return (report_dir / source).resolve()
 
 
 def _video_link(store_dir: Path, report_dir: Path) -> VideoLink:
@@ -52,7 +65,7 @@ def _json(kind: str, source: dict[str, Any], body: dict[str, Any], warnings: lis
 
 def write_comparison(report_dir: Path, store_path: Path, comparison: Comparison) -> Path:
     """Write the three report files of a paired comparison; returns the HTML path."""
-    source = {"store": str(store_path.resolve()), "pairs": [[p.a.run, p.b.run] for p in comparison.pairs],
+    source = {"store": relative_store(store_path, report_dir), "pairs": [[p.a.run, p.b.run] for p in comparison.pairs],
               "labels": [comparison.label_a, comparison.label_b]}
     link = _video_link(store_path.parent, report_dir)
     _write(report_dir, {
@@ -66,7 +79,8 @@ def write_comparison(report_dir: Path, store_path: Path, comparison: Comparison)
 def write_nightly(report_dir: Path, report: NightlyReport, nights: list[str], series: list[Series]) -> Path:
     """Write the nightly report files and the history page (``nights`` and ``series``); returns the HTML path."""
     store_dir = Path(report.store)
-    source = {"store": report.store, "night": report.night, "checks": [[c.run, c.baseline] for c in report.checks],
+    source = {"store": relative_store(store_dir, report_dir), "night": report.night,
+              "checks": [[c.run, c.baseline] for c in report.checks],
               "alpha": report.thresholds.alpha, "min_effect": report.thresholds.min_effect,
               "fail_on_drift": report.fail_on_drift}
     _write(report_dir, {
@@ -80,7 +94,7 @@ def write_nightly(report_dir: Path, report: NightlyReport, nights: list[str], se
 
 def write_sweep(report_dir: Path, store_path: Path, sweep: Sweep) -> Path:
     """Write the three report files of an IVRA sweep; returns the HTML path."""
-    source = {"store": str(store_path.resolve()), "alpha": sweep.alpha,
+    source = {"store": relative_store(store_path, report_dir), "alpha": sweep.alpha,
               "suites": [[s.baseline.run, [c.pair.b.run for c in s.cells]] for s in sweep.suites]}
     _write(report_dir, {
         "report.md": sweep_markdown(sweep),
