@@ -7,9 +7,17 @@ until the driver collects them; the driver is the only writer of the store (and 
 files, which travel back as bytes, so the output folder need not be shared between nodes).
 Resume works as for a local run: only the keys the store lacks are sharded.
 
+Which cluster: without an address, always a private cluster started for this run and stopped
+with it, never one that ``RAY_ADDRESS`` or ``/tmp/ray/ray_current_cluster`` names; an existing
+cluster only when ``--ray-address`` names it (``auto``: the one Ray finds on this machine). The
+private cluster listens on 127.0.0.1 only (GCS, raylet, object manager, dashboard agent): an
+unauthenticated Ray endpoint on a network interface lets anyone who reaches it run code
+(CVE-2023-48022). Joining a given cluster has a deadline: a helper process connects first, so
+that Ctrl-C, SIGTERM and the deadline reach this process while Ray waits inside its own code.
+
 An actor that dies loses only the episodes it had not handed over yet; the driver commits
-everything that arrived, finishes the other shards, and then fails, so that running the same
-command again resumes with exactly the missing episodes.
+everything that arrived, finishes the other shards, and then stops with one line, so that
+running the same command again resumes with exactly the missing episodes.
 
 Needs the optional extra ``libero-ivra[ray]``.
 """
@@ -17,24 +25,36 @@ Needs the optional extra ``libero-ivra[ray]``.
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
+import logging
+import os
 import shutil
+import signal
 import socket
+import sys
+import subprocess
 import tempfile
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import Stopped, UserError
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.spec import EpisodeKey, RunSpec
 from libero_ivra.store import EpisodeRecord
 
 _POLL_S = 0.5  # how often the driver collects finished episodes
-_CONNECT_TIMEOUT_S = 5.0
+_PROBE_TIMEOUT_S = 5.0  # a given address must accept a TCP connection this fast
+CONNECT_DEADLINE_S = 120.0  # for a helper process to join a given cluster (Ray's import alone takes seconds)
+#: Set to "0" before Ray is imported, this makes Ray take 127.0.0.1 as this node's address (the
+#: setting Ray uses on macOS and Windows, ``ray._private.services.get_node_ip_address``), so every
+#: process of the private cluster binds to the loopback interface.
+LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
 class Cluster:
-    """A connection to a Ray cluster (an existing one, or a local one started for this run)."""
+    """A connection to a Ray cluster (an existing one, or a private one started for this run)."""
 
     def __init__(self, ray_module, address: str | None) -> None:
         self.ray = ray_module
@@ -47,7 +67,7 @@ class Cluster:
         return int(res.get("CPU", 0)), int(res.get("GPU", 0)), max(1, nodes)
 
     def shutdown(self) -> None:
-        """Disconnect; a local cluster started by :func:`connect` stops with it."""
+        """Disconnect; a private cluster started by :func:`connect` stops with it."""
         self.ray.shutdown()
 
 
@@ -59,38 +79,130 @@ def _host_port(address: str) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
-def connect(address: str | None) -> Cluster:
-    """Join the cluster at ``address`` (``host:port``, ``ray://host:port`` or ``auto``), else start a local one.
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
 
-    An address that does not answer is refused before Ray is asked, because Ray itself keeps
-    retrying for a long time.
-    """
+
+def _import_ray(private: bool):
+    if private and "ray" not in sys.modules:
+        os.environ[LOOPBACK_ENV] = "0"
     try:
         import ray
     except ImportError:
         raise UserError("the Ray backend needs the optional extra: pip install 'libero-ivra[ray]'") from None
+    return ray
+
+
+def connect(address: str | None) -> Cluster:
+    """Join the cluster at ``address`` (``host:port``, ``ray://host:port`` or ``auto``), else start a private one.
+
+    An address that does not accept a TCP connection is refused at once; one that does must let
+    a helper process connect within ``CONNECT_DEADLINE_S`` (``_probe``) before this process joins.
+    """
     if address is not None and address != "auto":
         target = _host_port(address)
         if target is None:
             raise UserError(f"Ray address must be host:port, ray://host:port or auto, got {address!r}")
         try:
-            socket.create_connection(target, timeout=_CONNECT_TIMEOUT_S).close()
+            socket.create_connection(target, timeout=_PROBE_TIMEOUT_S).close()
         except OSError as e:
             raise UserError(f"cannot reach the Ray cluster at {address}: {e.strerror or e}") from None
-    kwargs = {"log_to_driver": False}
-    if address is None:
-        kwargs["include_dashboard"] = False
+    private = address is None
+    ray = _import_ray(private)
+    kwargs = {"log_to_driver": False, "logging_level": logging.ERROR}
+    if private:
+        # "local": a new cluster even when RAY_ADDRESS or /tmp/ray/ray_current_cluster names another.
+        kwargs.update(address="local", include_dashboard=False, dashboard_host="127.0.0.1")
     else:
+        _probe(address)
         # The cluster runs this exact code, the version the run's fingerprint names.
         import libero_ivra
 
-        kwargs["runtime_env"] = {"py_modules": [libero_ivra]}
-    try:
-        ray.init(address=address, **kwargs)
-    except (ConnectionError, RuntimeError, ValueError) as e:
-        raise UserError(f"cannot connect to the Ray cluster at {address or 'a new local instance'}: "
-                        f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        kwargs.update(address=address, runtime_env={"py_modules": [libero_ivra]})
+    _init(ray, address or "a new private local instance", kwargs)
+    if private:
+        gcs = ray.get_runtime_context().gcs_address
+        if not _is_loopback((_host_port(gcs) or (gcs, 0))[0]):
+            ray.shutdown()  # Ray was imported before LOOPBACK_ENV could take effect: refuse to listen wider
+            raise RuntimeError(f"the private Ray cluster listens on {gcs}, not on 127.0.0.1; import ray only "
+                               f"through libero_ivra.run.ray_backend, or set {LOOPBACK_ENV}=0 before importing it")
     return Cluster(ray, address)
+
+
+_PROBE = """
+import logging, sys
+import ray
+try:
+    ray.init(address=sys.argv[1], log_to_driver=False, logging_level=logging.ERROR)
+except Exception as e:
+    print(str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__)
+    sys.exit(1)
+ray.shutdown()
+"""
+
+
+def _probe(address: str) -> None:
+    """Connect to ``address`` once from a helper process, which gets ``CONNECT_DEADLINE_S``.
+
+    While Ray connects it blocks inside its own code, where neither a deadline nor Ctrl-C reaches
+    it (an unresponsive cluster kept the process for minutes, deaf to SIGINT and SIGTERM). The
+    helper takes that wait instead: this process waits on it, interruptible, and kills it at the
+    deadline or on an interrupt, and joins only a cluster that has just answered.
+    """
+    helper = subprocess.Popen([sys.executable, "-c", _PROBE, address], stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    try:
+        said, _ = helper.communicate(timeout=CONNECT_DEADLINE_S)
+    except subprocess.TimeoutExpired:
+        raise UserError(f"cannot connect to the Ray cluster at {address}: no answer within "
+                        f"{CONNECT_DEADLINE_S:.0f} s") from None
+    finally:
+        if helper.poll() is None:
+            os.killpg(helper.pid, signal.SIGKILL)
+            helper.wait()
+    if helper.returncode:
+        reason = said.strip().splitlines()[-1] if said.strip() else f"exit status {helper.returncode}"
+        raise UserError(f"cannot connect to the Ray cluster at {address}: {reason}")
+
+
+@contextmanager
+def _interrupts_through_ray() -> Iterator[None]:
+    """Let an interrupt out of a Ray call as the ``Stopped`` it is.
+
+    Inside its blocking calls Ray runs this process's signal handlers, and wraps what they raise
+    (our ``Stopped``) in a ``SystemError`` whose cause it is.
+    """
+    try:
+        yield
+    except SystemError as e:
+        if isinstance(e.__cause__, (Stopped, KeyboardInterrupt)):
+            raise e.__cause__ from None
+        raise
+
+
+def _init(ray, where: str, kwargs: dict) -> None:
+    """``ray.init(**kwargs)``, with this command's SIGINT and SIGTERM handlers kept.
+
+    ``ray.init`` replaces the SIGTERM handler with one that exits at once; a SIGTERM during the
+    call is turned back into the interrupt it is, and the handlers are restored after it.
+    """
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with _interrupts_through_ray():
+            ray.init(**kwargs)
+    except SystemExit as e:
+        if e.code == signal.SIGTERM:
+            raise Stopped(signal.SIGTERM) from None
+        raise
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise UserError(f"cannot connect to the Ray cluster at {where}: "
+                        f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
 
 
 class ShardActor:
@@ -190,6 +302,15 @@ def run_sharded(
             commit(rec)
             committed.add(rec.key)
 
+    with _interrupts_through_ray():
+        failures = _collect_all(ray, running, shards, collect, committed)
+    if failures:  # the runner adds what is stored: the same command resumes with exactly the missing episodes
+        raise UserError(f"Ray actor{'s' if len(failures) > 1 else ''} failed ({'; '.join(failures)})")
+
+
+def _collect_all(ray, running: dict, shards: list[list[EpisodeKey]], collect: Callable,
+                 committed: set[EpisodeKey]) -> list[str]:
+    """Commit what every actor finishes until all are done; returns a line per lost actor."""
     failures = []
     while running:
         finished, _ = ray.wait(list(running), num_returns=1, timeout=_POLL_S)
@@ -203,9 +324,16 @@ def run_sharded(
             try:
                 ray.get(ref)
                 collect(handle)
+            except ray.exceptions.RayTaskError as e:
+                if isinstance(e.cause, UserError):  # e.g. a set-up failure: every actor would meet it
+                    raise UserError(str(e.cause)) from None
+                failures.append(_failure(i, e, shards[i], committed))
             except ray.exceptions.RayError as e:
-                missing = sum(k not in committed for k in shards[i])
-                failures.append(f"shard {i}: {str(e).splitlines()[0]} ({missing} episodes not run)")
-    if failures:
-        raise RuntimeError("Ray actors failed; run the same command again to resume with the missing episodes: "
-                           + "; ".join(failures))
+                failures.append(_failure(i, e, shards[i], committed))
+    return failures
+
+
+def _failure(shard: int, error: Exception, keys: list[EpisodeKey], committed: set[EpisodeKey]) -> str:
+    """One line on a lost actor: what Ray says (its first line) and how many of its episodes are missing."""
+    missing = sum(k not in committed for k in keys)
+    return f"shard {shard}: {str(error).strip().splitlines()[0]}, {missing} episode{'s' if missing != 1 else ''} not run"
