@@ -2,6 +2,7 @@
 Face hub offline (read when huggingface_hub is imported), so no test waits on the network."""
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -32,3 +33,27 @@ def tiny_checkpoints(tmp_path_factory):
     openvla.make_tiny_checkpoint(root / "openvla", seed=0)
     flower.make_tiny_checkpoint(root / "flower", seed=0)
     return root
+
+
+QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
+
+
+@pytest.fixture(scope="session")
+def quick_random_spec():
+    """The quick random preset on LIBERO-Goal task 0: 3 trials of 6 steps."""
+    from libero_ivra.spec import build_spec
+
+    return build_spec(suite="goal", model=str(QUICK_RANDOM), tasks=(0,), trials=3, max_steps=6)
+
+
+@pytest.fixture(scope="session")
+def quick_random_reference(quick_random_spec, tmp_path_factory):
+    """The records of ``quick_random_spec`` run locally, one worker, batch 1: what every layout and backend must give."""
+    from planted_stores import episode_records
+
+    from libero_ivra.options import ExecutionOptions
+    from libero_ivra.run.runner import execute
+
+    out = tmp_path_factory.mktemp("reference")
+    run, _ = execute(quick_random_spec, out, ExecutionOptions(workers=1, batch_size=1))
+    return episode_records(out, run)

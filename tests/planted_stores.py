@@ -90,3 +90,11 @@ def stored_episode_count(path: Path) -> int:
             conn.close()
     except sqlite3.OperationalError:
         return 0
+
+
+def episode_records(out: Path, run: str) -> dict[EpisodeKey, tuple]:
+    """What decides a run's episodes, per key (never written twice): success, steps, actions, seed, first frame, error."""
+    with Store.open(out / STORE_NAME) as store:
+        rows = store.episodes(run)
+    assert len({r.key for r in rows}) == len(rows)
+    return {r.key: (r.success, r.steps, r.action_digest, r.seed, r.first_frame_hash, r.error) for r in rows}

@@ -9,10 +9,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
-from pathlib import Path
 
 import numpy as np
 import pytest
+from planted_stores import episode_records
 
 from libero_ivra.cli import main
 from libero_ivra.options import ExecutionOptions
@@ -23,41 +23,19 @@ from libero_ivra.run.pool import StartResult, StepResult
 from libero_ivra.run.runner import execute
 from libero_ivra.run.scheduler import MAX_RETRIES, evaluate
 from libero_ivra.run.workers import layout
-from libero_ivra.spec import EpisodeKey, build_spec
-from libero_ivra.store import STORE_NAME, Store
+from libero_ivra.spec import EpisodeKey
 
-QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
-TRIALS = 3
-MAX_STEPS = 6
+MAX_STEPS = 6  # of quick_random_spec (conftest.py): 3 trials of LIBERO-Goal task 0, 6 steps each
 
 
-@pytest.fixture(scope="module")
-def spec():
-    return build_spec(suite="goal", model=str(QUICK_RANDOM), tasks=(0,), trials=TRIALS, max_steps=MAX_STEPS)
+def test_reference_run_is_complete(quick_random_spec, quick_random_reference):
+    assert set(quick_random_reference) == set(quick_random_spec.episode_keys())
+    assert all(error is None and steps == MAX_STEPS for _, steps, _, _, _, error in quick_random_reference.values())
 
 
-def records(out: Path, run: str) -> dict[EpisodeKey, tuple]:
-    with Store.open(out / STORE_NAME) as store:
-        rows = store.episodes(run)
-    assert len({r.key for r in rows}) == len(rows)
-    return {r.key: (r.success, r.steps, r.action_digest, r.seed, r.first_frame_hash, r.error) for r in rows}
-
-
-@pytest.fixture(scope="module")
-def reference(spec, tmp_path_factory):
-    out = tmp_path_factory.mktemp("workers1")
-    run, _ = execute(spec, out, ExecutionOptions(workers=1, batch_size=1))
-    return records(out, run)
-
-
-def test_reference_run_is_complete(spec, reference):
-    assert set(reference) == set(spec.episode_keys())
-    assert all(error is None and steps == MAX_STEPS for _, steps, _, _, _, error in reference.values())
-
-
-def test_two_workers_and_batch_three_give_the_same_records(spec, reference, tmp_path):
-    run, _ = execute(spec, tmp_path, ExecutionOptions(workers=2, batch_size=3))
-    assert records(tmp_path, run) == reference
+def test_two_workers_and_batch_three_give_the_same_records(quick_random_spec, quick_random_reference, tmp_path):
+    run, _ = execute(quick_random_spec, tmp_path, ExecutionOptions(workers=2, batch_size=3))
+    assert episode_records(tmp_path, run) == quick_random_reference
 
 
 class KillingPolicy(RandomPolicy):
@@ -77,12 +55,13 @@ class KillingPolicy(RandomPolicy):
         return super().act(slots, frames, instructions)
 
 
-def test_sigkilled_worker_is_replaced_and_its_episode_rerun(spec, reference, tmp_path, monkeypatch):
-    policy = KillingPolicy(spec.preset.protocol)
+def test_sigkilled_worker_is_replaced_and_its_episode_rerun(quick_random_spec, quick_random_reference, tmp_path,
+                                                            monkeypatch):
+    policy = KillingPolicy(quick_random_spec.preset.protocol)
     monkeypatch.setattr(runner, "build_policy", lambda *a, **k: policy)
-    run, _ = execute(spec, tmp_path, ExecutionOptions(workers=2, batch_size=2))
+    run, _ = execute(quick_random_spec, tmp_path, ExecutionOptions(workers=2, batch_size=2))
     assert policy.killed is not None
-    assert records(tmp_path, run) == reference
+    assert episode_records(tmp_path, run) == quick_random_reference
 
 
 class LosingPool:
@@ -157,13 +136,14 @@ class StoppingPolicy(RandomPolicy):
         return super().act(slots, frames, instructions)
 
 
-def test_stopped_worker_misses_its_deadline_and_is_replaced(spec, reference, tmp_path, monkeypatch):
+def test_stopped_worker_misses_its_deadline_and_is_replaced(quick_random_spec, quick_random_reference, tmp_path,
+                                                            monkeypatch):
     import threading
 
     from libero_ivra.run.workers import TIMEOUT_ENV
 
     monkeypatch.setenv(TIMEOUT_ENV, "3")
-    policy = StoppingPolicy(spec.preset.protocol)
+    policy = StoppingPolicy(quick_random_spec.preset.protocol)
     monkeypatch.setattr(runner, "build_policy", lambda *a, **k: policy)
     # Without a deadline the run would wait forever: resume the worker after a while so it ends.
     rescued = []
@@ -175,11 +155,11 @@ def test_stopped_worker_misses_its_deadline_and_is_replaced(spec, reference, tmp
     timer = threading.Timer(300, rescue)
     timer.start()
     try:
-        run, _ = execute(spec, tmp_path, ExecutionOptions(workers=2, batch_size=2))
+        run, _ = execute(quick_random_spec, tmp_path, ExecutionOptions(workers=2, batch_size=2))
     finally:
         timer.cancel()
     assert policy.stopped is not None and not rescued
-    assert records(tmp_path, run) == reference
+    assert episode_records(tmp_path, run) == quick_random_reference
 
 
 def test_worker_deadline_is_settable_and_checked(monkeypatch):
