@@ -6,6 +6,7 @@ The simulator tests use task 0 of LIBERO-Goal with the quick random preset (96 p
 from __future__ import annotations
 
 import errno
+import json
 import multiprocessing as mp
 import os
 import signal
@@ -66,6 +67,25 @@ def test_interrupted_run_keeps_its_episodes_and_says_so(tmp_path, sig, to_group,
     assert last == f"interrupted: {stored} episode{'s' if stored > 1 else ''} of run {row.run} stored in {tmp_path}, rerun to resume"
 
 
+def test_ctrl_c_between_the_runs_of_a_sweep_counts_what_they_stored(tmp_path):
+    """SIGINT to the whole process group while the sweep's second run starts (its workers, its policy)."""
+    store_path = tmp_path / STORE_NAME
+    args = ["sweep", "--suite", "goal", "--model", QUICK_RANDOM, "--tasks", "0", "--trials", "1", "--max-steps", "2",
+            "--ivra-lambda", "0.5", "--out", str(tmp_path)]
+    proc = subprocess.Popen(_subprocess_cli(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 240
+    while stored_episode_count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    with Store.open(store_path) as store:
+        (row,) = store.runs()  # the second run stored nothing, so it has no row
+        assert len(store.episodes(row.run)) == 1
+    assert err.strip() == f"interrupted: 1 episode of run {row.run} stored in {tmp_path}, rerun to resume"
+
+
 def test_an_unfinished_run_is_no_baseline_unless_allowed(tmp_path, capsys):
     store_dir = tmp_path / "store"
     with open_store(store_dir) as store:
@@ -94,15 +114,13 @@ def test_interrupted_nightly_writes_no_report(tmp_path, monkeypatch, capsys):
     finished = fake_executor(lambda k: True)
     calls = []
 
-    def executor(*a, **kw):
-        def run(run_spec, out):
-            calls.append(run_spec)
-            if len(calls) == 2:
-                raise Stopped(signal.SIGINT, "1 episode of run x stored in y, rerun to resume")
-            return finished(run_spec, out)
-        return run
+    def run(_executor, run_spec, out):
+        calls.append(run_spec)
+        if len(calls) == 2:
+            raise Stopped(signal.SIGINT, "1 episode of run x stored in y, rerun to resume")
+        return finished(run_spec, out)
 
-    monkeypatch.setattr(cli, "_ab_executor", executor)
+    monkeypatch.setattr(cli._Executor, "_run", run)
     code, err = _cli(capsys, "nightly", "--config", str(config), "--store", str(store_dir))
     assert code == 130 and err.startswith("interrupted: ")
     assert not (store_dir / "report").exists() and not (store_dir / "nights.json").exists()
@@ -169,7 +187,7 @@ def test_concurrent_creation_never_sees_a_half_made_store(tmp_path):
 
 
 def test_full_disk_mid_run_stops_with_what_is_stored_and_resumes(tmp_path, capsys, monkeypatch):
-    real_add = Store.add_episode
+    real_add = Store._insert_episode  # every commit of an episode, the run's first included
     calls = []
 
     def add_then_fill(self, run, rec):
@@ -178,14 +196,14 @@ def test_full_disk_mid_run_stops_with_what_is_stored_and_resumes(tmp_path, capsy
             raise OSError(errno.ENOSPC, "No space left on device")
         real_add(self, run, rec)
 
-    monkeypatch.setattr(Store, "add_episode", add_then_fill)
+    monkeypatch.setattr(Store, "_insert_episode", add_then_fill)
     code, err = _cli(capsys, *_run_args(trials=3, max_steps=2), "--out", str(tmp_path))
     assert code == 2 and len(err.splitlines()) == 1, err
     with Store.open(tmp_path / STORE_NAME) as store:
         (run,) = store.run_names()
         assert len(store.episodes(run)) == 1 and store.get_run(run).ended_at is None
     assert "no space left" in err and f"(1 episode of run {run} stored; rerunning resumes)" in err
-    monkeypatch.setattr(Store, "add_episode", real_add)
+    monkeypatch.setattr(Store, "_insert_episode", real_add)
     main(_run_args(trials=3, max_steps=2) + ["--out", str(tmp_path)])
     with Store.open(tmp_path / STORE_NAME) as store:
         assert store.run_names() == [run] and len(store.episodes(run)) == 3 and store.get_run(run).ended_at
@@ -199,6 +217,59 @@ def test_full_disk_on_a_new_folder_leaves_nothing_behind(tmp_path, capsys, monke
     code, err = _cli(capsys, *_run_args(trials=1, max_steps=2), "--out", str(tmp_path))
     assert code == 2 and "no space left" in err and len(err.splitlines()) == 1
     assert list(tmp_path.iterdir()) == []
+
+
+_ON_A_SMALL_TMPFS = """
+import json, os, sys
+from pathlib import Path
+from libero_ivra.errors import UserError
+from libero_ivra.policies.plumbing import ZeroPolicy
+from libero_ivra.run import runner
+from libero_ivra.run.pool import StartResult, StepResult
+from libero_ivra.spec import build_spec
+from libero_ivra.store import Store
+
+class OneStepPool:  # a simulator whose episodes succeed at their first step
+    n_slots = 1
+    def __init__(self, *args, **kwargs): pass
+    def start(self, assignments, observe): return {s: StartResult(None, "task", "h") for s in assignments}
+    def step(self, actions, observe): return {s: StepResult(None, True) for s in actions}
+    def close(self): pass
+
+runner.ProcessPool = OneStepPool
+runner.build_policy = lambda spec, options: ZeroPolicy(spec.preset.protocol)
+folder = Path(sys.argv[1])
+assert os.system(f"mount -t tmpfs -o size=100k tmpfs {folder}") == 0
+spec = build_spec(suite="goal", model="zero", tasks=(0,), trials=1, max_steps=2)
+outcomes = {}
+for fill_kib in (0, 40, 60, 90):
+    (folder / "fill").write_bytes(bytes(fill_kib * 1024))
+    try:
+        run, _ = runner.execute(spec, folder)
+        with Store.open(folder / "results.sqlite") as store:
+            outcome = "stored" if len(store.episodes(run)) == 1 else "lost"
+    except UserError as e:
+        outcome = str(e)
+    outcomes[fill_kib] = (outcome, sorted(p.name for p in folder.iterdir()))
+    for p in folder.iterdir():
+        p.unlink()
+print(json.dumps(outcomes))
+"""
+
+
+def test_a_store_on_a_nearly_full_disk_is_made_whole_or_not_at_all(tmp_path):
+    """A 100 KiB tmpfs in a private mount namespace, filled to 0, 40, 60 and 90 KiB before a one-episode run."""
+    done = subprocess.run(["unshare", "--mount", "--map-root-user", sys.executable, "-c", _ON_A_SMALL_TMPFS,
+                           str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    outcomes = json.loads(done.stdout)
+    for fill, (outcome, files) in outcomes.items():
+        if outcome == "stored":
+            assert files == ["fill", STORE_NAME], (fill, files)
+        else:  # nothing left behind, and the line says why
+            assert outcome.startswith("no space left on the device of") and outcome.endswith("(nothing stored)")
+            assert files == ["fill"], (fill, outcome, files)
+    assert outcomes["0"][0] == "stored" and outcomes["90"][0] != "stored", outcomes
 
 
 def _real_sqlite_error(path: Path, sql: str, uri: str = "") -> sqlite3.Error:

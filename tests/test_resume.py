@@ -1,4 +1,4 @@
-"""A run killed with SIGKILL resumes without losing or duplicating an episode."""
+"""A run killed with SIGKILL resumes without losing or duplicating an episode; its orphaned workers go quietly."""
 
 import os
 import signal
@@ -19,12 +19,16 @@ def _cli(out):
 
 def test_sigkill_then_resume(tmp_path):
     store_path = tmp_path / "results.sqlite"
-    proc = subprocess.Popen(_cli(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(_cli(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     deadline = time.monotonic() + 240
     while stored_episode_count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    os.kill(proc.pid, signal.SIGKILL)  # the main process alone: its simulator workers are orphaned
+    # The pipe ends once the workers (and the resource tracker) are gone: they end by themselves, in silence
+    # (no BrokenPipeError, no "leaked shared_memory objects": an orphan frees the frame block itself).
+    _, orphans_said = proc.communicate(timeout=120)
+    assert orphans_said == "", orphans_said
     killed_at = stored_episode_count(store_path)
     assert 1 <= killed_at < 3, f"expected the kill mid-run, found {killed_at} episodes"
     with Store.open(store_path) as store:
