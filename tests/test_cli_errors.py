@@ -72,3 +72,24 @@ def test_corrupt_or_foreign_store_is_refused_and_untouched(tmp_path, capsys, con
         assert code == 2 and "not a libero-ivra results store" in err and len(err.splitlines()) == 1
     assert store.read_bytes() == before
     assert sorted(p.name for p in out.iterdir()) == ["results.sqlite"]
+
+
+AFFINITY = ["affinity", "--model", "openvla", "--suite", "goal"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--trial", "99"], "--trial must be from 0 to 49 (the fixed initial states of a task), got 99"),
+    (["--out", "{tmp}"], "--out {tmp} is a folder; name the PNG file to write, e.g. {tmp}/affinity.png"),
+    (["--out", "{tmp}/aff/x.txt"], "--out must name a .png file, got {tmp}/aff/x.txt"),
+])
+def test_affinity_input_is_checked_before_the_model_is_loaded(tmp_path, capsys, args, message):
+    code, err = _run_cli(capsys, *AFFINITY, *[a.format(tmp=tmp_path) for a in args])
+    assert code == 2 and err == f"error: {message.format(tmp=tmp_path)}"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_empty_store_file_is_called_empty(tmp_path, capsys):
+    (tmp_path / "results.sqlite").touch()  # what `sqlite3 OUT/results.sqlite` leaves behind
+    code, err = _run_cli(capsys, "results", str(tmp_path))
+    assert code == 2 and "results.sqlite is an empty file" in err and "corrupt" not in err
+    assert len(err.splitlines()) == 1 and (tmp_path / "results.sqlite").stat().st_size == 0

@@ -6,7 +6,7 @@ import json
 from dataclasses import replace
 
 import pytest
-from planted_stores import add_run, fingerprint, open_store, spec
+from planted_stores import add_run, add_sweep, fingerprint, open_store, spec
 
 from libero_ivra.cli import main
 from libero_ivra.errors import UserError
@@ -184,3 +184,31 @@ def test_every_report_states_the_detectable_difference(tmp_path, capsys):
     large = min_detectable_difference(100, 16 / 100)  # 2 tasks x 50 trials, b = 6 and c = 10
     assert c.pairs[1].detectable == pytest.approx(large) and large < small
     assert c.overall_detectable == pytest.approx(min_detectable_difference(120, 28 / 120))
+
+
+def test_a_moved_output_folder_rerenders_from_its_own_store_and_lists_every_file(tmp_path, capsys):
+    first = tmp_path / "first"
+    store, a, b = _planted(first)
+    store.close()
+    main(["compare", "--runs", a, b, "--out", str(first)])
+    moved = tmp_path / "moved"
+    first.rename(moved)  # the store the report was made from is not where it was
+    (moved / "report" / "report.md").unlink()
+    capsys.readouterr()
+    main(["report", str(moved)])
+    assert capsys.readouterr().out.splitlines() == [f"re-rendered {moved / 'report' / name}" for name in REPORT_FILES]
+    doc = json.loads((moved / "report" / "report.json").read_text())
+    assert doc["source"]["store"] == f"../{STORE_NAME}" and doc["overall"]["c"] == 10
+    assert (moved / "report" / "report.md").is_file()
+
+
+def test_a_sweep_report_with_a_nan_alpha_is_refused(tmp_path, capsys):
+    """The cell agrees with its baseline everywhere: no discordant pair, so no test on the way reads alpha."""
+    with open_store(tmp_path) as store:
+        baseline, cells = add_sweep(store, [(dict(ivra_lambda=0.3), lambda k: k.trial < 5)], lambda k: k.trial < 5)
+    (tmp_path / "report.json").write_text(json.dumps({"kind": "sweep", "source": {
+        "store": str(tmp_path / STORE_NAME), "alpha": float("nan"), "suites": [[baseline, cells]]}}))
+    with pytest.raises(SystemExit) as exc:
+        main(["report", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and "alpha must lie strictly between 0 and 1, got nan" in err, err

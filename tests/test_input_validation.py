@@ -131,3 +131,80 @@ def test_edited_report_json_is_one_line(tmp_path, capsys, source):
     (tmp_path / "report.json").write_text(source)
     code, err = _cli(capsys, "report", str(tmp_path))
     assert code == 2 and "does not name stored runs in the expected form" in err and len(err.splitlines()) == 1, err
+
+
+# -- values that used to slip through, or to end in a traceback -------------------------------------------
+
+
+RUN_GOAL = ["run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1", "--max-steps", "2"]
+LONG = "a" * 5000
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--tasks", "0,,1"], "--tasks has an empty entry between its commas: '0,,1'"),
+    (["--tasks", "٣"], "--tasks must be a comma-separated list of integers, got '٣'"),
+    (["--tasks", "1_0"], "--tasks must be a comma-separated list of integers"),
+    (["--suite", LONG], "suite 'aaaa"),
+    (["--model", LONG], "model 'aaaa"),
+    (["--model", "flower", "--flow-embedding-source", ""], "the <Flow> embedding source must name"),
+    (["--model", "flower", "--flow-embedding-source", "ü/ñ"], "the <Flow> embedding source 'ü/ñ' is neither"),
+    (["--model", "flower", "--flow-embedding-source", LONG], "is neither a file, a folder nor a hub id"),
+    (["--checkpoint", LONG], "is no usable path"),
+])
+def test_bad_values_are_one_line_before_anything_runs(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    run = list(RUN_GOAL)
+    for flag, value in zip(args[::2], args[1::2]):
+        if flag in run:
+            run[run.index(flag) + 1] = value
+        else:
+            run += [flag, value]
+    code, err = _cli(capsys, *run, "--out", str(out))
+    assert code == 2 and err.startswith("error: ") and message in err and len(err.splitlines()) == 1, err
+    assert len(err) < 400  # a 5,000-character value is not repeated whole
+    assert not out.exists()
+
+
+def test_a_binary_or_unknown_keyed_suite_file_is_refused(tmp_path, capsys):
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe" * 20)
+    code, err = _cli(capsys, *RUN, "--suite", str(binary), "--out", str(tmp_path / "out"))
+    assert code == 2 and "is not a UTF-8 text file" in err and len(err.splitlines()) == 1, err
+    misspelt = _suite_file(tmp_path, GOAL + "max_step = 20\n")
+    code, err = _cli(capsys, *RUN, "--suite", misspelt, "--out", str(tmp_path / "out"))
+    assert code == 2 and "unknown keys max_step" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "abc", "nan", "inf", "1e309", "0.001"])
+def test_a_bad_worker_deadline_is_refused_before_a_run_exists(tmp_path, capsys, monkeypatch, value):
+    monkeypatch.setenv("LIBERO_IVRA_WORKER_TIMEOUT_S", value)
+    out = tmp_path / "out"
+    code, err = _cli(capsys, *RUN_GOAL, "--out", str(out))
+    assert code == 2 and "LIBERO_IVRA_WORKER_TIMEOUT_S must be a number of seconds from 1 to 86400" in err, err
+    assert len(err.splitlines()) == 1 and not out.exists()
+
+
+SMALL = ["--model", "zero", "--tasks", "0", "--trials", "1", "--max-steps", "1"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["sweep", "--suite", "goal,goal", *SMALL], "--suite lists 'goal' more than once"),
+    (["sweep", "--suite", "goal", *SMALL, "--ivra-lambda", "0.1,,0.3"], "--ivra-lambda has an empty entry"),
+    (["sweep", "--suite", "goal", *SMALL, "--ivra-lambda", "nan"], "--ivra-lambda must be a comma-separated"),
+    (["compare", "--suite", "goal,goal", *SMALL], "--suite lists 'goal' more than once"),
+    (["plan", "--effect", "nan", "--discordance", "0.08"], "the effect must be a finite number of points, got nan"),
+])
+def test_bad_campaign_values_are_one_line(tmp_path, capsys, args, message):
+    code, err = _cli(capsys, *args, "--out", str(tmp_path / "out"))
+    assert code == 2 and message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_nightly_min_effect_of_nan_is_refused(tmp_path, capsys):
+    config = tmp_path / "nightly.toml"
+    config.write_text('suites = ["goal"]\nmodels = ["zero"]\ntasks = [0]\ntrials = 1\nmax_steps = 1\n'
+                      '[regression]\nmin_effect = nan\n')
+    code, err = _cli(capsys, "nightly", "--config", str(config), "--store", str(tmp_path / "store"))
+    assert code == 2 and "the minimum effect must be from 0 to 100 percentage points, got nan" in err, err
+    assert not (tmp_path / "store").exists()

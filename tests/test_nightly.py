@@ -120,7 +120,8 @@ def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, cap
     path.write_text(CONFIG.format(extra=""))
     store = tmp_path / "store"
     outcomes = {"now": lambda k: k.trial < 8}
-    monkeypatch.setattr(cli, "_ab_executor", lambda *a, **kw: fake_executor(lambda k: outcomes["now"](k)))
+    planted = fake_executor(lambda k: outcomes["now"](k))
+    monkeypatch.setattr(cli._Executor, "_run", lambda _executor, spec, out: planted(spec, out))
 
     def nightly() -> int:
         with pytest.raises(SystemExit) as exc:

@@ -66,7 +66,7 @@ def test_baseline_runs_once_per_suite(tmp_path):
 
     plans = _specs(SweepGrid(lambdas=(0.3, 0.7)), suites=("goal", "spatial"))
     runs = run_sweep(plans, tmp_path, counting)
-    assert calls == [False, True, True, False, True, True]
+    assert calls == [True, False, True, False, True, True]  # the deepest grid point first (all equal here)
     assert [len(cells) for _, cells in runs] == [2, 2]
 
 

@@ -1,9 +1,12 @@
-"""One tiny real sweep through the simulator: a baseline and a 2-cell grid on 1 task x 2 trials, resumed."""
+"""Tiny real sweeps through the simulator: a baseline and a 2-cell grid on 1 task x 2 trials, resumed; a grid
+the model cannot run is refused before any episode."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+import pytest
 
 from libero_ivra.cli import main
 from libero_ivra.store import STORE_NAME, Store
@@ -36,3 +39,15 @@ def test_sweep_runs_a_paired_grid_and_resumes(tmp_path, capsys):
     assert json.loads((tmp_path / "sweep" / "report.json").read_text())["source"]["suites"] == [[baseline, cells]]
     with Store.open(tmp_path / STORE_NAME) as store:
         assert len(store.run_names()) == 3
+
+
+def test_a_layer_past_the_models_depth_stops_the_sweep_before_any_episode(tiny_checkpoints, tmp_path, capsys):
+    """The tiny OpenVLA has 32 language-model layers: 30 and 31 exist, 32 and 33 (a stack of 4 from 30) do not."""
+    args = ["sweep", "--suite", "goal", "--model", "openvla", "--checkpoint", str(tiny_checkpoints / "openvla"),
+            "--tasks", "0", "--trials", "1", "--max-steps", "1", "--ivra-layer", "0,30", "--ivra-layer-count", "1,4",
+            "--out", str(tmp_path)]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and err == "error: IVRA layer 32 is out of range for a model with 32 layers", err
+    assert not (tmp_path / STORE_NAME).exists()  # neither the baseline nor any other grid point ran
