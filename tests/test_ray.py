@@ -134,9 +134,9 @@ def test_a_private_loopback_cluster_gives_the_records_of_a_local_run_and_resumes
             (run,) = store.run_names()
             stored = len(store.episodes(run))
         assert len(killed) == 2 and exc.value.code == 2 and 1 <= stored < 3
-        last = err.splitlines()[-1]
-        assert last.startswith("error: Ray actors failed (shard ") and "Traceback" not in err, err
-        assert last.endswith(f"({stored} episode{'s' if stored > 1 else ''} of run {run} stored; rerunning resumes)")
+        (line,) = err.splitlines()  # one line on stderr (Ray's own notice of the dead workers goes to stdout)
+        assert line.startswith("error: Ray actors failed (shard ") and "episode not run" in line
+        assert line.endswith(f"({stored} episode{'s' if stored > 1 else ''} of run {run} stored; rerunning resumes)")
 
         main(args)  # the same command resumes with exactly the missing episodes
     finally:

@@ -45,7 +45,7 @@ from libero_ivra.spec import EpisodeKey, RunSpec
 from libero_ivra.store import EpisodeRecord
 
 _POLL_S = 0.5  # how often the driver collects finished episodes
-_PROBE_TIMEOUT_S = 5.0  # a given address must accept a TCP connection this fast
+_TCP_TIMEOUT_S = 5.0  # a given address must accept a TCP connection this fast
 CONNECT_DEADLINE_S = 120.0  # for a helper process to join a given cluster (Ray's import alone takes seconds)
 #: Set to "0" before Ray is imported, this makes Ray take 127.0.0.1 as this node's address (the
 #: setting Ray uses on macOS and Windows, ``ray._private.services.get_node_ip_address``), so every
@@ -107,7 +107,7 @@ def connect(address: str | None) -> Cluster:
         if target is None:
             raise UserError(f"Ray address must be host:port, ray://host:port or auto, got {address!r}")
         try:
-            socket.create_connection(target, timeout=_PROBE_TIMEOUT_S).close()
+            socket.create_connection(target, timeout=_TCP_TIMEOUT_S).close()
         except OSError as e:
             raise UserError(f"cannot reach the Ray cluster at {address}: {e.strerror or e}") from None
     private = address is None
@@ -336,4 +336,5 @@ def _collect_all(ray, running: dict, shards: list[list[EpisodeKey]], collect: Ca
 def _failure(shard: int, error: Exception, keys: list[EpisodeKey], committed: set[EpisodeKey]) -> str:
     """One line on a lost actor: what Ray says (its first line) and how many of its episodes are missing."""
     missing = sum(k not in committed for k in keys)
-    return f"shard {shard}: {str(error).strip().splitlines()[0]}, {missing} episode{'s' if missing != 1 else ''} not run"
+    reason = str(error).strip().splitlines()[0].rstrip(".")
+    return f"shard {shard}: {reason}, {missing} episode{'s' if missing != 1 else ''} not run"
