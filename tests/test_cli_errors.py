@@ -82,8 +82,9 @@ AFFINITY = ["affinity", "--model", "openvla", "--suite", "goal"]
     (["--out", "{tmp}"], "--out {tmp} is a folder; name the PNG file to write, e.g. {tmp}/affinity.png"),
     (["--out", "{tmp}/aff/x.txt"], "--out must name a .png file, got {tmp}/aff/x.txt"),
 ])
-def test_affinity_input_is_checked_before_the_model_is_loaded(tmp_path, capsys, args, message):
-    code, err = _run_cli(capsys, *AFFINITY, *[a.format(tmp=tmp_path) for a in args])
+def test_affinity_input_is_checked_before_the_model_is_loaded(tmp_path, capsys, tiny_checkpoints, args, message):
+    checkpoint = ["--checkpoint", str(tiny_checkpoints / "openvla")]  # located first: it must be there
+    code, err = _run_cli(capsys, *AFFINITY, *checkpoint, *[a.format(tmp=tmp_path) for a in args])
     assert code == 2 and err == f"error: {message.format(tmp=tmp_path)}"
     assert list(tmp_path.iterdir()) == []
 

@@ -146,15 +146,16 @@ LONG = "a" * 5000
     (["--tasks", "1_0"], "--tasks must be a comma-separated list of integers"),
     (["--suite", LONG], "suite 'aaaa"),
     (["--model", LONG], "model 'aaaa"),
-    (["--model", "flower", "--flow-embedding-source", ""], "the <Flow> embedding source must name"),
-    (["--model", "flower", "--flow-embedding-source", "ü/ñ"], "the <Flow> embedding source 'ü/ñ' is neither"),
-    (["--model", "flower", "--flow-embedding-source", LONG], "is neither a file, a folder nor a hub id"),
+    (["--model", "flower", "--checkpoint", "{tmp}", "--flow-embedding-source", ""], "the <Flow> embedding source must name"),
+    (["--model", "flower", "--checkpoint", "{tmp}", "--flow-embedding-source", "ü/ñ"], "the <Flow> embedding source 'ü/ñ' is neither"),
+    (["--model", "flower", "--checkpoint", "{tmp}", "--flow-embedding-source", LONG], "is neither a file, a folder nor a hub id"),
     (["--checkpoint", LONG], "is no usable path"),
 ])
 def test_bad_values_are_one_line_before_anything_runs(tmp_path, capsys, args, message):
     out = tmp_path / "out"
     run = list(RUN_GOAL)
     for flag, value in zip(args[::2], args[1::2]):
+        value = value.replace("{tmp}", str(tmp_path))  # an existing folder: the checkpoint is located first
         if flag in run:
             run[run.index(flag) + 1] = value
         else:
