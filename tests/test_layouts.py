@@ -5,6 +5,7 @@ import contextlib
 import io
 import os
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -140,5 +141,6 @@ def test_flower_stream_missing_for_a_suite_is_a_user_error(monkeypatch):
 
     monkeypatch.setattr(layouts, "flower_stream_file", lambda b: flower_stream_file("libero_nonexistent"))
     protocol = load_policy_preset("flower").protocol
+    from_start = SimpleNamespace(seek=lambda stream, start, n: start())  # a task env's resets, without the env
     with pytest.raises(UserError, match="no FLOWER layout stream for libero_goal: make it with"):
-        layouts.place_rng(None, protocol, BENCHMARK, 0, 0)
+        layouts.place_rng(from_start, protocol, BENCHMARK, 0, 0)

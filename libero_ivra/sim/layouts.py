@@ -11,9 +11,10 @@ the first reset after seeding.
 
 ``layouts = "reference"``: trial k gets the layout the preset's reference loop gives trial k.
 Before trial k's reset the global RNG is put where that loop has it, by replaying the resets
-before it (``replay_resets``: LIBERO's sampling step alone, ~15 ms instead of a ~2 s rebuild,
-drawing exactly what a hard reset draws). The episode itself then starts with a real reset, so
-the result depends on the episode key alone (never on workers, batch, resume or order).
+before it (``SceneResets.seek``: LIBERO's sampling step alone, ~15 ms instead of a ~2 s rebuild,
+drawing exactly what a hard reset draws, from the nearest state already reached). The episode
+itself then starts with a real reset, so the result depends on the episode key alone (never on
+workers, batch, resume or order).
 - ``reference_loop = "openvla"`` (run_libero_eval.py): each task env gets ``env.seed(0)`` once
   at creation, then ``reset(); set_init_state(init[k])`` for k = 0, 1, ...: seed, replay k resets.
 - ``reference_loop = "flower"`` (flower_eval_libero.py): ``seed_everything(0)`` once, then per
@@ -34,47 +35,9 @@ from importlib import resources
 import numpy as np
 
 from libero_ivra.errors import UserError
+from libero_ivra.sim.resets import SceneResets
 
 FLOWER_N_EVAL = 50
-
-
-def replay_resets(env, n: int) -> None:
-    """Draw from the global RNG exactly what ``n`` hard resets of ``env`` (an OffScreenRenderEnv) draw.
-
-    A hard reset compiles a fresh model (fixtures at their XML poses) and data, then runs
-    ``_reset_internal``, whose samplers read the sim (sites on fixtures). Restoring the compiled
-    body poses and resetting the data gives the samplers the same sim, hence the same draws,
-    including the retries after a ``RandomizationError`` (LIBERO's ``ControlEnv.reset`` loop).
-    The sim is left in a sampled state; the episode's own hard reset rebuilds it.
-    """
-    from robosuite.utils.errors import RandomizationError
-
-    inner = env.env
-    if n <= 0:
-        return
-    pos, quat = _compiled_body_poses(inner)
-    model = inner.sim.model
-    for _ in range(n):
-        while True:
-            model.body_pos[:] = pos
-            model.body_quat[:] = quat
-            inner.sim.reset()
-            try:
-                inner._reset_internal()
-                break
-            except RandomizationError:
-                continue
-
-
-def _compiled_body_poses(inner) -> tuple[np.ndarray, np.ndarray]:
-    """The body poses a hard reset starts from (every hard reset of a task env compiles the same XML)."""
-    cached = getattr(inner, "_libero_ivra_body_poses", None)
-    if cached is None:
-        import mujoco
-
-        compiled = mujoco.MjModel.from_xml_string(inner.model.get_xml())
-        cached = inner._libero_ivra_body_poses = (compiled.body_pos.copy(), compiled.body_quat.copy())
-    return cached
 
 
 def flower_stream_file(benchmark: str):
@@ -91,16 +54,16 @@ def _flower_task_state(benchmark: str, task_id: int) -> tuple:
                 float(d["cached_gaussian"][task_id]))
 
 
-def place_rng(env, protocol, benchmark: str, task_id: int, trial: int) -> None:
+def place_rng(resets: SceneResets, protocol, benchmark: str, task_id: int, trial: int) -> None:
     """Put NumPy's global RNG where the protocol's layout setting wants it for trial ``trial``'s reset."""
+    seed = protocol.env_seed
     if protocol.layouts == "first":
-        env.seed(protocol.env_seed)
-        return
-    if protocol.reference_loop == "openvla":
-        env.seed(protocol.env_seed)
+        resets.seek(("seed", seed), lambda: resets.env.seed(seed), 0)
+    elif protocol.reference_loop == "openvla":
+        resets.seek(("seed", seed), lambda: resets.env.seed(seed), trial)
     else:
-        np.random.set_state(_flower_task_state(benchmark, task_id))
-    replay_resets(env, trial)
+        resets.seek(("flower", benchmark, task_id), lambda: np.random.set_state(_flower_task_state(benchmark, task_id)),
+                    trial)
 
 
 def flower_stream(benchmark: str, protocol, n_eval: int = FLOWER_N_EVAL) -> dict[str, np.ndarray]:

@@ -19,8 +19,9 @@ import numpy as np
 
 from libero_ivra.frames import Frames
 from libero_ivra.presets import Protocol
-from libero_ivra.sim.layouts import place_rng, replay_resets
+from libero_ivra.sim.layouts import place_rng
 from libero_ivra.sim.rendering import configure_headless
+from libero_ivra.sim.resets import SceneResets
 from libero_ivra.sim.simulator import simulator_models
 
 
@@ -139,9 +140,13 @@ class CameraGate:
 
 
 class LiberoTaskEnv:
-    """A task env that runs one episode at a time: ``start(trial)``, then ``step(action)``."""
+    """A task env that runs one episode at a time: ``start(trial)``, then ``step(action)``.
 
-    def __init__(self, benchmark: str, task_id: int, protocol: Protocol) -> None:
+    ``hard_reset``: start every trial with LIBERO's own hard reset (the scene rebuilt from its XML)
+    instead of the fast reset that restores the same state in the compiled scene (``sim/resets.py``).
+    """
+
+    def __init__(self, benchmark: str, task_id: int, protocol: Protocol, hard_reset: bool = False) -> None:
         configure_headless()
         from libero.libero import get_libero_path
         from libero.libero.envs import OffScreenRenderEnv
@@ -160,6 +165,8 @@ class LiberoTaskEnv:
                 camera_widths=protocol.image_size,
                 camera_names=list(protocol.cameras),
             )
+        self._resets = SceneResets(self._env, protocol.simulator)
+        self.hard_reset = hard_reset
         self._cameras = CameraGate(self._env.env, protocol)
 
     def frames(self, obs: dict) -> Frames:
@@ -181,20 +188,14 @@ class LiberoTaskEnv:
         reference loop's trial ``trial``, or the first layout), from the episode key alone: no
         episode depends on which ran before it in this env, so results do not depend on scheduling.
         """
-        place_rng(self._env, self.protocol, self.benchmark, self.task_id, trial)
-        # Every reset is hard (the model rebuilt from its XML, ~2 s). A soft reset (``hard_reset =
-        # False``, ~0.4 s) is not exact: it keeps the fixture poses instead of re-sampling them
-        # (LIBERO's placement runs when the model is built) and keeps robot objects whose state
-        # outlives the episode (robosuite 1.4.0 ``SingleArm.reset`` never zeroes the gripper's
-        # ``current_action``, so the next episode's first gripper commands would differ).
-        with simulator_models(self.protocol.simulator):
-            self._env.reset()
-        self._cameras.install()
+        place_rng(self._resets, self.protocol, self.benchmark, self.task_id, trial)
+        self._resets.reset(hard=self.hard_reset)
+        self._cameras.install()  # a hard reset gives the cameras new sensors
         return self.frames(self._cameras.run(lambda: self._env.set_init_state(self.init_states[trial]), True))
 
     def replay_resets(self, n: int) -> None:
-        """Draw from the global RNG what ``n`` resets draw, without rebuilding the scene."""
-        replay_resets(self._env, n)
+        """Draw from the global RNG what the first ``n`` resets of this env draw, without rebuilding the scene."""
+        self._resets.replay(n)
 
     def step(self, action: np.ndarray, render: bool = True) -> tuple[Frames | None, bool]:
         """One control step; the frames are rendered and returned only when ``render`` is set."""
