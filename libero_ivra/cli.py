@@ -84,6 +84,8 @@ Fresh = Annotated[bool, typer.Option("--fresh", help="Start new runs instead of 
 Wait = Annotated[bool, typer.Option("--wait", help="Wait while another process writes the same store (default: exit 2).")]
 RenderEveryStep = Annotated[bool, typer.Option(
     "--render-every-step", help="Render the cameras on every step, read or not (slower; same episodes).")]
+HardReset = Annotated[bool, typer.Option(
+    "--hard-reset", help="Start trials with LIBERO's hard reset, the scene rebuilt (slower; same episodes).")]
 
 
 @dataclass(frozen=True)
@@ -144,7 +146,7 @@ IVRA_OVERRIDES = _OptionGroup.of(
 EXECUTION = _OptionGroup.of(
     "options", _execution, device=(Device, "auto"), workers=(Workers, "1"), batch_size=(BatchSize, None),
     backend=(Backend, "local"), ray_address=(RayAddress, None), ray_actors=(RayActors, None), video=(Video, 0),
-    render_every_step=(RenderEveryStep, False))
+    render_every_step=(RenderEveryStep, False), hard_reset=(HardReset, False))
 
 
 @app.command()

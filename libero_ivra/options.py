@@ -1,7 +1,7 @@
 """Execution options: how a run executes, never what it computes.
 
-Device, simulator workers, batch size, backend, Ray placement, video and rendering every step
-decide speed and side outputs only; episodes are identical under any of them (everything stochastic is seeded from
+Device, simulator workers, batch size, backend, Ray placement, video, rendering every step and
+hard resets decide speed and side outputs only; episodes are identical under any of them (everything stochastic is seeded from
 the episode key). They are therefore not part of the run spec or its hashes. One object carries
 them from the command line through campaigns, ``execute`` and the Ray actors.
 """
@@ -47,6 +47,9 @@ class ExecutionOptions:
     video: film the first that many trials of each task.
     render_every_step: render the cameras on every simulator step, read or not (the slower
         path; frames nobody reads are otherwise skipped, with the same episodes either way).
+    hard_reset: start every trial with LIBERO's own hard reset, the scene rebuilt from its XML
+        (the slower path; the fast reset restores the same state in the compiled scene, with
+        the same episodes either way: ``libero_ivra/sim/resets.py``).
     """
 
     device: str = "auto"
@@ -57,6 +60,7 @@ class ExecutionOptions:
     ray_actors: int | None = None
     video: int = 0
     render_every_step: bool = False
+    hard_reset: bool = False
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

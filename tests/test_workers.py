@@ -55,8 +55,12 @@ def test_reference_run_is_complete(spec, reference):
     assert all(error is None and steps == MAX_STEPS for _, steps, _, _, _, error in reference.values())
 
 
-def test_two_workers_and_batch_three_give_the_same_records(spec, reference, tmp_path):
-    run, _ = execute(spec, tmp_path, ExecutionOptions(workers=2, batch_size=3))
+def test_two_workers_batch_three_and_hard_resets_give_the_same_records(spec, reference, tmp_path):
+    """The reference run's fast resets and LIBERO's own hard reset (``--hard-reset``, as a user types it)."""
+    main(["run", "--suite", "goal", "--model", str(QUICK_RANDOM), "--tasks", "0", "--trials", str(TRIALS),
+          "--max-steps", str(MAX_STEPS), "--workers", "2", "--batch-size", "3", "--hard-reset", "--out", str(tmp_path)])
+    with Store.open(tmp_path / STORE_NAME) as store:
+        (run,) = store.run_names()
     assert records(tmp_path, run) == reference
 
 

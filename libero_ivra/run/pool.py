@@ -48,18 +48,22 @@ def describe(exc: BaseException) -> str:
 
 
 class EnvSlot:
-    """One env slot: keeps the current task's env and reuses it across that task's trials."""
+    """One env slot: keeps the current task's env and reuses it across that task's trials.
 
-    def __init__(self, protocol: Protocol, render_every_step: bool = False) -> None:
+    ``hard_reset``: its env starts each trial with LIBERO's hard reset instead of the fast one.
+    """
+
+    def __init__(self, protocol: Protocol, render_every_step: bool = False, hard_reset: bool = False) -> None:
         self.protocol = protocol
         self.render_every_step = render_every_step
+        self.hard_reset = hard_reset
         self._task: tuple[str, int] | None = None
         self._env: LiberoTaskEnv | None = None
 
     def _env_for(self, key: EpisodeKey) -> LiberoTaskEnv:
         if self._env is None or self._task != (key.suite, key.task_id):
             self.close()
-            self._env = LiberoTaskEnv(key.suite, key.task_id, self.protocol)
+            self._env = LiberoTaskEnv(key.suite, key.task_id, self.protocol, hard_reset=self.hard_reset)
             self._task = (key.suite, key.task_id)
         return self._env
 

@@ -129,7 +129,7 @@ class ShardActor:
         processes, slots = layout(options.n_workers, options.batch_size, len(keys))
         try:
             with ProcessPool(protocol, n_slots=slots, n_workers=processes,
-                             render_every_step=options.render_every_step) as pool:
+                             render_every_step=options.render_every_step, hard_reset=options.hard_reset) as pool:
                 policy = build_policy(spec, options)
                 try:
                     recorder = VideoRecorder.for_run(scratch, self._video_folder, options.video, protocol)

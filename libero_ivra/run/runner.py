@@ -143,7 +143,7 @@ def _execute(
 
     processes, slots = layout(options.n_workers, options.batch_size, len(todo.todo))
     pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes,
-                       render_every_step=options.render_every_step)
+                       render_every_step=options.render_every_step, hard_reset=options.hard_reset)
     try:
         policy = build_policy(spec, options)
         try:

@@ -126,7 +126,7 @@ def _frame_shape(protocol: Protocol, n_slots: int) -> tuple[int, ...]:
 
 
 def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, egl_device: int,
-           render_every_step: bool) -> None:
+           render_every_step: bool, hard_reset: bool) -> None:
     """Worker main: set up EGL for this process, then answer start/step/close messages."""
     # Ctrl-C reaches the whole process group; the parent alone decides, and closes the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -142,7 +142,7 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
 
     shm = SharedMemory(name=shm_name)
     frames_out = np.ndarray(_frame_shape(protocol, n_slots), dtype=np.uint8, buffer=shm.buf)
-    slots = [EnvSlot(protocol, render_every_step) for _ in range(n_slots)]
+    slots = [EnvSlot(protocol, render_every_step, hard_reset) for _ in range(n_slots)]
 
     def put(local: int, frames) -> None:
         for c, cam in enumerate(protocol.cameras):
@@ -182,13 +182,14 @@ class _Worker:
     """Parent-side handle of one worker process and its shared frame block."""
 
     def __init__(self, ctx, protocol: Protocol, index: int, n_slots: int, egl_device: int,
-                 render_every_step: bool) -> None:
+                 render_every_step: bool, hard_reset: bool) -> None:
         self.index = index
         self.n_slots = n_slots
         self.egl_device = egl_device
         self._ctx = ctx
         self._protocol = protocol
         self._render_every_step = render_every_step
+        self._hard_reset = hard_reset
         shape = _frame_shape(protocol, n_slots)
         self.shm = SharedMemory(create=True, size=int(np.prod(shape)))
         self.frames = np.ndarray(shape, dtype=np.uint8, buffer=self.shm.buf)
@@ -202,7 +203,8 @@ class _Worker:
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=_serve,
-            args=(child, self._protocol, self.shm.name, self.n_slots, self.egl_device, self._render_every_step),
+            args=(child, self._protocol, self.shm.name, self.n_slots, self.egl_device, self._render_every_step,
+                  self._hard_reset),
             name=f"libero-sim-{self.index}", daemon=True,
         )
         try:
@@ -270,12 +272,13 @@ class ProcessPool:
 
     Slot ``s`` lives in worker ``s % n_workers``; a worker with several slots steps them one
     after another. Worker ``i`` renders on ``egl_devices[i % len(egl_devices)]``, only the frames
-    that will be read unless ``render_every_step`` is set.
+    that will be read unless ``render_every_step`` is set; ``hard_reset`` starts every trial with
+    LIBERO's hard reset instead of the fast one.
     """
 
     def __init__(self, protocol: Protocol, n_slots: int, n_workers: int | None = None,
                  egl_device_ids: list[int] | None = None, start_method: str = "spawn",
-                 render_every_step: bool = False) -> None:
+                 render_every_step: bool = False, hard_reset: bool = False) -> None:
         n_workers = n_workers or n_slots
         if not 1 <= n_workers <= n_slots:
             raise ValueError(f"need 1 <= workers <= slots, got {n_workers} workers for {n_slots} slots")
@@ -285,7 +288,8 @@ class ProcessPool:
         devices = egl_device_ids or egl_devices()
         ctx = mp.get_context(start_method)
         self._workers = [
-            _Worker(ctx, protocol, i, len(range(i, n_slots, n_workers)), devices[i % len(devices)], render_every_step)
+            _Worker(ctx, protocol, i, len(range(i, n_slots, n_workers)), devices[i % len(devices)], render_every_step,
+                    hard_reset)
             for i in range(n_workers)
         ]
         try:
