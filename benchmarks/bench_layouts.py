@@ -4,8 +4,8 @@
 
 For every task of Spatial, Object, Goal and Long: the fixtures' poses of trials 0..trials-1 as
 OpenVLA's loop samples them (env.seed(0), then one reset per trial), and the largest displacement
-of any fixture versus trial 0. Then, on libero_goal task 0: a hard reset, a replayed reset, and
-the reference start of trial 49 against the first-layout start.
+of any fixture versus trial 0. Then, on libero_goal task 0, in a fresh env: the start of trial 49
+(49 replayed resets, then the reset) under the reference and the first layouts, and 49 replays.
 """
 
 import sys
@@ -29,10 +29,9 @@ def displacement(benchmark: str, protocol, trials: int) -> list[float]:
     for info in task_infos(benchmark):
         env = LiberoTaskEnv(benchmark, info.task_id, protocol)
         try:
-            env._env.seed(0)
             poses = []
-            for _ in range(trials):
-                env.replay_resets(1)
+            for trial in range(trials):
+                env.start(trial)
                 poses.append(fixture_poses(env))
             out.append(max((100 * np.linalg.norm(p - poses[0], axis=1).max() for p in poses[1:]), default=0.0)
                        if poses[0].size else 0.0)
@@ -44,21 +43,18 @@ def displacement(benchmark: str, protocol, trials: int) -> list[float]:
 def costs(protocol) -> None:
     from dataclasses import replace
 
-    env = LiberoTaskEnv("libero_goal", 0, protocol)
-    try:
-        for label, proto in (("first", replace(protocol, layouts="first")), ("reference", protocol)):
-            env.protocol = proto
-            times = []
-            for _ in range(3):
+    for label, proto in (("first", replace(protocol, layouts="first")), ("reference", protocol)):
+        env = LiberoTaskEnv("libero_goal", 0, proto)  # fresh: no reset states reached yet
+        try:
+            t0 = time.perf_counter()
+            env.start(49)
+            print(f"start(trial 49), layouts {label}: {time.perf_counter() - t0:.2f} s")
+            if label == "reference":
                 t0 = time.perf_counter()
-                env.start(49)
-                times.append(time.perf_counter() - t0)
-            print(f"start(trial 49), layouts {label}: {min(times):.2f} s (best of 3)")
-        t0 = time.perf_counter()
-        env.replay_resets(49)
-        print(f"49 replayed resets: {time.perf_counter() - t0:.2f} s")
-    finally:
-        env.close()
+                env.replay_resets(49)
+                print(f"49 replayed resets: {time.perf_counter() - t0:.2f} s")
+        finally:
+            env.close()
 
 
 def main() -> None:

@@ -12,8 +12,11 @@ Measured in one run, on LIBERO-Goal task 0, with plumbing policies that act like
   versus building with random initialisation and copying the tensors in (the former way).
 - Worker start-up (fresh interpreter, EGL probe, simulator imports) and peak RSS, without torch
   (today's workers) and with ``import torch`` added (what each worker paid before).
+- Resets: a trial's start (reset, initial state, first frame) with the fast reset versus LIBERO's
+  hard reset (``--hard-reset``), trials 1-5 in order after trial 0 as a worker runs them; and
+  full episodes through the runner both ways, as episodes per hour.
 - A projection of a full FLOWER and a full OpenVLA evaluation's simulator time from these
-  figures (formula printed with it).
+  figures (formula printed with it), with fast and with hard resets.
 
 FLOWER episodes run the protocol's full 520 policy steps (``BENCH_FLOWER_STEPS=100`` for a
 quicker look: resets then weigh more, so the ratio is lower); OpenVLA episodes run LIBERO-Goal's
@@ -67,20 +70,47 @@ class FixedAction(Policy):
         return np.zeros((len(slots), 7))
 
 
-def runner_steps_per_s(protocol, policy: Policy, steps: int, render_every_step: bool) -> float:
-    """One episode through the runner (one simulator worker), env construction excluded."""
-    key = EpisodeKey(SUITE, TASK, 0)
-    with ProcessPool(protocol, n_slots=1, n_workers=1, render_every_step=render_every_step) as pool:
-        evaluate(pool, policy, [key], max_steps=1, base_seed=BASE_SEED, on_episode=lambda r: None)  # builds the env
-        stats = evaluate(pool, policy, [key], max_steps=steps, base_seed=BASE_SEED, on_episode=lambda r: None)
-    return (protocol.wait_steps + steps) / stats.wall_s
+def runner_episode_s(protocol, policy: Policy, steps: int, render_every_step: bool = False,
+                     hard_reset: bool = False) -> float:
+    """Seconds of one episode (trial 1, after trial 0) through the runner (one simulator worker), env construction excluded."""
+    first, second = EpisodeKey(SUITE, TASK, 0), EpisodeKey(SUITE, TASK, 1)
+    with ProcessPool(protocol, n_slots=1, n_workers=1, render_every_step=render_every_step,
+                     hard_reset=hard_reset) as pool:
+        evaluate(pool, policy, [first], max_steps=1, base_seed=BASE_SEED, on_episode=lambda r: None)  # builds the env
+        return evaluate(pool, policy, [second], max_steps=steps, base_seed=BASE_SEED, on_episode=lambda r: None).wall_s
+
+
+def reset_seconds(protocol, hard_reset: bool, trials: int = 5) -> tuple[float, float]:
+    """Median (reset, trial start) seconds in this process, trials in order after trial 0 as a worker runs them.
+
+    The reset: the RNG placed for the trial and the env reset; the start adds the initial state
+    and the first frame. The first start (excluded) compiles the scene once per task env.
+    """
+    from libero_ivra.sim.layouts import place_rng
+    from libero_ivra.sim.libero_env import LiberoTaskEnv
+
+    env = LiberoTaskEnv(SUITE, TASK, protocol, hard_reset=hard_reset)
+
+    def timed(fn) -> float:
+        t0 = time.monotonic()
+        fn()
+        return time.monotonic() - t0
+
+    try:
+        env.start(0)
+        starts = [timed(lambda k=k: env.start(k)) for k in range(1, trials + 1)]
+        resets = [timed(lambda k=k: (place_rng(env._resets, protocol, SUITE, TASK, k), env._resets.reset(hard_reset)))
+                  for k in range(trials + 1, 2 * trials + 1)]
+    finally:
+        env.close()
+    return float(np.median(resets)), float(np.median(starts))
 
 
 @dataclasses.dataclass
 class Costs:
     """Per-call costs measured on the env in this process (seconds)."""
 
-    reset: float  # reset + initial state (first frame rendered)
+    reset: float  # reset + initial state (first frame rendered), fast reset
     step: float  # a step, cameras not rendered
     rendered_step: float  # a step with the cameras rendered
     steps_per_s: float  # the physical-limit loop's rate
@@ -94,8 +124,9 @@ def physical_limit(protocol, steps: int) -> Costs:
     wait, zero = np.asarray(protocol.wait_action), np.zeros(7)
     plain, rendered = [], []
     try:
+        env.start(0)  # as a worker's env after its first trial: the scene compiled, trial 0's state reached
         started = time.monotonic()
-        env.start(0)
+        env.start(1)
         reset = time.monotonic() - started
         schedule = [(wait, i == protocol.wait_steps - 1) for i in range(protocol.wait_steps)]
         schedule += [(zero, i % CHUNK == CHUNK - 1 and i < steps - 1) for i in range(steps)]
@@ -233,12 +264,18 @@ def main() -> None:
                f"load average {load[0]:.1f}/{load[1]:.1f}/{load[2]:.1f} at start")
     flower_p, openvla_p = load_policy_preset("flower").protocol, load_policy_preset("openvla").protocol
     console.print(f"[bold]simulator speed benchmark[/]: {SUITE} task {TASK}; {machine}")
+    started = time.monotonic()
 
     limit = physical_limit(flower_p, FLOWER_STEPS)
-    flower_on = runner_steps_per_s(flower_p, FixedChunks(), FLOWER_STEPS, render_every_step=False)
-    flower_every = runner_steps_per_s(flower_p, FixedChunks(), FLOWER_STEPS, render_every_step=True)
-    openvla_on = runner_steps_per_s(openvla_p, FixedAction(), OPENVLA_STEPS, render_every_step=False)
-    openvla_every = runner_steps_per_s(openvla_p, FixedAction(), OPENVLA_STEPS, render_every_step=True)
+    flower_steps, openvla_steps = flower_p.wait_steps + FLOWER_STEPS, openvla_p.wait_steps + OPENVLA_STEPS
+    flower_s = runner_episode_s(flower_p, FixedChunks(), FLOWER_STEPS)
+    flower_every = flower_steps / runner_episode_s(flower_p, FixedChunks(), FLOWER_STEPS, render_every_step=True)
+    flower_hard_s = runner_episode_s(flower_p, FixedChunks(), FLOWER_STEPS, hard_reset=True)
+    openvla_s = runner_episode_s(openvla_p, FixedAction(), OPENVLA_STEPS)
+    openvla_every = openvla_steps / runner_episode_s(openvla_p, FixedAction(), OPENVLA_STEPS, render_every_step=True)
+    openvla_hard_s = runner_episode_s(openvla_p, FixedAction(), OPENVLA_STEPS, hard_reset=True)
+    flower_on, openvla_on = flower_steps / flower_s, openvla_steps / openvla_s
+    (hard_reset, hard_start), (fast_reset, fast_start) = reset_seconds(flower_p, True), reset_seconds(flower_p, False)
     openvla_rendered = rendered_step_cost(openvla_p)
     with tempfile.TemporaryDirectory() as tmp:
         loads = load_times(Path(tmp))
@@ -255,6 +292,12 @@ def main() -> None:
     table.add_row("OpenVLA protocol, runner, render on demand", f"{openvla_on:.2f}", "")
     table.add_row("OpenVLA protocol, runner, render every step", f"{openvla_every:.2f}",
                   f"on demand {openvla_on / openvla_every:.3f}x")
+    table.add_row("reset (s): hard / fast", f"{hard_reset:.3f} / {fast_reset:.3f}", f"fast {hard_reset / fast_reset:.1f}x")
+    table.add_row("trial start (s, reset + initial state + FLOWER frames): hard / fast",
+                  f"{hard_start:.3f} / {fast_start:.3f}", f"fast {hard_start / fast_start:.1f}x")
+    for name, fast_s, hard_s in (("FLOWER", flower_s, flower_hard_s), ("OpenVLA", openvla_s, openvla_hard_s)):
+        table.add_row(f"{name} protocol, runner, episodes per hour: fast / hard reset",
+                      f"{3600 / fast_s:.1f} / {3600 / hard_s:.1f}", f"fast {hard_s / fast_s:.3f}x")
     for name, (meta, former) in loads.items():
         table.add_row(f"tiny {name} load (s): meta device / former", f"{meta:.3f} / {former:.3f}", f"{meta / former:.2f}")
     table.add_row("worker start-up (s): without torch / with torch", f"{start_plain[0]:.2f} / {start_torch[0]:.2f}",
@@ -263,7 +306,8 @@ def main() -> None:
                   f"{start_plain[1] / start_torch[1]:.2f}")
     console.print(table)
 
-    console.print(f"per-call costs (FLOWER cameras): reset {limit.reset:.2f} s, step {1000 * limit.step:.1f} ms, "
+    console.print(f"per-call costs (FLOWER cameras): trial start {limit.reset:.3f} s (hard reset {hard_start:.2f} s), "
+                  f"step {1000 * limit.step:.1f} ms, "
                   f"rendered step {1000 * limit.rendered_step:.1f} ms; OpenVLA camera: rendered step "
                   f"{1000 * openvla_rendered:.1f} ms")
     console.print("projection, one simulator worker, every episode failing at its step limit (upper bound), policy "
@@ -276,13 +320,20 @@ def main() -> None:
     ):
         hours, episodes, parts = projection(name, c, renders_of)
         every, _, _ = projection(name, c, lambda s, w=load_policy_preset(name).protocol.wait_steps: 1 + w + s)
-        console.print(f"  {name}: {episodes} episodes ({', '.join(parts)}): {hours:.1f} h on demand, {every:.1f} h "
-                      f"rendering every step ({every / hours:.2f}x); with W workers on W free cores divide by W")
+        hard, _, _ = projection(name, dataclasses.replace(c, reset=limit.reset + hard_start - fast_start), renders_of)
+        console.print(f"  {name}: {episodes} episodes ({', '.join(parts)}): {hours:.1f} h on demand with fast resets, "
+                      f"{hard:.1f} h with hard resets ({hard / hours:.2f}x), {every:.1f} h rendering every step "
+                      f"({every / hours:.2f}x); with W workers on W free cores divide by W")
     verdicts = [("FLOWER on demand / every step", flower_on / flower_every, 5.0),
                 ("FLOWER on demand / physical limit", flower_on / limit.steps_per_s, 0.9),
-                ("OpenVLA on demand / every step", openvla_on / openvla_every, 1.03)]
+                ("OpenVLA on demand / every step", openvla_on / openvla_every, 1.03),
+                ("reset, hard / fast", hard_reset / fast_reset, 10.0),
+                ("FLOWER episodes per hour, fast / hard reset", flower_hard_s / flower_s, 1.1)]
     for name, value, goal in verdicts:
         console.print(f"{name} = {value:.3f} ({'meets' if value >= goal else 'misses'} the {goal} goal)")
+    load = os.getloadavg()
+    console.print(f"load average at the end {load[0]:.1f}/{load[1]:.1f}/{load[2]:.1f}; "
+                  f"{(time.monotonic() - started) / 60:.0f} min")
     rusage = resource.getrusage(resource.RUSAGE_SELF)
     console.print(f"benchmark process peak RSS {rusage.ru_maxrss / 1024:.0f} MiB")
 
