@@ -187,9 +187,11 @@ def mismatches(expected: dict[int, tuple[Snapshot, Snapshot]], runs: list[Run], 
 
 #: What the fast reset restores, each of which can be left out to show that it is needed: the
 #: compiled model's written fields (the fixtures' poses, the site colours), the growing
-#: property-sampler list, the gripper action.
+#: property-sampler list, the gripper action, a new sim's forward passes.
 MODEL_PIECES = {"body_poses": ("body_pos", "body_quat"), "site_rgba": ("site_rgba",)}
-PIECES = (*MODEL_PIECES, "property_samplers", "gripper_action")
+METHOD_PIECES = {"property_samplers": "_restore_property_samplers", "gripper_action": "_zero_gripper_actions",
+                 "forward_passes": "_forward_as_built"}
+PIECES = (*MODEL_PIECES, *METHOD_PIECES)
 assert sorted(f for fields in MODEL_PIECES.values() for f in fields) == sorted(WRITTEN_MODEL_FIELDS)
 
 
@@ -209,10 +211,8 @@ def leaving_out(piece: str) -> Iterator[None]:
                 getattr(model, name)[:] = value
 
         patch = mock.patch.object(SceneResets, "_restore_scene", without)
-    elif piece == "property_samplers":
-        patch = mock.patch.object(SceneResets, "_restore_property_samplers", lambda self: None)
-    elif piece == "gripper_action":
-        patch = mock.patch.object(SceneResets, "_zero_gripper_actions", lambda self: None)
+    elif piece in METHOD_PIECES:
+        patch = mock.patch.object(SceneResets, METHOD_PIECES[piece], lambda self: None)
     else:
         raise ValueError(f"unknown piece {piece!r}; one of {', '.join(PIECES)}")
     with patch:

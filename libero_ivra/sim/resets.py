@@ -5,9 +5,10 @@ the scene's MJCF (``_load_model``: new robot, gripper, object and sampler instan
 new ``MjModel``/``MjData`` (``_initialize_sim``), creates a new render context, runs
 ``_reset_internal`` (robot and controller reset, fixture and object placement drawn from NumPy's
 global RNG) and gives the observables new sensors: 2-5 s per trial. Every hard reset of a task env
-compiles the same XML, so the fast reset keeps the compiled model and restores, before robosuite's
-own soft reset (``hard_reset=False``: ``sim.reset()``, ``_reset_internal``, observables reset,
-first observations), what that soft reset would otherwise leave from the previous episode:
+compiles the same XML, so the fast reset keeps the compiled model and restores, before the steps
+of robosuite's reset that follow the rebuild (``sim.reset()``, the forward passes of a new sim and
+render context, ``_reset_internal``, observables reset, first observations), what they would
+otherwise leave from the previous episode:
 
 - the compiled model's written fields (``WRITTEN_MODEL_FIELDS``): the placement writes the
   sampled fixture poses into ``model.body_pos``/``body_quat``, and the samplers of objects placed
@@ -18,17 +19,22 @@ first observations), what that soft reset would otherwise leave from the previou
   one per load so far, retries after a ``RandomizationError`` included (LIBERO's
   ``ControlEnv.reset`` loop reloads the scene each time);
 - the gripper's ``current_action``: a rebuilt gripper starts at zero, robosuite 1.4.0 never zeroes
-  it on a soft reset, and the gripper command integrates it.
+  it on a soft reset, and the gripper command integrates it;
+- the forward passes of a new sim: MuJoCo's forward writes ``qacc_warmstart``, where the
+  constraint solver starts next, and a hard reset makes two before its placement (the new sim's,
+  the new render context's); without them a scene whose solver stops short of convergence
+  (libero_object_object task 4) ends its forward passes a few bits apart.
 
-Renewed by the soft reset itself: ``MjData`` (``mj_resetData``; then ``_reset_internal`` and a
-forward pass compute everything the episode reads), the robot's joint positions, controller
+Renewed by these steps themselves: ``MjData`` (``mj_resetData``; then ``_reset_internal`` and
+the forward passes compute everything the episode reads), the robot's joint positions, controller
 (``Robot.reset`` loads a new one) and buffers, the observables and their sampling clocks
 (``Observable.reset``), ``timestep``/``done``. Unchanged by construction: the render context reads
 the model and data in place at every render, the observables keep their (gated) camera sensors
 (``CameraGate``), and the env's other objects are rebuilt by a hard reset with identical content.
-``benchmarks/check_resets.py`` proves the result bit-identical to the hard reset on every task of
-every suite, LIBERO-PRO variants included; ``tests/test_resets.py`` checks representative scenes
-and that leaving out any restored piece breaks it. ``--hard-reset`` keeps LIBERO's own reset.
+``benchmarks/check_resets.py`` compares the result with the hard reset, bit for bit, over tasks of
+every suite, LIBERO-PRO variants included (docs/scale.md says which were checked);
+``tests/test_resets.py`` checks two scenes that together carry every restored piece, and that
+leaving out any one breaks the equality. ``--hard-reset`` keeps LIBERO's own reset.
 
 Both resets take their draws from NumPy's global RNG, which ``layouts.place_rng`` positions with
 ``seek``: the state before each reset of the reference stream is kept once reached, so the trials
@@ -133,19 +139,33 @@ class SceneResets:
         for robot in self._inner.robots:
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
 
+    def _forward_as_built(self) -> None:
+        """The forward passes of a hard reset's new sim (``_initialize_sim``) and render context."""
+        self._inner.sim.forward()
+        self._inner.sim.forward()
+
     def _sample(self) -> None:
         """LIBERO's sampling step alone: the draws of a reset, leaving the sim in a sampled state."""
         self._inner.sim.reset()
         self._inner._reset_internal()
 
     def _soft_reset(self) -> None:
+        """robosuite's ``MujocoEnv.reset`` (environments/base.py) on the compiled scene, its forward passes included.
+
+        A forward pass writes ``qacc_warmstart`` (where the constraint solver starts next), so the
+        two a hard reset makes before ``_reset_internal`` are made here too: ``_initialize_sim``'s
+        and the new render context's (``MjRenderContext.__init__``). The observables keep their
+        sensors (a hard reset gives them new ones bound to its new objects).
+        """
         inner = self._inner
         self._zero_gripper_actions()
-        inner.hard_reset = False
-        try:
-            inner.reset()
-        finally:
-            inner.hard_reset = True
+        inner.sim.reset()
+        self._forward_as_built()
+        inner._reset_internal()
+        inner.sim.forward()
+        inner._obs_cache = {}
+        inner.visualize(vis_settings={vis: False for vis in inner._visualizations})
+        inner._get_observations(force_update=True)
 
     def _hard_reset(self) -> None:
         """LIBERO's reset itself, given the reference env's sampler list (each load appends one set)."""
