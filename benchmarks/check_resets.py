@@ -15,7 +15,7 @@ Default: every suite (the standard ones and the 16 LIBERO-PRO variants) under th
 ``--hard-reset``. ``--leave-out``: afterwards, in the same env, each piece the fast reset restores
 left out of one trial, and whether that trial then differs (the piece is "caught");
 ``--references DIR`` keeps the reference snapshots between runs (they take most of the time).
-About 25 s per task on a loaded 2-core CPU.
+About 1-2 min per task on a loaded 2-core CPU (most of it the references), 35-45 s with them kept.
 """
 
 from __future__ import annotations

@@ -25,6 +25,8 @@ workers, batch, resume or order).
   Assumed, not checkable without the reference's model: nothing else in that process draws from
   NumPy's global RNG (the policy samples with torch). ``n_eval`` is 50, every fixed initial
   state; the script's shipped config runs 20, which gives other layouts from task 1 on.
+A replay counts LIBERO's scene loads: each appends one more set of open/close and turn-on/off
+samplers, so the k-th reset of a fresh env draws k + 1 sets (``resets.py``).
 Neither episode steps nor ``set_init_state`` draw from the RNG (``tests/test_layouts.py``).
 """
 
