@@ -9,6 +9,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,7 +25,9 @@ from libero_ivra.run.runner import execute
 from libero_ivra.run.scheduler import MAX_RETRIES, evaluate
 from libero_ivra.run.workers import layout
 from libero_ivra.spec import EpisodeKey
+from libero_ivra.store import STORE_NAME, Store
 
+QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # quick_random_spec's preset
 MAX_STEPS = 6  # of quick_random_spec (conftest.py): 3 trials of LIBERO-Goal task 0, 6 steps each
 
 
@@ -33,8 +36,13 @@ def test_reference_run_is_complete(quick_random_spec, quick_random_reference):
     assert all(error is None and steps == MAX_STEPS for _, steps, _, _, _, error in quick_random_reference.values())
 
 
-def test_two_workers_and_batch_three_give_the_same_records(quick_random_spec, quick_random_reference, tmp_path):
-    run, _ = execute(quick_random_spec, tmp_path, ExecutionOptions(workers=2, batch_size=3))
+def test_two_workers_batch_three_and_hard_resets_give_the_same_records(quick_random_spec, quick_random_reference,
+                                                                     tmp_path):
+    """The reference run's fast resets and LIBERO's own hard reset (``--hard-reset``, as a user types it)."""
+    main(["run", "--suite", "goal", "--model", str(QUICK_RANDOM), "--tasks", "0", "--trials", str(quick_random_spec.trials),
+          "--max-steps", str(MAX_STEPS), "--workers", "2", "--batch-size", "3", "--hard-reset", "--out", str(tmp_path)])
+    with Store.open(tmp_path / STORE_NAME) as store:
+        (run,) = store.run_names()
     assert episode_records(tmp_path, run) == quick_random_reference
 
 
