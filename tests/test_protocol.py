@@ -127,3 +127,29 @@ def test_unknown_layout_or_simulator_is_a_user_error(tmp_path, line, message):
                    f"wait_steps = 0\nwait_action = [0, 0, 0, 0, 0, 0, 0]\n{line}\n")
     with pytest.raises(UserError, match=message):
         load_policy_preset(str(bad))
+
+
+def test_reference_layouts_of_an_earlier_replay_are_another_protocol():
+    """Runs stored before the replay counted LIBERO's scene loads read back as revision 1: another
+    protocol hash (never resumed or paired with new runs), labelled, and refused when replayed."""
+    from libero_ivra.presets import LAYOUT_REPLAY
+    from libero_ivra.sim.layouts import place_rng
+
+    now = load_policy_preset("openvla").protocol
+    stored = {k: v for k, v in now.to_dict().items() if k != "layout_replay"}  # what the former version stored
+    before = Protocol.from_dict(stored)
+    assert (now.layout_replay, before.layout_replay) == (LAYOUT_REPLAY, 1)
+    assert before.to_dict() != now.to_dict() and Protocol.from_dict(now.to_dict()) == now
+    assert "replay revision 1" in before.settings_text and "revision" not in now.settings_text
+    first = Protocol.from_dict({**stored, "layouts": "first"})
+    assert "layout_replay" not in first.to_dict()  # nothing is replayed: the hash is the former one
+    with pytest.raises(UserError, match="replayed by revision 1"):
+        place_rng(None, before, "libero_goal", 0, 1)
+
+
+def test_the_replay_revision_is_no_preset_setting(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('kind = "zero"\n[protocol]\nimage_size = 128\ncameras = ["agentview"]\nrotate_180 = false\n'
+                   "wait_steps = 0\nwait_action = [0, 0, 0, 0, 0, 0, 0]\nlayout_replay = 1\n")
+    with pytest.raises(UserError, match="layout_replay"):
+        load_policy_preset(str(bad))

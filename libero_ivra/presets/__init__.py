@@ -26,8 +26,15 @@ CAMERAS = ("agentview", "galleryview", "robot0_eye_in_hand", "robot0_robotview")
 LAYOUTS = ("reference", "first")  # see libero_ivra/sim/layouts.py
 REFERENCE_LOOPS = ("openvla", "flower")
 SIMULATORS = ("robosuite-1.4.1", "robosuite-1.4.0")  # see libero_ivra/sim/simulator.py
-# Runs recorded before these settings existed seeded every reset on the installed robosuite.
-RECORDED_BEFORE_SETTINGS = {"layouts": "first", "reference_loop": "openvla", "simulator": "robosuite-1.4.0"}
+#: How ``reference`` layouts are replayed (sim/resets.py): revision 2 counts LIBERO's scene loads,
+#: each of which adds one more set of property samplers that every later reset draws from; revision
+#: 1 drew one set per reset, which gives other layouts from trial 1 on wherever a scene has such
+#: samplers (e.g. libero_spatial task 4). Not a preset setting: the revision this version runs.
+LAYOUT_REPLAY = 2
+# Runs recorded before these settings existed seeded every reset on the installed robosuite, and
+# replayed reference layouts with revision 1.
+RECORDED_BEFORE_SETTINGS = {"layouts": "first", "reference_loop": "openvla", "simulator": "robosuite-1.4.0",
+                            "layout_replay": 1}
 #: Which tokens of each image IVRA mixes: ``patches`` (the image's patch tokens only) or
 #: ``released`` (FLOWER's released IVRA overlay: ``[v*N, (v+1)*N)`` with N patches per view,
 #: i.e. each view's pooled token included and the spans shifted; only FLOWER has that layout).
@@ -142,6 +149,8 @@ class Protocol:
     #: Robot-state observations handed to the policy with the frames (read at the same step), by
     #: robosuite name, e.g. ``("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")``.
     state: tuple[str, ...] = ()
+    #: The replay revision of ``reference`` layouts (``LAYOUT_REPLAY``; stored runs may hold an older one).
+    layout_replay: int = LAYOUT_REPLAY
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("layouts", self.layouts, LAYOUTS), ("reference_loop", self.reference_loop, REFERENCE_LOOPS),
@@ -163,6 +172,8 @@ class Protocol:
             "simulator": self.simulator,
             # Stated only when a policy reads robot state, so protocols without it keep their hashes.
             **({"state": list(self.state)} if self.state else {}),
+            # Reference layouts of another replay revision are other layouts: another protocol.
+            **({"layout_replay": self.layout_replay} if self.layouts == "reference" else {}),
         }
 
     @classmethod
@@ -181,6 +192,8 @@ class Protocol:
     def settings_text(self) -> str:
         """E.g. ``layouts reference (openvla loop), simulator robosuite-1.4.1``."""
         loop = f" ({self.reference_loop} loop)" if self.layouts == "reference" else ""
+        if self.layouts == "reference" and self.layout_replay != LAYOUT_REPLAY:
+            loop = f" ({self.reference_loop} loop, replay revision {self.layout_replay})"
         return f"layouts {self.layouts}{loop}, simulator {self.simulator}"
 
 
@@ -347,7 +360,7 @@ PRESET_KEYS = ("name", "kind", "protocol", "checkpoints", "ivra", "model")
 
 def _protocol(p: dict[str, Any], what: str) -> Protocol:
     """A preset's ``[protocol]`` table, every field type-checked (and its values by ``Protocol``)."""
-    _check_keys(p, [f.name for f in fields(Protocol)], f"{what}: [protocol]")
+    _check_keys(p, [f.name for f in fields(Protocol) if f.name != "layout_replay"], f"{what}: [protocol]")
     cameras = _typed(p, "cameras", list, what)
     if not cameras or any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
         raise UserError(f"{what}: cameras must be a non-empty list of {', '.join(CAMERAS)}, each at most once, "

@@ -37,6 +37,7 @@ from importlib import resources
 import numpy as np
 
 from libero_ivra.errors import UserError
+from libero_ivra.presets import LAYOUT_REPLAY
 from libero_ivra.sim.resets import SceneResets
 
 FLOWER_N_EVAL = 50
@@ -84,6 +85,9 @@ def _flower_task_state(benchmark: str, task_id: int) -> tuple:
 
 def place_rng(resets: SceneResets, protocol, benchmark: str, task_id: int, trial: int) -> None:
     """Put NumPy's global RNG where the protocol's layout setting wants it for trial ``trial``'s reset."""
+    if protocol.layouts == "reference" and protocol.layout_replay != LAYOUT_REPLAY:
+        raise UserError(f"this run's reference layouts were replayed by revision {protocol.layout_replay}, which "
+                        "drew one set of LIBERO's property samplers per reset; they cannot be reproduced, run it again")
     seed = protocol.env_seed
     if protocol.layouts == "first":
         resets.seek(("seed", seed), lambda: resets.env.seed(seed), 0)
