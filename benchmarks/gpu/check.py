@@ -16,7 +16,7 @@ phases still run).
   rendered by EGL on the GPU, with the plumbing policies of ``bench_runner.py``.
 - ``simulator``: env steps/s with 1, 4, 8 and 16 workers (one slot each) under the ``zero``
   policy, which reads no frame: the simulator's ceiling on this machine.
-- ``models``: each kind of ``MODEL_KINDS`` at its real shape with random weights, built on the
+- ``models``: each kind of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT) at its real shape with random weights, built on the
   GPU in bf16: policy steps/s at batch 1 ``strict`` and batch 16 ``fast``, the fraction of
   action outputs that differ between the two on the same inputs, and IVRA's overhead.
 - ``flash_attention``: whether FlashAttention-2 imports (``strict`` uses it when it does).
@@ -181,34 +181,52 @@ class ModelKind:
     ivra: Callable
 
 
-def _openvla_build(tiny: bool, device, dtype, samples: int):
-    import numpy as np
+TEXTS = ("put the bowl on the plate", "open the middle drawer of the cabinet", "turn on the stove",
+         "put the wine bottle on top of the cabinet")
+
+
+def _prismatic_7b(build, device, dtype):
+    """A Prismatic network at OpenVLA-7B's shape (the released text_config: 4.40.1 defaults, vocab 32064;
+    the full ViTs), random weights, built on ``device`` in ``dtype``."""
     import torch
 
-    from libero_ivra.policies.openvla import OpenVLA, OpenVLAProcessor, make_tiny_checkpoint
-    from libero_ivra.policies.openvla.config import LLAMA_4_40_1_DEFAULTS, OpenVLAConfig
-    from libero_ivra.policies.openvla.loading import default_dtype, load_config, load_from_folder
-    from libero_ivra.policies.openvla.observation import libero_preprocess
-    from libero_ivra.policies.openvla.tiny import tiny_config_dict
+    from libero_ivra.policies.prismatic.config import LLAMA_4_40_1_DEFAULTS, OpenVLAConfig
+    from libero_ivra.policies.prismatic.loading import default_dtype
+    from libero_ivra.policies.prismatic.tiny import tiny_config_dict
+
+    config = tiny_config_dict({}) | {"timm_overrides": {}}
+    config["text_config"] = {**{k: LLAMA_4_40_1_DEFAULTS[k] for k in ("hidden_size", "intermediate_size",
+                                                                      "num_attention_heads", "num_hidden_layers")},
+                             "model_type": "llama", "pad_token_id": 32000, "vocab_size": 32064}
+    with torch.device(device), default_dtype(dtype):
+        model = build(OpenVLAConfig.from_dict(config))
+    return model.eval()
+
+
+def _libero_frames():
+    """Two LIBERO renders (libero_goal task 0, rotated), through the LIBERO image pipeline."""
+    import numpy as np
+
+    from libero_ivra.policies.prismatic.observation import libero_preprocess
+
+    data = np.load(ROOT / "tests" / "fixtures" / "openvla_preprocess" / "preprocess.npz")
+    return [libero_preprocess(data[f"input_{i}"], crop=True) for i in (0, 1)]
+
+
+def _openvla_build(tiny: bool, device, dtype, samples: int):
+    from libero_ivra.policies.openvla import OpenVLA, make_tiny_checkpoint
+    from libero_ivra.policies.openvla.loading import load_config, load_from_folder
+    from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 
     folder = make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="openvla-tiny-")))  # processor files, tiny weights
     if tiny:
         model = load_from_folder(folder, load_config(folder, True), device=device, dtype=dtype)
-    else:  # OpenVLA-7B: the released text_config (4.40.1 defaults, vocab 32064), the full ViTs, random weights
-        config = tiny_config_dict() | {"timm_overrides": {}}
-        config["text_config"] = {**{k: LLAMA_4_40_1_DEFAULTS[k] for k in ("hidden_size", "intermediate_size",
-                                                                          "num_attention_heads", "num_hidden_layers")},
-                                 "model_type": "llama", "pad_token_id": 32000, "vocab_size": 32064}
-        with torch.device(device), default_dtype(dtype):
-            model = OpenVLA(OpenVLAConfig.from_dict(config))
-        model.eval()
-    processor = OpenVLAProcessor.from_pretrained(folder)
-    data = np.load(ROOT / "tests" / "fixtures" / "openvla_preprocess" / "preprocess.npz")
-    frames = [data["input_0"], data["input_1"]]  # two LIBERO renders (libero_goal task 0), rotated
-    texts = ["put the bowl on the plate", "open the middle drawer of the cabinet", "turn on the stove",
-             "put the wine bottle on top of the cabinet"]
-    ids = processor.input_ids([texts[i % len(texts)] for i in range(samples)])
-    pixels = processor.pixel_values([libero_preprocess(frames[i % 2], crop=True) for i in range(samples)])
+    else:
+        model = _prismatic_7b(OpenVLA, device, dtype)
+    processor = PrismaticProcessor.from_pretrained(folder)
+    images = _libero_frames()
+    ids = processor.input_ids([TEXTS[i % len(TEXTS)] for i in range(samples)])
+    pixels = processor.pixel_values([images[i % 2] for i in range(samples)])
     return model, (ids, pixels.to(device=device, dtype=dtype))
 
 
@@ -222,15 +240,47 @@ def _openvla_act(model, inputs, numerics: str, batch: int):
                           for i in range(0, len(ids), batch)]).numpy()
 
 
-def _openvla_ivra(model, enabled: bool) -> None:
-    from libero_ivra.presets import load_policy_preset
+def _oft_build(tiny: bool, device, dtype, samples: int):
+    import torch
 
-    model.configure_ivra(replace(load_policy_preset("openvla").ivra, enabled=True) if enabled else None)
+    from libero_ivra.policies.oft import OpenVLAOFT, load_oft, make_tiny_checkpoint
+    from libero_ivra.policies.prismatic.processing import PrismaticProcessor
+
+    folder = make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="oft-tiny-")))
+    model = load_oft(folder, device=device, dtype=dtype) if tiny else _prismatic_7b(OpenVLAOFT, device, dtype)
+    processor = PrismaticProcessor.from_pretrained(folder)
+    images = _libero_frames()
+    ids = processor.input_ids([TEXTS[i % len(TEXTS)] for i in range(samples)])
+    # Two cameras per sample (the two renders, in turn), the third-person image's 6 channels first.
+    pixels = processor.pixel_values([images[(i + v) % 2] for i in range(samples) for v in (0, 1)])
+    pixels = pixels.reshape(samples, -1, *pixels.shape[2:])
+    proprio = torch.rand(samples, 8, generator=torch.Generator().manual_seed(0)) * 2 - 1  # normalised robot state
+    return model, (ids, pixels.to(device=device, dtype=dtype), proprio)
 
 
-#: One entry per model kind; OpenVLA-OFT joins with its own three functions.
+def _oft_act(model, inputs, numerics: str, batch: int):
+    import torch
+
+    ids, pixels, proprio = inputs
+    model.set_numerics(numerics)
+    with torch.no_grad():
+        return torch.cat([model.predict_normalized(ids[i:i + batch], pixels[i:i + batch], proprio[i:i + batch]).float().cpu()
+                          for i in range(0, len(ids), batch)]).numpy()
+
+
+def _ivra_of(preset: str):
+    def ivra(model, enabled: bool) -> None:
+        from libero_ivra.presets import load_policy_preset
+
+        model.configure_ivra(replace(load_policy_preset(preset).ivra, enabled=True) if enabled else None)
+
+    return ivra
+
+
+#: One entry per model kind.
 MODEL_KINDS: dict[str, ModelKind] = {
-    "openvla": ModelKind(build=_openvla_build, act=_openvla_act, ivra=_openvla_ivra),
+    "openvla": ModelKind(build=_openvla_build, act=_openvla_act, ivra=_ivra_of("openvla")),
+    "oft": ModelKind(build=_oft_build, act=_oft_act, ivra=_ivra_of("oft")),
 }
 
 
@@ -274,6 +324,8 @@ def models(tiny: bool, samples: int, batch: int) -> dict:
             "ivra_overhead": {"strict batch 1": round(strict_rate / strict_ivra - 1, 4),
                               f"fast batch {batch}": round(fast_rate / fast_ivra - 1, 4)},
         })
+        if np.issubdtype(strict.dtype, np.floating):  # continuous actions (OpenVLA-OFT's normalised chunks)
+            entry["max_abs_difference_fast_vs_strict"] = float(np.max(np.abs(strict.astype(np.float64) - fast)))
         out[name] = entry
         del model
         if device.type == "cuda":
