@@ -7,6 +7,7 @@ Every cluster these tests start listens on 127.0.0.1 only (a test that sees anyt
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -135,7 +136,8 @@ def test_a_private_loopback_cluster_gives_the_records_of_a_local_run_and_resumes
             stored = len(store.episodes(run))
         assert len(killed) == 2 and exc.value.code == 2 and 1 <= stored < 3
         (line,) = err.splitlines()  # one line on stderr (Ray's own notice of the dead workers goes to stdout)
-        assert line.startswith("error: Ray actors failed (shard ") and "episode not run" in line
+        # Which shard's episode was committed first is a race: each shard says how many it did not run.
+        assert line.startswith("error: Ray actors failed (shard ") and re.search(r"\d+ episodes? not run", line)
         assert line.endswith(f"({stored} episode{'s' if stored > 1 else ''} of run {run} stored; rerunning resumes)")
 
         main(args)  # the same command resumes with exactly the missing episodes

@@ -115,7 +115,7 @@ def test_a_damaged_layout_stream_is_one_line_before_anything_runs(tmp_path, monk
 
 
 def test_a_task_env_that_does_not_build_is_a_set_up_failure(monkeypatch):
-    def broken(*_args):
+    def broken(*_args, **_kwargs):
         raise ValueError("Current sensor for observable agentview_image is invalid.")
 
     monkeypatch.setattr(pool_module, "LiberoTaskEnv", broken)
