@@ -16,7 +16,7 @@ RUN_ARGS = --suite $(SUITE) --model $(MODEL) --out $(OUT) \
 	$(if $(MAX_STEPS),--max-steps $(MAX_STEPS)) $(if $(DEVICE),--device $(DEVICE)) \
 	$(if $(WORKERS),--workers $(WORKERS)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
-.PHONY: venv test libero sweep bench demo nightly chromium clean
+.PHONY: venv test test-kernels libero sweep bench demo nightly chromium clean
 
 venv: $(STAMP)
 
@@ -36,6 +36,16 @@ chromium:
 
 test: $(STAMP) chromium
 	$(BIN)/python -m pytest -q
+
+# The golden parity tests once per ATen CPU kernel family this CPU runs (default, AVX2, AVX-512):
+# a tolerance that holds on one family only fails here, on any machine.
+test-kernels: $(STAMP)
+	@native=$$($(BIN)/python -c "import torch; print(torch.backends.cpu.get_cpu_capability().lower())"); \
+	case $$native in avx512) kernels="default avx2 avx512";; avx2) kernels="default avx2";; *) kernels=default;; esac; \
+	for k in $$kernels; do \
+		echo "golden tests with ATEN_CPU_CAPABILITY=$$k"; \
+		ATEN_CPU_CAPABILITY=$$k $(BIN)/python -m pytest -q tests/test_*_parity.py || exit 1; \
+	done
 
 libero: $(STAMP)
 	$(BIN)/libero-ivra run $(RUN_ARGS)

@@ -9,6 +9,23 @@ from pathlib import Path
 
 import numpy as np
 
+#: A golden tolerance is this multiple of the fixture's own float32 rounding at that stage, measured as
+#: ``|ours in float64 - fixture|`` (benchmarks/golden_rounding.py; the figures sit beside each assertion).
+#: Our float32 result carries rounding of the same size in another order: measured at most 1.8x the
+#: fixture's under ATen's default and AVX2 kernels (AMD EPYC), so 4 leaves a margin of 2 on any CPU.
+FACTOR = 4
+
+
+def assert_within_rounding(actual, want: np.ndarray, rounding: float) -> float:
+    """``max |actual - want| <= FACTOR * rounding`` (``rounding``: the fixture's float32 error at this stage)."""
+    if hasattr(actual, "detach"):
+        actual = actual.detach().cpu().numpy()
+    actual = np.asarray(actual)
+    assert actual.shape == want.shape, f"shape {actual.shape} != {want.shape}"
+    err = float(np.abs(actual.astype(np.float64) - want).max())
+    assert err <= FACTOR * rounding, f"max error {err:.3g} > {FACTOR} x the fixture's rounding {rounding:.2g}"
+    return err
+
 
 def golden_checkpoint(fixture: Path, names: Iterable[str], folder: Path) -> Path:
     """The fixture's checkpoint files unchanged in ``folder``, with fixture_meta.json's timm sizes

@@ -1,8 +1,9 @@
 """Golden parity with the flower_tiny fixture (official FLOWER + Florence-2 remote code + IVRA overlay).
 
 tests/fixtures/flower_tiny/README.md (copied from the shared fixture) documents how the arrays
-were made. Tolerances: features/context 1e-5, velocities/actions 1e-5 (the fixture's own
-batch-vs-single spread is 3e-6 / 1e-6).
+were made. Tolerances are ``golden.FACTOR`` times the fixture's own float32 rounding per stage,
+measured by running our model in float64 (benchmarks/golden_rounding.py). The text embeddings (a
+lookup) and the preprocessed pixels (elementwise IEEE arithmetic on the same uint8) are exact.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from golden import FACTOR, assert_within_rounding
 
 from libero_ivra.ivra import IVRAConfig, IVRAInjector, affinity_weights
 from libero_ivra.policies.flower import load_flower, visual_patch_starts
@@ -20,7 +22,16 @@ from libero_ivra.policies.flower.modeling import Observation
 from libero_ivra.policies.flower.sampling import euler_sample, time_grid
 
 FIXTURE = Path(__file__).parent / "fixtures" / "flower_tiny"
-TOL = 1e-5
+
+#: |ours in float64 - fixture| per stage: the fixture's own float32 rounding.
+ROUNDING = {
+    "static_image_features": 4.9e-6, "wrist_image_features": 4.5e-6, "encoder_inputs_embeds": 4.9e-6,
+    "encoder_hidden_states": 4.5e-6, "features": 3.9e-6, "context": 4.0e-6,
+    "velocity_t1": 1.3e-5, "velocity_t1_shared_noise": 9.5e-6, "z_inputs": 4.2e-6, "velocities": 1.3e-5,
+    "actions_unclamped": 4.4e-6, "actions": 3.7e-6,
+    "ivra_corr_static": 6.6e-7, "ivra_corr_wrist": 5.4e-7, "ivra_features": 3.3e-6, "ivra_velocity_t1": 1.2e-5,
+    "ivra_velocities": 1.2e-5, "ivra_actions_unclamped": 4.5e-6, "ivra_actions": 3.8e-6,
+}
 
 RELEASED_IVRA = IVRAConfig(enabled=True, layers=(-1,), position="output", lam=0.2, source="davit_keys", clip_negative=False)
 
@@ -49,10 +60,9 @@ def batch(model, inputs):
     return model.preprocess(images), ids, torch.from_numpy(inputs["noise"])
 
 
-def close(actual: torch.Tensor, want: np.ndarray, tol: float = TOL) -> float:
-    err = float(np.abs(actual.detach().numpy() - want).max())
-    assert actual.shape == want.shape and err <= tol, f"max error {err:.3g} > {tol}"
-    return err
+def close(actual: torch.Tensor, expected: dict[str, np.ndarray], name: str) -> float:
+    """Within ``golden.FACTOR`` times the fixture's rounding at stage ``name``."""
+    return assert_within_rounding(actual, expected[name], ROUNDING[name])
 
 
 def record_sampler(model, obs, noise):
@@ -82,11 +92,11 @@ def test_preprocessing_and_flow_embedding(model, inputs, batch):
 def test_encoder_path(model, batch, expected):
     pixels, ids, _ = batch
     tokens, _ = model.image_tokens(pixels)
-    close(tokens[:, 0], expected["static_image_features"])
-    close(tokens[:, 1], expected["wrist_image_features"])
-    close(model.vlm.embed(ids[0]), expected["text_embeds"])
+    close(tokens[:, 0], expected, "static_image_features")
+    close(tokens[:, 1], expected, "wrist_image_features")
+    assert torch.equal(model.vlm.embed(ids[0]), torch.from_numpy(expected["text_embeds"]))
     embeds = model.sequence(tokens, ids)
-    close(embeds, expected["encoder_inputs_embeds"])
+    close(embeds, expected, "encoder_inputs_embeds")
 
     layer_inputs = []
     hooks = [layer.register_forward_pre_hook(lambda m, a: layer_inputs.append(a[0])) for layer in model.vlm.encoder.layers]
@@ -96,9 +106,9 @@ def test_encoder_path(model, batch, expected):
         for h in hooks:
             h.remove()
     assert obs.mask is None
-    close(torch.stack([*layer_inputs, obs.features], 1), expected["encoder_hidden_states"])
-    close(obs.features, expected["features"])
-    close(model.head.project_context(obs.features), expected["context"])
+    close(torch.stack([*layer_inputs, obs.features], 1), expected, "encoder_hidden_states")
+    close(obs.features, expected, "features")
+    close(model.head.project_context(obs.features), expected, "context")
 
 
 @torch.no_grad()
@@ -106,16 +116,16 @@ def test_flow_head_and_sampler(model, batch, expected):
     pixels, ids, noise = batch
     obs = model.encode_observations(pixels, ids)
     context = model.head.project_context(obs.features)
-    close(model.head(noise, torch.ones(3), context), expected["velocity_t1"])
+    close(model.head(noise, torch.ones(3), context), expected, "velocity_t1")
     shared = noise[:1].expand(3, -1, -1)
-    close(model.head(shared, torch.ones(3), context), expected["velocity_t1_shared_noise"])
+    close(model.head(shared, torch.ones(3), context), expected, "velocity_t1_shared_noise")
 
     zs, ts, vs, final = record_sampler(model, obs, noise)
     assert ts[0].tolist() == expected["t_values"].tolist() == time_grid(4)
-    close(zs, expected["z_inputs"])
-    close(vs, expected["velocities"])
-    close(final, expected["actions_unclamped"])
-    close(model(pixels, ids, noise), expected["actions"])
+    close(zs, expected, "z_inputs")
+    close(vs, expected, "velocities")
+    close(final, expected, "actions_unclamped")
+    close(model(pixels, ids, noise), expected, "actions")
 
 
 @torch.no_grad()
@@ -123,7 +133,7 @@ def test_batch_matches_single(model, batch, expected):
     pixels, ids, noise = batch
     for i in range(3):
         single = model(pixels[i : i + 1], ids[i : i + 1], noise[i : i + 1])
-        close(single[0], expected["actions"][i])
+        assert_within_rounding(single[0], expected["actions"][i], ROUNDING["actions"])
 
 
 @torch.no_grad()
@@ -136,32 +146,45 @@ def test_ivra_keys_from_the_same_vision_pass(model, batch, expected):
     finally:
         hook.remove()
     assert len(calls) == 1  # both views of all samples, one vision pass, keys captured in it
-    close(tokens[:, 0], expected["static_image_features"])
+    close(tokens[:, 0], expected, "static_image_features")
     unit = F.normalize(keys, dim=-1, eps=1e-6)
     corr = unit @ unit.transpose(-1, -2)
-    close(corr[:, 0], expected["ivra_corr_static"], 1e-5)
-    close(corr[:, 1], expected["ivra_corr_wrist"], 1e-5)
+    close(corr[:, 0], expected, "ivra_corr_static")
+    close(corr[:, 1], expected, "ivra_corr_wrist")
+
+
+def overlay_features(model, pixels, ids, start: int) -> torch.Tensor:
+    """Encoder features with the released IVRA setting mixing the span ``[start, start + 16)`` of every sample."""
+    tokens, keys = model.image_tokens(pixels, "davit_keys")
+    weights = affinity_weights(keys, clip_negative=False)
+    injector = IVRAInjector(model.vlm.encoder.layers, RELEASED_IVRA)
+    try:
+        with injector.visual_tokens(torch.tensor([[start, start + 16]] * 3), weights):
+            return model.vlm.encode(model.sequence(tokens, ids), None)
+    finally:
+        injector.remove()
 
 
 @torch.no_grad()
 def test_ivra_mixing_reproduces_the_released_overlay_on_its_spans(model, batch, expected):
     """With the released overlay's spans [0, N) and [N, 2N), our mixing reproduces its outputs."""
     pixels, ids, noise = batch
-    tokens, keys = model.image_tokens(pixels, "davit_keys")
-    weights = affinity_weights(keys, clip_negative=False)
-    injector = IVRAInjector(model.vlm.encoder.layers, RELEASED_IVRA)
-    try:
-        with injector.visual_tokens(torch.tensor([[0, 16]] * 3), weights):
-            features = model.vlm.encode(model.sequence(tokens, ids), None)
-    finally:
-        injector.remove()
-    close(features, expected["ivra_features"])
+    features = overlay_features(model, pixels, ids, start=0)
+    close(features, expected, "ivra_features")
     obs = Observation(features, None)
     zs, _, vs, final = record_sampler(model, obs, noise)
-    close(vs[:, 0], expected["ivra_velocity_t1"])
-    close(vs, expected["ivra_velocities"])
-    close(final, expected["ivra_actions_unclamped"])
-    close(model.sample(obs, noise), expected["ivra_actions"])
+    close(vs[:, 0], expected, "ivra_velocity_t1")
+    close(vs, expected, "ivra_velocities")
+    close(final, expected, "ivra_actions_unclamped")
+    close(model.sample(obs, noise), expected, "ivra_actions")
+
+
+@torch.no_grad()
+def test_a_span_shifted_by_one_token_fails_the_fixture(model, batch, expected):
+    """A plausible wrong variant: the overlay's mixing one token later than the spans it was recorded with."""
+    pixels, ids, _ = batch
+    error = np.abs(overlay_features(model, pixels, ids, start=1).numpy() - expected["ivra_features"]).max()
+    assert error > 100 * FACTOR * ROUNDING["ivra_features"], error
 
 
 @torch.no_grad()
@@ -176,4 +199,4 @@ def test_ivra_fixed_spans_touch_exactly_the_patch_tokens(model, batch, expected)
     assert visual_patch_starts(4, 2) == [1, 18]
     assert changed == list(range(1, 17)) + list(range(18, 34))
     # Off again: back to the plain features.
-    close(model.encode_observations(pixels, ids).features, expected["features"])
+    close(model.encode_observations(pixels, ids).features, expected, "features")

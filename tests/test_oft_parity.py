@@ -1,9 +1,9 @@
 """Golden parity with the official OpenVLA-OFT code (tests/fixtures/oft_tiny, see its README).
 
-Float32 on the CPU, one sample per forward as the reference runs. Measured when written: every
-array below matched bit for bit (the proprio token batched over the three samples within
-2.4e-7); the tolerances are those the fixture's README argues for, 1e-5 absolute on values of
-order 1 to 10.
+Float32 on the CPU, one sample per forward as the reference runs. Tolerances are ``golden.FACTOR``
+times the fixture's own float32 rounding per stage, measured by running our model in float64
+(benchmarks/golden_rounding.py). Exact: the robot state, its normalisation, the pixel values, the
+un-normalisation arithmetic and the gripper commands.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from golden import assert_close_uint8, golden_checkpoint
+from golden import FACTOR, assert_close_uint8, assert_within_rounding, golden_checkpoint
 
 from libero_ivra.policies.oft import OFTPolicy, load_oft
 from libero_ivra.policies.oft.actions import (
@@ -31,6 +31,13 @@ FILES = ("config.json", "model.safetensors", "dataset_statistics.json", "preproc
 STATE = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 SAMPLES = range(3)
 CAMERAS = {"agentview": "agentview", "robot0_eye_in_hand": "wrist"}  # camera -> the fixture's array name
+
+#: |ours in float64 - fixture| per stage: the fixture's own float32 rounding.
+ROUNDING = {
+    "vision_features": 5.7e-6, "proprio_token": 1.7e-7, "inputs_embeds": 2.6e-6, "llm_layer_outputs": 1.4e-4,
+    "actions_hidden_states": 3.9e-5, "normalized_actions": 1.8e-5, "actions": 1.3e-5,
+    "causal_normalized_actions": 1.6e-5,
+}
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -131,14 +138,14 @@ def test_vision_features_and_proprio_token_match(model, inputs, expected):
     with torch.inference_mode():
         features, _ = model.vision_backbone(torch.from_numpy(inputs["pixel_values"]))
         token = model.proprio_projector(torch.from_numpy(expected["proprio_normalized"]).float())
-    np.testing.assert_allclose(features.numpy(), expected["vision_features"], rtol=0, atol=1e-5)
-    np.testing.assert_allclose(token.numpy(), expected["proprio_token"], rtol=0, atol=1e-5)
+    assert_within_rounding(features, expected["vision_features"], ROUNDING["vision_features"])
+    assert_within_rounding(token, expected["proprio_token"], ROUNDING["proprio_token"])
 
 
 def test_sequence_layout_and_inputs_embeds_match(model, alone, expected):
     outputs, _ = alone
     embeds = torch.cat([out.hidden_states[0] for out in outputs]).numpy()
-    np.testing.assert_allclose(embeds, expected["inputs_embeds"], rtol=0, atol=1e-5)
+    assert_within_rounding(embeds, expected["inputs_embeds"], ROUNDING["inputs_embeds"])
     placeholders, head_rows = expected["segment_bounds"][5], expected["segment_bounds"][7]
     assert not embeds[:, placeholders[0] : placeholders[1]].any()  # exact zeros
     np.testing.assert_array_equal(head_rows, [535, 591])
@@ -149,23 +156,26 @@ def test_sequence_layout_and_inputs_embeds_match(model, alone, expected):
 
 def test_layer_outputs_and_chunk_match(alone, expected, stats):
     outputs, layer_outputs = alone
-    np.testing.assert_allclose(torch.cat(layer_outputs).numpy(), expected["llm_layer_outputs"], rtol=0, atol=1e-5)
-    hidden = torch.cat([out.actions_hidden_states for out in outputs]).numpy()
-    np.testing.assert_allclose(hidden, expected["actions_hidden_states"], rtol=0, atol=1e-5)
+    assert_within_rounding(torch.cat(layer_outputs), expected["llm_layer_outputs"], ROUNDING["llm_layer_outputs"])
+    hidden = torch.cat([out.actions_hidden_states for out in outputs])
+    assert_within_rounding(hidden, expected["actions_hidden_states"], ROUNDING["actions_hidden_states"])
     normalized = torch.cat([out.normalized_actions for out in outputs]).numpy()
-    np.testing.assert_allclose(normalized, expected["normalized_actions"], rtol=0, atol=1e-5)
+    assert_within_rounding(normalized, expected["normalized_actions"], ROUNDING["normalized_actions"])
     action_stats, _ = stats
     actions = unnormalize_actions(normalized, action_stats)
-    np.testing.assert_allclose(actions, expected["actions"], rtol=0, atol=1e-5)
-    np.testing.assert_array_equal(postprocess_gripper(actions), expected["actions_env"])
+    assert_within_rounding(actions, expected["actions"], ROUNDING["actions"])
+    env_actions = postprocess_gripper(actions)
+    np.testing.assert_array_equal(env_actions[..., 6], expected["actions_env"][..., 6])  # gripper signs
+    assert_within_rounding(env_actions[..., :6], expected["actions_env"][..., :6], ROUNDING["actions"])
 
 
 def test_a_causal_build_fails_the_fixture(checkpoint, inputs, expected):
     """Stock transformers' (and the reference's eager) causal attention: what the fixture rules out."""
     outputs, _ = run_alone(load_oft(checkpoint, bidirectional=False), inputs, expected)
     normalized = torch.cat([out.normalized_actions for out in outputs]).numpy()
-    assert np.abs(normalized - expected["normalized_actions"]).max() > 1.0  # 1.38 in the fixture
-    np.testing.assert_allclose(normalized, expected["causal_normalized_actions"], rtol=0, atol=1e-5)
+    error = np.abs(normalized - expected["normalized_actions"]).max()  # 1.38 in the fixture
+    assert error > 100 * FACTOR * ROUNDING["normalized_actions"], error
+    assert_within_rounding(normalized, expected["causal_normalized_actions"], ROUNDING["causal_normalized_actions"])
 
 
 class FixtureTokenizer:

@@ -1,4 +1,9 @@
-"""Golden parity with the official OpenVLA HF code (tests/fixtures/openvla_tiny, see its README)."""
+"""Golden parity with the official OpenVLA HF code (tests/fixtures/openvla_tiny, see its README).
+
+Tolerances are ``golden.FACTOR`` times the fixture's own float32 rounding per stage, measured by running
+our model in float64 (benchmarks/golden_rounding.py; the larger of sdpa and eager). Tokens, actions and
+pixel values are exact: integers, a lookup of them, and elementwise IEEE arithmetic.
+"""
 
 from __future__ import annotations
 
@@ -7,12 +12,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from golden import golden_checkpoint
+from golden import FACTOR, assert_within_rounding, golden_checkpoint
 
 from libero_ivra.policies.openvla import OpenVLA, load_openvla
-from libero_ivra.policies.prismatic.processing import ImageProcessor
+from libero_ivra.policies.prismatic.processing import DEFAULT_MEANS, DEFAULT_STDS, ImageProcessor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "openvla_tiny"
+
+#: |ours in float64 - fixture| per stage: the fixture's own float32 rounding.
+ROUNDING = {
+    "vision_features_first4": 3.9e-6,
+    "projector_features_first4": 2.1e-6,
+    "last_position_logits": 8.4e-5,
+    "llm_hidden_states_layer0_input_img0": 1.4e-6,
+    "llm_hidden_states_layer1_input_img0": 1.5e-5,
+    "step_action_logits": 1.4e-4,
+}
 
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -62,8 +77,8 @@ def test_vision_and_projector_features_match(model, inputs, expected):
     with torch.inference_mode():
         features, _ = model.vision_backbone(torch.from_numpy(inputs["pixel_values"]))
         projected = model.projector(features)
-    np.testing.assert_allclose(features[:, :4].numpy(), expected["vision_features_first4"], rtol=0, atol=1e-5)
-    np.testing.assert_allclose(projected[:, :4].numpy(), expected["projector_features_first4"], rtol=0, atol=1e-5)
+    for name, actual in (("vision_features_first4", features[:, :4]), ("projector_features_first4", projected[:, :4])):
+        assert_within_rounding(actual, expected[name], ROUNDING[name])
 
 
 @pytest.mark.parametrize("attn_implementation", ["sdpa", "eager"])
@@ -72,13 +87,10 @@ def test_logits_and_hidden_states_match(checkpoint, inputs, expected, attn_imple
     ids = torch.from_numpy(inputs["input_ids_with_29871"])[None].repeat(4, 1)
     out = model(ids, torch.from_numpy(inputs["pixel_values"]), output_hidden_states=True, logits_to_keep=1)
     assert out.hidden_states[0].shape == (4, 278, 64) and out.logits.shape == (4, 1, 32064)
-    np.testing.assert_allclose(out.logits[:, -1].numpy(), expected["last_position_logits"], rtol=0, atol=1e-4)
-    np.testing.assert_allclose(
-        out.hidden_states[0][0].numpy(), expected["llm_hidden_states_layer0_input_img0"], rtol=0, atol=1e-6
-    )
-    np.testing.assert_allclose(
-        out.hidden_states[1][0].numpy(), expected["llm_hidden_states_layer1_input_img0"], rtol=0, atol=1e-5
-    )
+    for name, actual in (("last_position_logits", out.logits[:, -1]),
+                         ("llm_hidden_states_layer0_input_img0", out.hidden_states[0][0]),
+                         ("llm_hidden_states_layer1_input_img0", out.hidden_states[1][0])):
+        assert_within_rounding(actual, expected[name], ROUNDING[name])
 
 
 def test_step_action_logits_match(model, inputs, expected):
@@ -87,10 +99,19 @@ def test_step_action_logits_match(model, inputs, expected):
     ids = np.concatenate([np.tile(inputs["input_ids_with_29871"], (4, 1)), tokens[:, :-1]], axis=1)
     out = model(torch.from_numpy(ids), torch.from_numpy(inputs["pixel_values"]), logits_to_keep=7)
     steps = out.logits[:, :, 31744:32000].numpy()
-    np.testing.assert_allclose(steps, expected["step_action_logits"], rtol=0, atol=1e-4)
+    assert_within_rounding(steps, expected["step_action_logits"], ROUNDING["step_action_logits"])
 
 
 def test_processor_pixel_values_match(inputs):
     pixel_values = ImageProcessor()(list(inputs["images_uint8"]))
     assert pixel_values.dtype == torch.float32 and pixel_values.shape == (4, 6, 224, 224)
-    np.testing.assert_allclose(pixel_values.numpy(), inputs["pixel_values"], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(pixel_values.numpy(), inputs["pixel_values"])  # 256 -> 224: the resize acts
+
+
+def test_imagenet_statistics_on_the_siglip_half_fail_the_fixture(model, inputs, expected):
+    """A plausible wrong variant: both backbones normalised with DINOv2's ImageNet statistics."""
+    wrong = ImageProcessor(means=(DEFAULT_MEANS[0],) * 2, stds=(DEFAULT_STDS[0],) * 2)(list(inputs["images_uint8"]))
+    ids = torch.from_numpy(inputs["input_ids_with_29871"])[None].repeat(4, 1)
+    logits = model(ids, wrong, logits_to_keep=1).logits[:, -1].detach().numpy()
+    error = np.abs(logits - expected["last_position_logits"]).max()
+    assert error > 100 * FACTOR * ROUNDING["last_position_logits"], error
