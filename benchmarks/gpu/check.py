@@ -40,11 +40,11 @@ versions stand in (``make_kit.py --dry-run`` makes a kit of this environment's f
 from __future__ import annotations
 
 import argparse
+import ctypes.util
 import json
 import os
 import platform
 import resource
-import shutil
 import signal
 import subprocess
 import sys
@@ -162,8 +162,7 @@ def machine(manifest: dict, plan: list[Phase], budget_s: float | None) -> dict:
     return {"python": platform.python_version(), "torch": torch.__version__, "cuda": torch.version.cuda,
             "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
             "cores": os.cpu_count(), "egl_vendor_file": os.environ.get("__EGL_VENDOR_LIBRARY_FILENAMES"),
-            "libegl": shutil.which("ldconfig") and "libEGL.so.1" in subprocess.run(
-                ["ldconfig", "-p"], capture_output=True, text=True).stdout,
+            "libegl": ctypes.util.find_library("EGL"),
             "budget_s": budget_s, "plan": {p.name: p.estimate_s for p in plan},
             "kit": {k: v for k, v in manifest.items() if k != "wheels"} | {"wheels": sorted(manifest.get("wheels", {}))}}
 
