@@ -40,11 +40,13 @@ versions stand in (``make_kit.py --dry-run`` makes a kit of this environment's f
 from __future__ import annotations
 
 import argparse
+import atexit
 import ctypes.util
 import json
 import os
 import platform
 import resource
+import shutil
 import signal
 import subprocess
 import sys
@@ -71,6 +73,7 @@ def use_kit(kit: Path, dry_run: bool) -> dict:
     builds of the same versions, found further down the path, stand in for them.
     """
     where = Path(tempfile.mkdtemp(prefix="libero-ivra-kit-"))
+    atexit.register(shutil.rmtree, where, ignore_errors=True)
     with tarfile.open(kit / "kit.tar.xz") as tar:
         tar.extractall(where, filter="data")
     site = where / "site"
@@ -305,6 +308,13 @@ def random_weights(build: Callable, device, dtype, seed: int = 0):
     return model.eval()
 
 
+def _scratch(prefix: str) -> Path:
+    """A temporary folder removed when the check ends."""
+    folder = Path(tempfile.mkdtemp(prefix=prefix))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return folder
+
+
 def _libero_frames():
     """The kit's two renders through OpenVLA's LIBERO image pipeline (crop included)."""
     from libero_ivra.policies.prismatic.observation import libero_preprocess
@@ -333,7 +343,7 @@ def _prismatic_build(cls, make_tiny: Callable, tiny: bool, device, dtype):
     character-level tokenizer makes longer prompts than Llama-2's, so the figures err slow."""
     from libero_ivra.policies.prismatic.processing import PrismaticProcessor, empty_token_id, load_tokenizer
 
-    folder = make_tiny(Path(tempfile.mkdtemp(prefix=f"{cls.__name__.lower()}-tiny-")))
+    folder = make_tiny(_scratch(f"{cls.__name__.lower()}-tiny-"))
     config = _prismatic_config(tiny, folder)
     model = random_weights(lambda: cls(config), device, dtype)
     if tiny:  # as loading the tiny checkpoint sets it
@@ -406,7 +416,7 @@ def _flower_build(tiny: bool, device, dtype, samples: int):
     from libero_ivra.policies.flower.tiny import tiny_config
     from libero_ivra.presets import load_policy_preset
 
-    tokenizer = load_tokenizer(make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="flower-tiny-"))))
+    tokenizer = load_tokenizer(make_tiny_checkpoint(_scratch("flower-tiny-")))
     if tiny:
         config = tiny_config(tokenizer.get_vocab_size() + 1)
     else:
