@@ -71,6 +71,7 @@ FINGERPRINT_ROWS = (
     ("numpy", ("versions", "numpy")), ("libero-ivra", ("versions", "libero-ivra")), ("python", ("python",)),
     ("git commit", ("git_commit",)), ("GPU", ("gpu", "name")), ("driver", ("gpu", "driver")),
     ("host", ("machine", "host")), ("MUJOCO_GL", ("mujoco_gl",)), ("simulator provided", ("simulator", "provided")),
+    ("checkpoint content", ("checkpoint", "digest")), ("checkpoint revision", ("checkpoint", "revision")),
 )
 
 

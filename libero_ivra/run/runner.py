@@ -29,9 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from libero_ivra.errors import Stopped, UserError
-from libero_ivra.fingerprint import environment_fingerprint, fingerprint_changes
+from libero_ivra.fingerprint import checkpoint_fingerprint, environment_fingerprint, fingerprint_changes
 from libero_ivra.options import ExecutionOptions
-from libero_ivra.policies import build_policy
+from libero_ivra.policies import CHECKPOINT_FILES, build_policy, locate_checkpoint
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, layout, step_deadline_s
 from libero_ivra.spec import EpisodeKey, RunSpec
@@ -61,12 +61,27 @@ def check_out_dir(out: Path) -> None:
         raise UserError(f"{store} is read-only; make it writable or choose another --out")
 
 
-def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
+def checkpoint_content(spec: RunSpec) -> dict | None:
+    """The content fingerprint of the checkpoint ``spec`` loads (None for the plumbing policies)."""
+    located = locate_checkpoint(spec.preset, spec.suite, spec.checkpoint)
+    if located is None:
+        return None
+    return checkpoint_fingerprint(located.folder, located.local, CHECKPOINT_FILES[spec.preset.kind])
+
+
+def run_fingerprint(spec: RunSpec, content: dict | None) -> dict:
+    """What a new run records: the environment, and the checkpoint content it loads."""
+    return {**environment_fingerprint(spec.preset.protocol.simulator), "checkpoint": content}
+
+
+def plan(spec: RunSpec, out: Path, fresh: bool, content: dict | None = None) -> RunPlan:
     """Which run to continue and which episodes are still to do (reads, never writes).
 
     A run is only continued in the environment it was recorded in: when a drift-relevant
     version, the GPU or its driver differ, its episodes would mix two environments, so the
-    user is asked for ``--fresh`` instead.
+    user is asked for ``--fresh`` instead. Likewise a run is only continued with the checkpoint
+    content it was recorded with (``content``, its ``checkpoint_fingerprint``): a spec names a
+    checkpoint by path, and the weights in that path may have changed since.
     """
     keys = spec.episode_keys()
     path = out / STORE_NAME
@@ -83,7 +98,18 @@ def plan(spec: RunSpec, out: Path, fresh: bool) -> RunPlan:
             diffs = ", ".join(f"{c.field} {c.before or 'unknown'} -> {c.after or 'unknown'}" for c in changes)
             raise UserError(f"run {run} was recorded in another environment ({diffs}); resuming it would mix "
                             "episodes of both: pass --fresh to start a new run")
+        _check_content(run, spec, (recorded or {}).get("checkpoint"), content)
     return RunPlan(run, todo, len(keys))
+
+
+def _check_content(run: str, spec: RunSpec, recorded: dict | None, content: dict | None) -> None:
+    if content is None or not isinstance(recorded, dict):
+        return  # a plumbing policy, or a run stored before runs recorded their checkpoint's content
+    if recorded.get("digest") != content["digest"]:
+        where = spec.checkpoint or "the preset's checkpoint"
+        raise UserError(f"run {run} was recorded with other checkpoint content ({recorded.get('digest')} -> "
+                        f"{content['digest']}: {where} changed since); resuming it would mix episodes of two "
+                        "models: pass --fresh to start a new run")
 
 
 def new_run_name(spec: RunSpec) -> str:
@@ -117,14 +143,15 @@ def execute(
     step_deadline_s()  # a bad $LIBERO_IVRA_WORKER_TIMEOUT_S is refused before anything starts
     check_out_dir(out)
     with writer_lock(out / STORE_NAME, wait=wait, on_wait=on_wait):
-        todo = plan(spec, out, fresh)
+        content = checkpoint_content(spec)
+        todo = plan(spec, out, fresh, content)
         run = todo.run or new_run_name(spec)
         if not todo.todo:
             if on_start:
                 on_start(run, todo)
             return run, todo
         try:
-            _execute(spec, out, options, run, todo, on_start, on_episode)
+            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content))
         except (KeyboardInterrupt, Stopped) as e:
             signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
             held = stored_text(out / STORE_NAME, [run])
@@ -140,13 +167,14 @@ def _execute(
     todo: RunPlan,
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
+    fingerprint: dict,
 ) -> None:
     if options.backend == "ray":
         from libero_ivra.run import ray_backend
 
         cluster = ray_backend.connect(options.ray_address)
         try:
-            _run_and_commit(spec, out, run, todo, on_start, on_episode, lambda commit: ray_backend.run_sharded(
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, lambda commit: ray_backend.run_sharded(
                 cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run)))
         finally:
             cluster.shutdown()
@@ -163,7 +191,7 @@ def _execute(
                 evaluate(pool, policy, todo.todo, max_steps=spec.max_steps, base_seed=spec.seed,
                          on_episode=commit, recorder=recorder)
 
-            _run_and_commit(spec, out, run, todo, on_start, on_episode, local)
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, local)
         finally:
             policy.close()
     finally:
@@ -177,6 +205,7 @@ def _run_and_commit(
     todo: RunPlan,
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
+    fingerprint: dict,
     body: Callable[[Callable[[EpisodeRecord], None]], None],
 ) -> None:
     """Open (or create) the store and let ``body`` feed it finished episodes; a new run's row comes with its first.
@@ -193,7 +222,7 @@ def _run_and_commit(
             store.add_episode(run, rec)
         else:
             store.create_run(run, spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash,
-                             environment_fingerprint(spec.preset.protocol.simulator), first=rec)
+                             fingerprint, first=rec)
             exists = True
         if on_episode:
             on_episode(rec)

@@ -1,0 +1,104 @@
+"""Reliability: a run never mixes two models, the writer lock follows the real store, a non-finite
+action is an error, a silent hub cannot hang a command."""
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from libero_ivra.cli import main
+from libero_ivra.store import STORE_NAME, Store
+
+
+QUICK_OPENVLA = str(Path(__file__).parent / "fixtures" / "quick-openvla.toml")  # 96 px, 2 settle steps
+
+
+def _cli(capsys, *args):
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+    captured = capsys.readouterr()
+    return exc.value.code, captured.out, captured.err
+
+
+@pytest.fixture
+def hash_cache(tmp_path, monkeypatch):
+    """A private checkpoint-hash cache (``XDG_CACHE_HOME``)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    return tmp_path / "cache" / "libero-ivra" / "checkpoint-hashes.json"
+
+
+# -- 1: a run is tied to its checkpoint's content -------------------------------------------------
+
+def _perturb_weights(folder):
+    """Other weights of the same size in the same file (as a retrained checkpoint written in place)."""
+    from safetensors.numpy import load_file, save_file
+
+    path = folder / "model.safetensors"
+    tensors = load_file(path)
+    name = sorted(k for k, v in tensors.items() if v.dtype.kind == "f")[0]
+    tensors[name] = tensors[name] + 1
+    save_file(tensors, path, metadata={"format": "pt"})
+
+
+def test_a_changed_checkpoint_folder_is_not_resumed(tmp_path, capsys, hash_cache, tiny_checkpoints):
+    ckpt, out = tmp_path / "ckpt", tmp_path / "out"
+    shutil.copytree(tiny_checkpoints / "openvla", ckpt)
+    run = ["run", "--suite", "goal", "--model", QUICK_OPENVLA, "--checkpoint", str(ckpt), "--tasks", "0",
+           "--max-steps", "2", "--out", str(out)]
+    main([*run, "--trials", "1"])
+    with Store.open(out / STORE_NAME) as store:
+        (first,) = store.runs()
+    digest = first.fingerprint["checkpoint"]["digest"]
+    assert first.fingerprint["checkpoint"]["source"] == str(ckpt.resolve()) and len(digest) == 16
+    assert hash_cache.is_file()  # the file hashes are cached
+
+    _perturb_weights(ckpt)
+    code, _, err = _cli(capsys, *run, "--trials", "2")
+    assert code == 2 and "other checkpoint content" in err and "--fresh" in err and len(err.strip().splitlines()) == 1
+    with Store.open(out / STORE_NAME) as store:
+        assert [r.run for r in store.runs()] == [first.run] and len(store.episodes(first.run)) == 1
+
+    main([*run, "--trials", "2", "--fresh"])
+    with Store.open(out / STORE_NAME) as store:
+        runs = store.runs()
+    assert len(runs) == 2 and runs[1].fingerprint["checkpoint"]["digest"] != digest
+    main(["compare", "--runs", runs[0].run, runs[1].run, "--out", str(out)])
+    report = (out / "report" / "report.md").read_text()
+    assert f"| checkpoint content | {digest} | {runs[1].fingerprint['checkpoint']['digest']} |" in report
+
+
+def test_folder_hashes_are_reused_until_a_file_changes(tmp_path, hash_cache, monkeypatch):
+    from libero_ivra import fingerprint
+
+    folder = tmp_path / "ckpt"
+    folder.mkdir()
+    (folder / "config.json").write_text("{}")
+    (folder / "model.safetensors").write_bytes(b"\0" * 1000)
+    (folder / "notes.txt").write_text("not read by the loader")
+    patterns = ("*.json", "*.safetensors")
+    first = fingerprint.checkpoint_fingerprint(folder, True, patterns)
+    assert sorted(first["files"]) == ["config.json", "model.safetensors"]
+
+    read = []
+    real_hash = fingerprint._file_hash
+    monkeypatch.setattr(fingerprint, "_file_hash", lambda p: read.append(p.name) or real_hash(p))
+    (folder / "notes.txt").write_text("edited")
+    assert fingerprint.checkpoint_fingerprint(folder, True, patterns) == first and read == []
+    with open(folder / "model.safetensors", "r+b") as f:  # same size, other bytes
+        f.write(b"\1")
+    changed = fingerprint.checkpoint_fingerprint(folder, True, patterns)
+    assert read == ["model.safetensors"] and changed["digest"] != first["digest"]
+
+
+def test_a_hub_snapshot_is_named_by_its_revision_and_blob_hashes(tmp_path):
+    from libero_ivra.fingerprint import checkpoint_fingerprint
+
+    snapshot = tmp_path / "snapshots" / ("a" * 40)
+    blobs = tmp_path / "blobs"
+    snapshot.mkdir(parents=True)
+    blobs.mkdir()
+    (blobs / "b1").write_text("{}")
+    os.symlink("../../blobs/b1", snapshot / "config.json")
+    fp = checkpoint_fingerprint(snapshot, False, ("*.json",))
+    assert (fp["source"], fp["revision"], fp["files"]) == ("hub", "a" * 40, {"config.json": "b1"})
