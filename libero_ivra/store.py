@@ -8,8 +8,9 @@ Tables:
   seed, the actions taken (zlib-compressed float64 ``[steps, 7]``) and their digest, a hash of
   the first rendered frames, and a video path.
 
-One process writes a store at a time: a writer holds ``results.sqlite.lock`` (an ``flock``
-that the kernel releases when the process ends, however it ends; the file names the holder).
+One process writes a store at a time: a writer holds ``results.sqlite.lock`` beside the real
+file (links resolved; an ``flock`` that the kernel releases when the process ends, however it
+ends; the file names the holder).
 A new store is built under a temporary name (in rollback-journal mode, so that every byte of it
 is in the one file when its transaction commits) and linked into place, so no reader ever sees a
 half-created one; a creation that fails, a full disk included, leaves nothing behind. SQLite
@@ -188,9 +189,11 @@ def writer_lock(path: Path, wait: bool = False, on_wait: Callable[[str], None] |
 
     ``on_wait`` hears, once, whom a waiting writer waits for. The holder removes the lock file
     before it lets go, so a folder is left as it was found; a process that locked a file already
-    removed tries again on the new one.
+    removed tries again on the new one. The lock sits beside the real file, links resolved, so two
+    paths to one store (a symlinked ``results.sqlite`` or output folder) share one lock.
     """
-    lock = path.with_name(path.name + ".lock")
+    real = path.resolve()
+    lock = real.with_name(real.name + ".lock")
     told = False
     while True:
         try:

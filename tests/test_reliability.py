@@ -3,6 +3,8 @@ action is an error, a silent hub cannot hang a command."""
 
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -102,3 +104,27 @@ def test_a_hub_snapshot_is_named_by_its_revision_and_blob_hashes(tmp_path):
     os.symlink("../../blobs/b1", snapshot / "config.json")
     fp = checkpoint_fingerprint(snapshot, False, ("*.json",))
     assert (fp["source"], fp["revision"], fp["files"]) == ("hub", "a" * 40, {"config.json": "b1"})
+
+
+# -- 2: the writer lock follows a symlinked store -------------------------------------------------
+
+def test_the_writer_lock_follows_a_symlinked_store(tmp_path, capsys):
+    real, linked = tmp_path / "real", tmp_path / "linked"
+    real.mkdir()
+    linked.mkdir()
+    Store.open(real / STORE_NAME, create=True).close()
+    (linked / STORE_NAME).symlink_to(real / STORE_NAME)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; from libero_ivra.store import writer_lock\n"
+         "with writer_lock(Path(sys.argv[1])):\n    print('locked', flush=True); time.sleep(120)", str(real / STORE_NAME)],
+        stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)})
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        code, _, err = _cli(capsys, "run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1",
+                            "--max-steps", "1", "--out", str(linked))
+    finally:
+        holder.kill()
+        holder.wait()
+    assert code == 2 and f"{linked / STORE_NAME} is being written by pid {holder.pid}" in err
+    with Store.open(real / STORE_NAME) as store:
+        assert store.runs() == []
