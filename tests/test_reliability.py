@@ -1,10 +1,15 @@
 """Reliability: a run never mixes two models, the writer lock follows the real store, a non-finite
 action is an error, a silent hub cannot hang a command."""
 
+import json
 import os
+import re
 import shutil
+import socket
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -128,3 +133,104 @@ def test_the_writer_lock_follows_a_symlinked_store(tmp_path, capsys):
     assert code == 2 and f"{linked / STORE_NAME} is being written by pid {holder.pid}" in err
     with Store.open(real / STORE_NAME) as store:
         assert store.runs() == []
+
+
+# -- 3: a non-finite action or statistic is an error ----------------------------------------------
+
+QUICK_OFT = str(Path(__file__).parent / "fixtures" / "quick-oft.toml")  # 96 px, 2 settle steps
+
+
+def test_a_nan_head_stores_an_error_episode_and_exits_3(tmp_path, capsys, hash_cache, tiny_checkpoints):
+    import torch
+
+    ckpt, out = tmp_path / "ckpt", tmp_path / "out"
+    shutil.copytree(tiny_checkpoints / "oft", ckpt)
+    (head,) = ckpt.glob("action_head--*_checkpoint.pt")
+    torch.save({k: torch.full_like(v, float("nan")) for k, v in torch.load(head, weights_only=True).items()}, head)
+    code, _, err = _cli(capsys, "run", "--suite", "goal", "--model", QUICK_OFT, "--checkpoint", str(ckpt),
+                        "--tasks", "0", "--trials", "1", "--max-steps", "2", "--out", str(out))
+    assert code == 3 and "non-finite action at step 0: dimension 0 is nan" in err
+    with Store.open(out / STORE_NAME) as store:
+        (run,) = store.runs()
+        (ep,) = store.episodes(run.run)
+    assert ep.error.startswith("policy: non-finite action at step 0: dimension 0 is nan ([nan, ")
+    assert (ep.success, ep.steps) == (False, 0)  # nothing reached the simulator
+
+
+def test_the_loop_sends_only_finite_actions_to_the_simulator():
+    """One slot of a batch turns infinite: its episode is an error, the other goes on."""
+    import numpy as np
+
+    from libero_ivra.policies.base import Policy
+    from libero_ivra.run.pool import StartResult, StepResult
+    from libero_ivra.run.scheduler import evaluate
+    from libero_ivra.spec import EpisodeKey
+
+    class HalfBroken(Policy):
+        def reset(self, slot, seed):
+            pass
+
+        def act(self, slots, frames, instructions):
+            return np.array([[0, 0, 0, 0, 0, np.inf if s == 1 else 0, 0] for s in slots], dtype=float)
+
+    class Pool:
+        n_slots = 2
+        sent = []
+
+        def start(self, assignments, observe):
+            return {s: StartResult(frames={}, instruction="x", first_frame_hash=None) for s in assignments}
+
+        def step(self, actions, observe):
+            self.sent.append(dict(actions))
+            return {s: StepResult(frames={}, done=False) for s in actions}
+
+    done = []
+    pool = Pool()
+    evaluate(pool, HalfBroken(), [EpisodeKey("libero_goal", 0, 0), EpisodeKey("libero_goal", 0, 1)],
+             max_steps=3, base_seed=7, on_episode=done.append)
+    by_trial = {r.key.trial: r for r in done}
+    assert by_trial[1].error == "policy: non-finite action at step 0: dimension 5 is inf ([0, 0, 0, 0, 0, inf, 0])"
+    assert by_trial[0].error is None and by_trial[0].steps == 3
+    assert all(np.isfinite(a).all() and set(step) == {0} for step in pool.sent for a in step.values())
+
+
+@pytest.mark.parametrize("bad, message", [
+    (float("nan"), "q99[2] must be a finite number, got nan"),
+    ("0.9", "q99[2] must be a finite number, got '0.9'"),
+    (True, "q99[2] must be a finite number, got True"),
+])
+def test_statistics_are_checked_when_loaded(bad, message):
+    from libero_ivra.errors import UserError
+    from libero_ivra.policies.oft.actions import suite_statistics
+    from libero_ivra.policies.prismatic.tiny import TINY_ACTION_STATS
+
+    action = {**TINY_ACTION_STATS, "q99": [*TINY_ACTION_STATS["q99"][:2], bad, *TINY_ACTION_STATS["q99"][3:]]}
+    entry = {"action": action, "proprio": {"q01": [0.0] * 8, "q99": [1.0] * 8}}
+    with pytest.raises(UserError, match=re.escape(message)):
+        suite_statistics({"libero_goal": entry}, "libero_goal")
+
+
+def test_openvla_statistics_are_checked_when_loaded(tmp_path, capsys, tiny_checkpoints):
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(tiny_checkpoints / "openvla", ckpt)
+    stats = json.loads((ckpt / "dataset_statistics.json").read_text())
+    for entry in stats.values():
+        entry["action"]["q01"][0] = float("nan")
+    (ckpt / "dataset_statistics.json").write_text(json.dumps(stats))  # json writes NaN, as numpy exports do
+    code, _, err = _cli(capsys, "affinity", "--suite", "goal", "--model", "openvla", "--checkpoint", str(ckpt),
+                        "--out", str(tmp_path / "a.png"))
+    assert code == 2 and "q01[0] must be a finite number, got nan" in err
+
+
+def test_an_integer_head_tensor_is_refused_at_load(tmp_path):
+    import torch
+
+    from libero_ivra.errors import UserError
+    from libero_ivra.policies.oft.loading import read_head
+
+    module = torch.nn.Linear(2, 2)
+    path = tmp_path / "action_head--0_checkpoint.pt"
+    torch.save({"weight": torch.zeros(2, 2, dtype=torch.int64), "bias": torch.zeros(2)}, path)
+    with pytest.raises(UserError, match="weight holds int64 values; an OpenVLA-OFT head holds floating-point weights"):
+        read_head(path, module)
+

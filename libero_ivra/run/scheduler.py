@@ -9,6 +9,9 @@ Frames are rendered only where someone reads them: the policy (``observes_next``
 recorder (a filmed episode keeps every frame) and the first-frame hash (rendered at every
 start). A step after which an episode ends for want of steps is never read by the policy.
 
+An action that is not finite (NaN or infinite: a broken checkpoint) never reaches the simulator:
+its episode is stored as an error naming the step and the first bad value.
+
 An episode whose simulator process died is put back at the head of the queue and run again
 from its start (same seed, same initial state, so the retry reproduces what the lost attempt
 would have done), up to ``MAX_RETRIES`` times; after that it is stored as an error naming
@@ -66,6 +69,14 @@ class _Episode:
             error=error, seed=self.seed, actions=actions, first_frame_hash=self.first_frame_hash,
             video_path=video,
         )
+
+
+def nonfinite_text(action: np.ndarray, step: int) -> str:
+    """What a non-finite action is stored as: its step and its first bad value, e.g.
+    ``non-finite action at step 0: dimension 0 is nan ([nan, 0, 0, 0, 0, 0, -1])``."""
+    first = int(np.flatnonzero(~np.isfinite(action))[0])
+    values = ", ".join(f"{v:g}" for v in action)
+    return f"non-finite action at step {step}: dimension {first} is {action[first]:g} ([{values}])"
 
 
 def evaluate(
@@ -153,6 +164,13 @@ def evaluate(
             continue
         finally:
             stats.policy_s += time.monotonic() - t0
+        finite = np.isfinite(actions).all(axis=1)
+        if not finite.all():  # never sent to the simulator: the episode is the policy's error
+            for i in np.flatnonzero(~finite):
+                finish(slots[i], False, f"policy: {nonfinite_text(actions[i], len(active[slots[i]].actions))}")
+            slots, actions = [s for s, ok in zip(slots, finite) if ok], actions[finite]
+            if not slots:
+                continue
 
         observe = {s for s in slots if active[s].filmed
                    or (len(active[s].actions) + 1 < max_steps and policy.observes_next(s))}

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies.openvla.actions import check_bounds
 
 #: The robosuite observations the proprio is made of, in order (run_libero_eval.py).
 PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
@@ -77,21 +78,12 @@ def unnormalize_actions(normalized: np.ndarray, stats: Mapping[str, Any]) -> np.
     return np.where(mask, 0.5 * (normalized + 1) * (high - low + BOUNDS_EPS) + low, normalized)
 
 
-def _check_bounds(stats: Any, n: int, what: str) -> None:
-    if not isinstance(stats, Mapping):
-        raise UserError(f"{what} must be an object with q01 and q99")
-    for field in ("q01", "q99", *(("mask",) if "mask" in stats else ())):
-        values = stats.get(field)
-        if not isinstance(values, list) or len(values) != n:
-            raise UserError(f"{what}: {field} must list {n} values, got {values!r}")
-
-
 def suite_statistics(statistics: Mapping[str, Any], key: str) -> tuple[dict, dict]:
     """The action and proprio statistics of ``statistics[key]``, checked to fit LIBERO (7 and 8 values)."""
     entry = statistics[key]
     what = f"dataset_statistics.json: {key}"
     if not isinstance(entry, Mapping):
         raise UserError(f"{what} must be an object with action and proprio statistics")
-    _check_bounds(entry.get("action"), ACTION_DIM, f"{what} action")
-    _check_bounds(entry.get("proprio"), PROPRIO_DIM, f"{what} proprio")
+    check_bounds(entry.get("action"), ACTION_DIM, f"{what} action")
+    check_bounds(entry.get("proprio"), PROPRIO_DIM, f"{what} proprio")
     return dict(entry["action"]), dict(entry["proprio"])

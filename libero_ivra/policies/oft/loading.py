@@ -85,6 +85,9 @@ def read_head(path: Path, module: nn.Module) -> dict[str, torch.Tensor]:
         what = f"unexpected tensor {unexpected[0]!r}" if unexpected else f"lacks {len(missing)} tensors, e.g. {missing[0]}"
         raise UserError(f"{path.name}: {what}; not an OpenVLA-OFT {type(module).__name__} of this checkpoint")
     for key, tensor in tensors.items():
+        if not tensor.is_floating_point():
+            raise UserError(f"{path.name}: {key} holds {str(tensor.dtype).removeprefix('torch.')} values; an "
+                            "OpenVLA-OFT head holds floating-point weights")
         if tuple(tensor.shape) != tuple(expected[key].shape):
             raise UserError(f"{path.name}: {key} has shape {list(tensor.shape)} but the config implies "
                             f"{list(expected[key].shape)}")

@@ -8,12 +8,13 @@ References: openvla/openvla ``prismatic/vla/action_tokenizer.py`` (bins) and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import UserError, shorten
 
 
 def bin_centers(n_bins: int = 256) -> np.ndarray:
@@ -39,6 +40,24 @@ def unnormalize(normalized: np.ndarray, action_stats: Mapping[str, Any]) -> np.n
     q99 = np.asarray(action_stats["q99"], dtype=np.float64)
     mask = np.asarray(action_stats.get("mask", np.ones_like(q01, dtype=bool)), dtype=bool)
     return np.where(mask, 0.5 * (normalized + 1.0) * (q99 - q01) + q01, normalized)
+
+
+def check_bounds(stats: Any, n: int, what: str) -> None:
+    """BOUNDS_Q99 statistics as loaded: ``q01`` and ``q99`` lists of ``n`` finite numbers, an optional
+    ``mask`` of ``n`` booleans. Checked at load, so a bad file stops the command before any episode
+    (a NaN bound would send NaN actions to the simulator; a string one fail every step)."""
+    if not isinstance(stats, Mapping):
+        raise UserError(f"{what} must be an object with q01 and q99")
+    for field in ("q01", "q99", *(("mask",) if "mask" in stats else ())):
+        values = stats.get(field)
+        if not isinstance(values, list) or len(values) != n:
+            raise UserError(f"{what}: {field} must list {n} values, got {shorten(repr(values))}")
+        for i, v in enumerate(values):
+            if field == "mask":
+                if not isinstance(v, bool):
+                    raise UserError(f"{what}: mask[{i}] must be true or false, got {shorten(repr(v))}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise UserError(f"{what}: {field}[{i}] must be a finite number, got {shorten(repr(v))}")
 
 
 def resolve_unnorm_key(norm_stats: Mapping[str, Any], key: str) -> str:

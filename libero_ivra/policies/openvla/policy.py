@@ -17,7 +17,7 @@ import torch
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import Frames, Policy
 from libero_ivra.policies.hub import Checkpoint
-from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
+from libero_ivra.policies.openvla.actions import check_bounds, postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.prismatic.observation import libero_preprocess
@@ -77,6 +77,8 @@ def build_policy(
     folder = checkpoint.folder
     config = load_config(folder, checkpoint.local)
     unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
+    entry = config.norm_stats[unnorm_key]
+    check_bounds(entry.get("action") if isinstance(entry, dict) else None, 7, f"action statistics {unnorm_key!r}")
     processor = PrismaticProcessor.from_pretrained(folder)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     model = load_from_folder(folder, config, device=device, dtype=dtype, attn_implementation="sdpa")
