@@ -234,3 +234,60 @@ def test_an_integer_head_tensor_is_refused_at_load(tmp_path):
     with pytest.raises(UserError, match="weight holds int64 values; an OpenVLA-OFT head holds floating-point weights"):
         read_head(path, module)
 
+
+# -- 4: every hub request has a deadline ----------------------------------------------------------
+
+def _silent_hub(close_after_request: bool):
+    """A loopback listener that accepts connections and never answers (or drops them after reading)."""
+    server = socket.create_server(("127.0.0.1", 0))
+    held = []
+
+    def serve():
+        while True:
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                return
+            held.append(conn)
+            if close_after_request:
+                conn.recv(65536)
+                conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return server, held
+
+
+@pytest.mark.parametrize("close_after_request, reason", [
+    (False, "no answer within 1 s (LIBERO_IVRA_HUB_TIMEOUT_S)"),
+    (True, "the connection was closed without an answer"),
+])
+def test_a_silent_hub_is_one_line_within_the_deadline(tmp_path, close_after_request, reason):
+    server, held = _silent_hub(close_after_request)
+    env = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "HF_ENDPOINT")}
+    env.update(HF_ENDPOINT=f"http://127.0.0.1:{server.getsockname()[1]}", HF_HOME=str(tmp_path / "hf"),
+               LIBERO_IVRA_HUB_TIMEOUT_S="1", PYTHONPATH=str(Path(__file__).parent.parent))
+    try:
+        started = time.monotonic()
+        done = subprocess.run([sys.executable, "-m", "libero_ivra.cli", "run", "--suite", "goal", "--model", "openvla",
+                               "--tasks", "0", "--trials", "1", "--out", str(tmp_path / "out")],
+                              capture_output=True, text=True, env=env, timeout=120)
+        took = time.monotonic() - started
+    finally:
+        server.close()
+        for conn in held:
+            conn.close()
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith("error: checkpoint 'openvla/openvla-7b-finetuned-libero-goal' is not in the Hugging Face cache")
+    assert f"cannot be reached ({reason})" in line
+    assert took < 60 and not (tmp_path / "out" / STORE_NAME).exists()
+
+
+@pytest.mark.parametrize("value", ["0", "abc", "nan", "٣"])
+def test_a_bad_hub_deadline_is_refused(monkeypatch, value):
+    from libero_ivra.errors import UserError
+    from libero_ivra.policies.hub import hub_timeout_s
+
+    monkeypatch.setenv("LIBERO_IVRA_HUB_TIMEOUT_S", value)
+    with pytest.raises(UserError, match="LIBERO_IVRA_HUB_TIMEOUT_S must be a number of seconds from 0.1 to 3600"):
+        hub_timeout_s()

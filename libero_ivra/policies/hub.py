@@ -5,6 +5,10 @@ and the hub may be asked: ``HF_HUB_OFFLINE`` is not set, and no request of this 
 found the hub unreachable. The first request that gets no answer (no connection, a timeout,
 the hub down) makes every later lookup of the process cache-only, so a command without a
 network waits for one failed request, not for the client's retries on every file. Every
+request has a deadline, to connect and for each read (``$LIBERO_IVRA_HUB_TIMEOUT_S``, default
+15 s): the hub client has none of its own, so a hub that accepts a connection and never answers
+would hold a command forever; past the deadline it counts as unreachable, as does a connection
+the hub drops without an answer. Every
 model kind resolves its checkpoints here, so a value means the same thing on every command.
 
 ``locate_weights`` finds one weights file (a local file, a folder's ``model.safetensors`` or
@@ -16,6 +20,7 @@ fits a run spec and its hash.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 from collections.abc import Sequence
@@ -29,6 +34,51 @@ log = logging.getLogger(__name__)
 #: Why the hub did not answer, once a request of this process has found it unreachable.
 _unreachable: str | None = None
 _said_offline = False  # the one line saying the process goes on without the hub
+_deadlines_set = False
+
+TIMEOUT_ENV = "LIBERO_IVRA_HUB_TIMEOUT_S"
+_TIMEOUT_S = 15.0
+_TIMEOUT_RANGE_S = (0.1, 3600.0)
+
+
+def hub_timeout_s() -> float:
+    """Seconds a hub request may take to connect and between reads: ``$LIBERO_IVRA_HUB_TIMEOUT_S``, checked."""
+    text = os.environ.get(TIMEOUT_ENV, "").strip()
+    try:
+        value = float(text) if text and text.isascii() else (_TIMEOUT_S if not text else math.nan)
+    except ValueError:
+        value = math.nan
+    low, high = _TIMEOUT_RANGE_S
+    if not low <= value <= high:  # also refuses nan and inf
+        raise UserError(f"{TIMEOUT_ENV} must be a number of seconds from {low:g} to {high:g}, got {text!r}")
+    return value
+
+
+def _set_deadlines() -> None:
+    """Give the hub client's requests a connect and read deadline (it has none by default)."""
+    global _deadlines_set
+    if _deadlines_set:
+        return
+    import httpx2
+    from huggingface_hub import set_client_factory
+    from huggingface_hub.utils._http import default_client_factory
+
+    seconds = hub_timeout_s()
+
+    def deadlines(request: httpx2.Request) -> None:
+        # The client passes timeout=None on some calls (repo_info), which no client default
+        # overrides: every phase left without a deadline gets ours, a shorter one stays.
+        given = dict(request.extensions.get("timeout") or {})
+        request.extensions["timeout"] = {k: seconds if given.get(k) is None else given[k]
+                                         for k in ("connect", "read", "write", "pool")}
+
+    def client() -> httpx2.Client:
+        made = default_client_factory()
+        made.event_hooks = {**made.event_hooks, "request": [*made.event_hooks["request"], deadlines]}
+        return made
+
+    set_client_factory(client)
+    _deadlines_set = True
 
 
 def is_hub_id(value: str) -> bool:
@@ -59,14 +109,28 @@ def _fetch(repo: str, patterns: Sequence[str], revision: str | None = None) -> P
     is offline (``_offline_reason``).
     """
     global _unreachable
+    import httpx2
     from huggingface_hub import constants, snapshot_download
     from huggingface_hub.errors import LocalEntryNotFoundError
 
+    _set_deadlines()
     try:
         return Path(snapshot_download(repo, allow_patterns=list(patterns), revision=revision))
-    except LocalEntryNotFoundError as e:  # online and not cached, but the hub did not answer
-        _unreachable = f"the Hugging Face hub ({constants.ENDPOINT}) cannot be reached ({_first_line(e.__cause__ or e)})"
+    except (LocalEntryNotFoundError, httpx2.TransportError) as e:  # online and not cached, but no answer
+        cause = e.__cause__ if isinstance(e, LocalEntryNotFoundError) and e.__cause__ else e
+        _unreachable = f"the Hugging Face hub ({constants.ENDPOINT}) cannot be reached ({_why(cause)})"
         return None
+
+
+def _why(error: BaseException) -> str:
+    """A transport failure in words: a timeout names the deadline, a dropped connection says so."""
+    import httpx2
+
+    if isinstance(error, httpx2.TimeoutException):
+        return f"no answer within {hub_timeout_s():g} s ({TIMEOUT_ENV})"
+    if isinstance(error, (httpx2.ReadError, httpx2.RemoteProtocolError)):
+        return "the connection was closed without an answer"
+    return _first_line(error)
 
 
 @dataclass(frozen=True)
