@@ -291,3 +291,38 @@ def test_a_bad_hub_deadline_is_refused(monkeypatch, value):
     monkeypatch.setenv("LIBERO_IVRA_HUB_TIMEOUT_S", value)
     with pytest.raises(UserError, match="LIBERO_IVRA_HUB_TIMEOUT_S must be a number of seconds from 0.1 to 3600"):
         hub_timeout_s()
+
+
+# -- 5: --ray-address auto is probed as what it resolves to ---------------------------------------
+
+@pytest.mark.parametrize("env, message", [
+    ({"RAY_ADDRESS": "127.0.0.1:1"},
+     "cannot reach the Ray cluster at 127.0.0.1:1 (--ray-address auto, from RAY_ADDRESS): Connection refused"),
+    ({"RAY_ADDRESS": "http://127.0.0.1:1"},
+     "Ray address must be host:port, ray://host:port or auto, got 'http://127.0.0.1:1' (--ray-address auto, from RAY_ADDRESS)"),
+])
+def test_ray_address_auto_is_probed_as_what_it_resolves_to(tmp_path, capsys, monkeypatch, env, message):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    started = time.monotonic()
+    code, _, err = _cli(capsys, "run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1",
+                        "--out", str(tmp_path), "--backend", "ray", "--ray-address", "auto")
+    assert code == 2 and err.strip() == f"error: {message}"
+    assert time.monotonic() - started < 30 and not (tmp_path / STORE_NAME).exists()
+
+
+def test_ray_address_auto_follows_the_current_cluster_file(tmp_path, monkeypatch):
+    from libero_ivra.run.ray_backend import _resolve_auto
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_TMPDIR", str(tmp_path))
+    assert _resolve_auto() is None
+    (tmp_path / "ray").mkdir()
+    (tmp_path / "ray" / "ray_current_cluster").write_text("10.0.0.5:6379\n")
+    assert _resolve_auto() == ("10.0.0.5:6379", "ray_current_cluster")
+
+
+def test_a_ray_address_with_another_scheme_names_the_expected_form(tmp_path, capsys):
+    code, _, err = _cli(capsys, "run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1",
+                        "--out", str(tmp_path), "--backend", "ray", "--ray-address", "http://127.0.0.1:1")
+    assert code == 2 and "Ray address must be host:port, ray://host:port or auto, got 'http://127.0.0.1:1'" in err

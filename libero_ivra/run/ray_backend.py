@@ -73,10 +73,27 @@ class Cluster:
 
 def _host_port(address: str) -> tuple[str, int] | None:
     text = address.removeprefix("ray://")
+    if "://" in text:  # another scheme (http://...): not a Ray address
+        return None
     host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not host:
+    if not sep or not (port.isascii() and port.isdigit()) or not host:
         return None
     return host.strip("[]"), int(port)
+
+
+def _resolve_auto() -> tuple[str, str] | None:
+    """What ``auto`` joins, as Ray finds it (``services.get_ray_address_from_environment``): a
+    non-empty ``RAY_ADDRESS``, else the address ``ray start`` left in ``ray_current_cluster``;
+    with where it came from. None when neither names one (Ray then looks for a local cluster)."""
+    env = os.environ.get("RAY_ADDRESS", "")
+    if env and env != "auto":
+        return env, "RAY_ADDRESS"
+    tmp = os.environ.get("RAY_TMPDIR") or os.environ.get("TMPDIR") or "/tmp"
+    try:
+        bootstrap = (Path(tmp) / "ray" / "ray_current_cluster").read_text().strip()
+    except OSError:
+        return None
+    return (bootstrap, "ray_current_cluster") if bootstrap else None
 
 
 def _is_loopback(host: str) -> bool:
@@ -102,14 +119,17 @@ def connect(address: str | None) -> Cluster:
     An address that does not accept a TCP connection is refused at once; one that does must let
     a helper process connect within ``CONNECT_DEADLINE_S`` (``_probe``) before this process joins.
     """
-    if address is not None and address != "auto":
-        target = _host_port(address)
+    resolved = _resolve_auto() if address == "auto" else (address, "") if address is not None else None
+    if resolved is not None:  # ``auto`` is probed as what it resolves to, as a given address is
+        given, origin = resolved
+        via = f" (--ray-address auto, from {origin})" if origin else ""
+        target = _host_port(given)
         if target is None:
-            raise UserError(f"Ray address must be host:port, ray://host:port or auto, got {address!r}")
+            raise UserError(f"Ray address must be host:port, ray://host:port or auto, got {given!r}{via}")
         try:
             socket.create_connection(target, timeout=_TCP_TIMEOUT_S).close()
         except OSError as e:
-            raise UserError(f"cannot reach the Ray cluster at {address}: {e.strerror or e}") from None
+            raise UserError(f"cannot reach the Ray cluster at {given}{via}: {e.strerror or e}") from None
     private = address is None
     ray = _import_ray(private)
     kwargs = {"log_to_driver": False, "logging_level": logging.ERROR}
