@@ -444,6 +444,7 @@ def sweep(
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
+    yes: bool = typer.Option(False, "--yes", help="Run a grid over the cap of 1000 grid points."),
     options: Any = None,
 ) -> None:
     """Sweep IVRA settings: one baseline (IVRA off) and one paired run per grid point; a heatmap per suite."""
@@ -457,12 +458,17 @@ def sweep(
                      layer_counts=_parse_ints(ivra_layer_count, "--ivra-layer-count"),
                      lambdas=_parse_floats(ivra_lambda, "--ivra-lambda"),
                      positions=_parse_names(ivra_position, "--ivra-position"))
+    console.print(f"sweep: {grid.size_text}", highlight=False)
+    grid.check_size(yes)
+
+    def announce(baseline, cells: int) -> None:
+        keys = len(baseline.episode_keys())
+        console.print(f"{baseline.suite.name}: {keys} episodes x ({cells} cells + 1 baseline) = "
+                      f"{keys * (cells + 1)} episodes", highlight=False)
+
     plans = sweep_specs(list(_parse_names(suite, "--suite")), model, grid, tasks=_parse_ints(tasks, "--tasks"),
                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
-                        ivra_clip=ivra_clip)
-    for plan in plans:
-        console.print(f"{plan.baseline.suite.name}: {len(plan.baseline.episode_keys())} episodes x "
-                      f"({len(plan.cells)} cells + 1 baseline) = {plan.episodes} episodes", highlight=False)
+                        ivra_clip=ivra_clip, on_suite=announce)
     with _Executor(options, fresh=fresh, wait=wait) as execute:
         runs = run_sweep(plans, out, execute)
         store_path = out / STORE_NAME

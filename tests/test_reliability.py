@@ -326,3 +326,28 @@ def test_a_ray_address_with_another_scheme_names_the_expected_form(tmp_path, cap
     code, _, err = _cli(capsys, "run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1",
                         "--out", str(tmp_path), "--backend", "ray", "--ray-address", "http://127.0.0.1:1")
     assert code == 2 and "Ray address must be host:port, ray://host:port or auto, got 'http://127.0.0.1:1'" in err
+
+
+# -- 6: a sweep tells its size at once and caps it ------------------------------------------------
+
+def test_a_huge_sweep_is_refused_at_once_naming_the_cap(tmp_path, capsys):
+    lambdas = ",".join(f"{i / 1000:.3f}" for i in range(1001))
+    args = ("sweep", "--suite", "goal", "--model", "openvla", "--ivra-lambda", lambdas, "--ivra-layer",
+            ",".join(str(i) for i in range(32)), "--ivra-position", "P0,P1,P2", "--out", str(tmp_path))
+    started = time.monotonic()
+    code, out, err = _cli(capsys, *args)
+    assert time.monotonic() - started < 10
+    assert out.startswith("sweep: 96096 grid points (32 first layers x 3 positions x 1001 lambdas)")
+    assert code == 2 and err.strip() == ("error: the sweep has 96096 grid points (32 first layers x 3 positions x "
+                                         "1001 lambdas), over the cap of 1000; narrow an axis, or pass --yes to run it")
+
+
+def test_yes_runs_a_sweep_over_the_cap(tmp_path, capsys, monkeypatch):
+    from libero_ivra.campaigns import sweep
+
+    monkeypatch.setattr(sweep, "MAX_GRID_POINTS", 1)
+    code, out, err = _cli(capsys, "sweep", "--suite", "goal", "--model", "openvla", "--ivra-lambda", "0.1,0.2",
+                          "--out", str(tmp_path), "--yes")
+    assert out.startswith("sweep: 2 grid points (2 lambdas)")
+    assert code == 2 and "is not in the Hugging Face cache" in err  # past the cap: the checkpoint is missing
+

@@ -9,12 +9,17 @@ interrupted sweep resumes where it stopped, under any execution layout.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from libero_ivra.errors import UserError
 from libero_ivra.spec import RunSpec, build_spec
+
+
+#: The most grid points a sweep runs without ``--yes`` (each is a run over every episode key).
+MAX_GRID_POINTS = 1000
 
 
 @dataclass(frozen=True)
@@ -40,6 +45,25 @@ class SweepGrid:
         if any(f < 0 for f in self.first_layers or ()):
             raise UserError(f"--ivra-layer values must be 0 or more, got {min(self.first_layers)}")
 
+    @property
+    def size(self) -> int:
+        """How many grid points (runs besides the baseline) the grid has: known before any spec is built."""
+        return math.prod(len(v) if v else 1 for v in (self.first_layers, self.layer_counts, self.positions, self.lambdas))
+
+    @property
+    def size_text(self) -> str:
+        """E.g. ``192192 grid points (32 first layers x 6 positions x 1001 lambdas)``."""
+        axes = [f"{len(v)} {name}" for v, name in ((self.first_layers, "first layers"),
+                                                   (self.layer_counts, "layer counts"),
+                                                   (self.positions, "positions"), (self.lambdas, "lambdas")) if v]
+        return f"{self.size} grid point{'s' if self.size != 1 else ''}" + (f" ({' x '.join(axes)})" if axes else "")
+
+    def check_size(self, yes: bool) -> None:
+        """Refuse a grid over ``MAX_GRID_POINTS`` unless the user said ``--yes``."""
+        if self.size > MAX_GRID_POINTS and not yes:
+            raise UserError(f"the sweep has {self.size_text}, over the cap of {MAX_GRID_POINTS}; narrow an axis, "
+                            "or pass --yes to run it")
+
     def points(self, preset_layers: tuple[int, ...]) -> list[dict]:
         """The grid points as ``build_spec`` IVRA keywords (layers as consecutive stacks)."""
         firsts = self.first_layers or (min(preset_layers),)
@@ -64,12 +88,19 @@ class SuiteSweepPlan:
 
 def sweep_specs(suites: list[str], model: str, grid: SweepGrid, *, tasks: tuple[int, ...] | None,
                 trials: int | None, max_steps: int | None, checkpoint: str | None,
-                ivra_source: str | None = None, ivra_clip: bool | None = None) -> list[SuiteSweepPlan]:
-    """One plan per suite; ``ivra_source`` and ``ivra_clip`` apply to every grid point."""
+                ivra_source: str | None = None, ivra_clip: bool | None = None,
+                on_suite: Callable[[RunSpec, int], None] | None = None) -> list[SuiteSweepPlan]:
+    """One plan per suite; ``ivra_source`` and ``ivra_clip`` apply to every grid point.
+
+    ``on_suite`` hears each suite's baseline and the grid size before the grid's specs are built
+    (which takes a while for a large grid), so the size is told at once.
+    """
     plans = []
     for suite in suites:
         common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint)
         baseline = build_spec(**common, ivra=False)
+        if on_suite:
+            on_suite(baseline, grid.size)
         cells = tuple(build_spec(**common, ivra=True, ivra_source=ivra_source, ivra_clip=ivra_clip, **point)
                       for point in grid.points(baseline.preset.ivra.layers))
         plans.append(SuiteSweepPlan(baseline, cells))
