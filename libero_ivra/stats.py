@@ -286,8 +286,11 @@ def mcnemar_sample_size(effect: float, discordance: float, alpha: float = 0.05, 
 
 def _connor_sample_size(effect: float, discordance: float, alpha: float, power: float, two_sided: bool) -> float:
     """Connor's (1987, Biometrics 43:207) normal approximation of the paired sample size."""
+    if effect * effect == 0.0:  # an effect so small its square underflows: no sample size reaches it
+        return math.inf
     z = statistics.NormalDist()
-    z_alpha = z.inv_cdf(1 - alpha / 2 if two_sided else 1 - alpha)
+    level = 1 - alpha / 2 if two_sided else 1 - alpha
+    z_alpha = math.inf if level >= 1.0 else z.inv_cdf(level)  # an alpha below float64's resolution near 1
     z_beta = z.inv_cdf(power)
     return (z_alpha * math.sqrt(discordance) + z_beta * math.sqrt(discordance - effect**2)) ** 2 / effect**2
 

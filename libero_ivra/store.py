@@ -83,6 +83,14 @@ CREATE TABLE IF NOT EXISTS episodes (
 """
 
 
+#: Each table's columns, as ``_DDL`` makes them: a store lacking one is refused when opened.
+_COLUMNS = {
+    "runs": ("run", "spec", "spec_hash", "policy_hash", "protocol_hash", "fingerprint", "started_at", "ended_at"),
+    "episodes": ("run", "suite", "task_id", "trial", "success", "steps", "wall_s", "error", "seed", "actions",
+                 "action_digest", "first_frame_hash", "video_path", "finished_at"),
+}
+
+
 def encode_actions(actions: np.ndarray) -> bytes:
     return zlib.compress(np.ascontiguousarray(actions, dtype="<f8").tobytes(), 6)
 
@@ -288,6 +296,7 @@ class Store:
                 row = conn.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
                 version = conn.execute("SELECT value FROM meta WHERE key='version'").fetchone()
                 damage = conn.execute("PRAGMA quick_check(1)").fetchone()[0] if row and row[0] == SCHEMA else "ok"
+                columns = {t: {r[1] for r in conn.execute(f"PRAGMA table_info({t})")} for t in _COLUMNS}
             finally:
                 conn.close()
         except sqlite3.DatabaseError as e:
@@ -299,8 +308,14 @@ class Store:
         if damage != "ok":
             detail = " ".join(line for line in damage.splitlines() if not line.startswith("***"))
             raise UserError(f"{path} is damaged ({detail}); copy it away and recover it with `sqlite3 {path.name} .recover`")
-        if version is None or int(version[0]) != SCHEMA_VERSION:
-            raise UserError(f"{path} has store schema version {version and version[0]}, expected {SCHEMA_VERSION}")
+        if version is None or version[0] != str(SCHEMA_VERSION):
+            raise UserError(f"{path} has store schema version {version and version[0]!r}, expected {SCHEMA_VERSION}")
+        for table, wanted in _COLUMNS.items():
+            lacking = [c for c in wanted if c not in columns[table]]
+            if lacking:
+                what = f"no {table} table" if not columns[table] else f"table {table} lacks column {lacking[0]}"
+                raise UserError(f"{path} is a damaged libero-ivra results store ({what}); move it away or choose "
+                                "another --out")
 
     @staticmethod
     def _initialise(path: Path) -> bool:
@@ -386,7 +401,13 @@ class Store:
         if row is None:
             known = ", ".join(self.run_names()) or "none"
             raise UserError(f"no run {run!r} in {self.path} (runs: {known})")
-        return RunRow(row[0], json.loads(row[1]), row[2], row[3], row[4], json.loads(row[5]), row[6], row[7])
+        try:
+            spec, fingerprint = json.loads(row[1]), json.loads(row[5])
+        except (TypeError, ValueError) as e:
+            raise UserError(f"run {run!r} in {self.path} is damaged: its spec or fingerprint is not JSON ({e})") from None
+        if not isinstance(spec, dict) or not isinstance(fingerprint, dict):
+            raise UserError(f"run {run!r} in {self.path} is damaged: its spec or fingerprint is not a JSON object")
+        return RunRow(row[0], spec, row[2], row[3], row[4], fingerprint, row[6], row[7])
 
     def runs(self) -> list[RunRow]:
         return [self.get_run(r) for r in self.run_names()]

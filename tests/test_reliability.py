@@ -351,3 +351,58 @@ def test_yes_runs_a_sweep_over_the_cap(tmp_path, capsys, monkeypatch):
     assert out.startswith("sweep: 2 grid points (2 lambdas)")
     assert code == 2 and "is not in the Hugging Face cache" in err  # past the cap: the checkpoint is missing
 
+
+# -- 7: one line where a traceback was ------------------------------------------------------------
+
+@pytest.mark.parametrize("field, value, message", [
+    ("num_hidden_layers", "three", "text_config.num_hidden_layers must be a positive integer, got 'three'"),
+    ("hidden_size", 1.5, "text_config.hidden_size must be a positive integer, got 1.5"),
+])
+def test_a_mistyped_checkpoint_config_is_one_line(tmp_path, tiny_checkpoints, field, value, message):
+    from libero_ivra.errors import UserError
+    from libero_ivra.policies.prismatic.loading import read_config
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(tiny_checkpoints / "oft", ckpt)
+    config = json.loads((ckpt / "config.json").read_text())
+    config["text_config"][field] = value
+    (ckpt / "config.json").write_text(json.dumps(config))
+    with pytest.raises(UserError, match=re.escape(message)):
+        read_config(ckpt)
+
+
+@pytest.mark.parametrize("extra", [("--effect", "1e-300"), ("--effect", "1", "--alpha", "1e-300")])
+def test_plan_with_vanishing_numbers_is_one_line(capsys, extra):
+    code, _, err = _cli(capsys, "plan", "--discordance", "0.2", "--suite", "goal", *extra)
+    assert code == 2 and "paired episodes; plan for a larger effect" in err and len(err.strip().splitlines()) == 1
+
+
+def _planted_store(path, sql):
+    import sqlite3
+
+    Store.open(path, create=True).close()
+    conn = sqlite3.connect(path)
+    with conn:
+        conn.executescript(sql)
+    conn.close()
+
+
+@pytest.mark.parametrize("sql, message", [
+    ("UPDATE meta SET value='abc' WHERE key='version'", "has store schema version 'abc', expected 1"),
+    ("DROP TABLE runs", "(no runs table)"),
+    ("ALTER TABLE episodes DROP COLUMN video_path", "(table episodes lacks column video_path)"),
+    ("INSERT INTO runs VALUES ('r1', 'not json', 'h', 'p', 'q', '{}', 0, NULL)", "run 'r1' in"),
+])
+@pytest.mark.parametrize("command", ["results", "run"])
+def test_a_damaged_store_is_one_line(tmp_path, capsys, sql, message, command):
+    _planted_store(tmp_path / STORE_NAME, sql)
+    args = (["results", str(tmp_path)] if command == "results" else
+            ["run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1", "--max-steps", "1",
+             "--out", str(tmp_path)])
+    if command == "run" and sql.startswith("INSERT"):  # the run must be the one this spec resumes
+        from libero_ivra.spec import build_spec
+
+        spec_hash = build_spec(suite="goal", model="zero", tasks=(0,), trials=1, max_steps=1).spec_hash
+        _planted_store(tmp_path / STORE_NAME, f"UPDATE runs SET spec_hash='{spec_hash}'")
+    code, _, err = _cli(capsys, *args)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1

@@ -46,6 +46,30 @@ LLAMA_4_40_1_DEFAULTS: dict[str, Any] = {
 _LATER_LLAMA_FIELDS = ("mlp_bias", "head_dim")
 
 
+#: The text_config fields that size the model: positive integers (``num_key_value_heads`` may be null).
+_SIZE_FIELDS = ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
+                "num_key_value_heads", "max_position_embeddings", "head_dim")
+
+
+def _positive_int(value: Any, name: str, source: str, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        kind = "a positive integer" if minimum == 1 else f"an integer of at least {minimum}"
+        raise UserError(f"{source}: {name} must be {kind}, got {value!r}")
+    return value
+
+
+def _check_text_config(text_config: dict[str, Any], source: str) -> None:
+    """The sizes are integers (a string or 1.5 would fail deep inside the model's construction)."""
+    for name in _SIZE_FIELDS:
+        value = text_config.get(name)
+        if value is not None:
+            _positive_int(value, f"text_config.{name}", source)
+    for name in ("rms_norm_eps", "rope_theta"):
+        value = text_config.get(name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise UserError(f"{source}: text_config.{name} must be a number, got {value!r}")
+
+
 def text_config_effective(text_config: dict[str, Any]) -> dict[str, Any]:
     """The 4.40.1 Llama settings a checkpoint's ``text_config`` stands for (defaults filled in)."""
     effective = dict(LLAMA_4_40_1_DEFAULTS)
@@ -113,13 +137,18 @@ class OpenVLAConfig:
             raise UserError(f"{source}: expected two timm_model_ids and two image_sizes, got {list(ids)} and {list(sizes)}")
         if any(a is not None for a in d.get("timm_override_act_layers") or []):
             raise UserError(f"{source}: timm_override_act_layers other than null are not supported")
+        _check_text_config(text_config, source)
+        norm_stats, overrides = d.get("norm_stats") or {}, d.get("timm_overrides") or {}
+        if not isinstance(norm_stats, dict) or not isinstance(overrides, dict) \
+                or not all(isinstance(v, dict) for v in overrides.values()):
+            raise UserError(f"{source}: norm_stats and timm_overrides must be objects")
         return cls(
             timm_model_ids=ids,  # type: ignore[arg-type]
             image_sizes=sizes,  # type: ignore[arg-type]
             text_config=text_config,
-            norm_stats=dict(d.get("norm_stats") or {}),
-            timm_overrides={k: dict(v) for k, v in (d.get("timm_overrides") or {}).items()},
-            pad_to_multiple_of=int(d.get("pad_to_multiple_of", 64)),
-            n_action_bins=int(d.get("n_action_bins", 256)),
-            pad_token_id=int(d.get("pad_token_id", 32000)),
+            norm_stats=dict(norm_stats),
+            timm_overrides={k: dict(v) for k, v in overrides.items()},
+            pad_to_multiple_of=_positive_int(d.get("pad_to_multiple_of", 64), "pad_to_multiple_of", source),
+            n_action_bins=_positive_int(d.get("n_action_bins", 256), "n_action_bins", source),
+            pad_token_id=_positive_int(d.get("pad_token_id", 32000), "pad_token_id", source, minimum=0),
         )
