@@ -744,6 +744,7 @@ def main(argv: list[str] | None = None) -> None:
     command = typer.main.get_command(app)
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        _refuse_empty_out(sys.argv[1:] if argv is None else argv)
         command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
     except Stopped as e:
         err_console.print(f"interrupted: {e.stored or 'nothing stored'}", markup=False, highlight=False, soft_wrap=True)
@@ -763,6 +764,15 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+def _refuse_empty_out(argv: list[str]) -> None:
+    """``--out ""`` reaches a command as ``Path(".")``, the current folder: refuse it before parsing."""
+    for i, arg in enumerate(argv):
+        if arg == "--":
+            return
+        if (arg == "--out" and i + 1 < len(argv) and not argv[i + 1].strip()) or arg.strip() == "--out=":
+            raise UserError("--out must name a folder (or a file where the command writes one), got ''")
 
 
 def _fail(message: str, code: int = 2) -> None:

@@ -21,6 +21,8 @@ def parse_workers(value: str | int) -> int | None:
     if text == "auto":
         return None
     try:
+        if not text.isascii():  # int() reads other scripts' digits ('٣' as 3); the command line takes ASCII
+            raise ValueError(text)
         n = int(text)
     except ValueError:
         raise UserError(f"workers must be a positive integer or 'auto', got {value!r}") from None

@@ -296,6 +296,8 @@ def build_spec(
     check_layout_stream(preset.protocol, suite_p.benchmark, suite_p.n_tasks)
     if numerics is not None:
         preset = preset.with_numerics(numerics)
+    if ivra_source is not None and not ivra_source.strip():
+        raise UserError("--ivra-source must name the affinity features (e.g. dino:-2), got ''")
     overrides = {
         "enabled": ivra,
         "layers": ivra_layers,

@@ -406,3 +406,56 @@ def test_a_damaged_store_is_one_line(tmp_path, capsys, sql, message, command):
         _planted_store(tmp_path / STORE_NAME, f"UPDATE runs SET spec_hash='{spec_hash}'")
     code, _, err = _cli(capsys, *args)
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+# -- 8: values refused when given -----------------------------------------------------------------
+
+RUN_ZERO = ("run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "1", "--max-steps", "1")
+
+
+@pytest.mark.parametrize("args, env, message", [
+    (("--workers", "٣"), {}, "workers must be a positive integer or 'auto', got '٣'"),
+    ((), {"LIBERO_IVRA_WORKER_TIMEOUT_S": "٣"}, "LIBERO_IVRA_WORKER_TIMEOUT_S must be a number of seconds"),
+    (("--trials", "٣"), {}, "Invalid value for '--trials'"),
+    (("--max-steps", "٣"), {}, "Invalid value for '--max-steps'"),
+    (("--video", "٣"), {}, "Invalid value for '--video'"),
+    (("--out", ""), {}, "--out must name a folder"),
+    (("--out=",), {}, "--out must name a folder"),
+])
+def test_bad_values_are_refused_before_anything_runs(tmp_path, capsys, monkeypatch, args, env, message):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.chdir(tmp_path)
+    out = () if any(a.startswith("--out") for a in args) else ("--out", str(tmp_path / "out"))
+    code, _, err = _cli(capsys, *RUN_ZERO[:7], *(() if "--trials" in args else ("--trials", "1")),
+                        *(() if "--max-steps" in args else ("--max-steps", "1")), *args, *out)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []  # nothing written, the current folder included
+
+
+def test_an_empty_ivra_source_is_refused(tmp_path, capsys):
+    code, _, err = _cli(capsys, *RUN_ZERO, "--ivra", "--ivra-source", "", "--out", str(tmp_path / "out"))
+    assert code == 2 and "--ivra-source must name the affinity features (e.g. dino:-2), got ''" in err
+
+
+def test_a_plumbing_preset_with_unknown_numerics_is_refused(tmp_path, capsys):
+    preset = tmp_path / "z.toml"
+    preset.write_text((Path(__file__).parent / "fixtures" / "quick-random.toml").read_text()
+                      .replace('kind = "random"', 'kind = "zero"') + '\n[model]\nnumerics = "weird"\n')
+    code, _, err = _cli(capsys, "run", "--suite", "goal", "--model", str(preset), "--tasks", "0", "--trials", "1",
+                        "--out", str(tmp_path / "out"))
+    assert code == 2 and "numerics must be strict or fast, got 'weird'" in err
+
+
+@pytest.mark.parametrize("line, message", [
+    ('suites = ["goal", "goal"]', "'suites' lists 'goal' more than once"),
+    ('suites = ["goal"]\n[regression]\nfail_on_drift = "no"', "fail_on_drift must be true or false, got 'no'"),
+])
+def test_nightly_config_values_are_checked(tmp_path, line, message):
+    from libero_ivra.campaigns.nightly import load_config
+    from libero_ivra.errors import UserError
+
+    cfg = tmp_path / "nightly.toml"
+    cfg.write_text(f'models = ["zero"]\n{line}\n')
+    with pytest.raises(UserError, match=re.escape(message)):
+        load_config(cfg, tmp_path / "store")

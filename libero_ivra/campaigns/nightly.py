@@ -84,6 +84,9 @@ def _list(d: dict[str, Any], key: str, kind: type, required: bool) -> tuple | No
     if not isinstance(v, list) or not v or not all(isinstance(x, kind) and not (kind is int and isinstance(x, bool))
                                                     for x in v):
         raise UserError(f"nightly config: {key!r} must be a non-empty list of {kind.__name__} values")
+    repeated = [x for i, x in enumerate(v) if x in v[:i]]
+    if repeated:
+        raise UserError(f"nightly config: {key!r} lists {repeated[0]!r} more than once")
     return tuple(v)
 
 
@@ -126,8 +129,9 @@ def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
     if not isinstance(checkpoints, dict) or not all(isinstance(v, str) for v in checkpoints.values()):
         raise UserError("nightly config: [checkpoints] maps model names to checkpoint paths or hub ids")
     ivra = _list(d, "ivra", bool, False) or (False, True)
-    if len(set(ivra)) != len(ivra):
-        raise UserError("nightly config: 'ivra' lists a setting twice")
+    fail_on_drift = reg.get("fail_on_drift", False)
+    if not isinstance(fail_on_drift, bool):  # a string such as "no" would read as true
+        raise UserError(f"nightly config: fail_on_drift must be true or false, got {fail_on_drift!r}")
     try:
         thresholds = Thresholds(alpha=float(reg.get("alpha", 0.05)), min_effect=float(reg.get("min_effect", 5.0)))
     except (TypeError, ValueError):
@@ -145,7 +149,7 @@ def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
         checkpoints={k: str(_path(v, base, f"checkpoint of {k}")) if v.startswith((".", "/", "~")) else v
                      for k, v in checkpoints.items()},
         thresholds=thresholds,
-        fail_on_drift=bool(reg.get("fail_on_drift", False)),
+        fail_on_drift=fail_on_drift,
     )
 
 

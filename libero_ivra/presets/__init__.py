@@ -406,6 +406,8 @@ def load_policy_preset(name_or_path: str) -> PolicyPreset:
         if kind not in PLUMBING_KINDS:
             # Stated in every model preset's settings (and so in the policy hash), default or not.
             model["numerics"] = check_numerics(model.get("numerics", DEFAULT_NUMERICS), f"model preset {name!r}: numerics")
+        elif "numerics" in model:  # plumbing policies have no numerics, but a value given must still be one
+            check_numerics(model["numerics"], f"model preset {name!r}: numerics")
         return PolicyPreset(
             name=check_name(_typed(d, "name", str, what, default=name), f"{what}: 'name'"),
             kind=kind,

@@ -56,7 +56,7 @@ def step_deadline_s() -> float:
     """Seconds a worker may take per slot to answer a step: ``$LIBERO_IVRA_WORKER_TIMEOUT_S``, checked."""
     text = os.environ.get(TIMEOUT_ENV, "").strip()
     try:
-        step = float(text) if text else _STEP_TIMEOUT_S
+        step = (float(text) if text.isascii() else math.nan) if text else _STEP_TIMEOUT_S  # ASCII digits only
     except ValueError:
         step = math.nan
     low, high = _TIMEOUT_RANGE_S
