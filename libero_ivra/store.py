@@ -472,8 +472,11 @@ class Store:
 
 def stored_counts(path: Path, runs: list[str]) -> dict[str, int] | None:
     """How many episodes each of ``runs`` holds in the store at ``path`` (read-only; None when it cannot be read)."""
-    if not runs or not path.exists():
-        return {r: 0 for r in runs}
+    try:
+        if not runs or not path.exists() or path.stat().st_size == 0:  # an empty file holds nothing
+            return {r: 0 for r in runs}
+    except OSError:
+        return None
     try:
         conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
         try:
@@ -481,6 +484,10 @@ def stored_counts(path: Path, runs: list[str]) -> dict[str, int] | None:
             counts = dict(conn.execute(f"SELECT run, COUNT(*) FROM episodes WHERE run IN ({marks}) GROUP BY run", runs))
         finally:
             conn.close()
+    except sqlite3.OperationalError as e:
+        if "no such table" in str(e):  # SQLite without our tables (not a store, or one not yet created): nothing held
+            return {r: 0 for r in runs}
+        return None
     except sqlite3.Error:
         return None
     return {r: counts.get(r, 0) for r in runs}

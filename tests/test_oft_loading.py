@@ -105,7 +105,8 @@ def test_bf16_load_keeps_rotary_frequencies_in_float32(tiny):
      "found action_head--0_checkpoint.pt, action_head--9_checkpoint.pt"),
     (lambda c: (c / HEAD_FILES[1]).write_bytes(b"not a zip"), "could not read proprio_projector--0_checkpoint.pt"),
     (lambda c: torch.save({"module.fc1.weight": object()}, c / HEAD_FILES[1]),
-     "could not read proprio_projector--0_checkpoint.pt: Weights only load failed"),
+     "could not read proprio_projector--0_checkpoint.pt: it holds objects other than tensors, which are never "
+     r"unpickled \(.*GLOBAL"),
     (lambda c: torch.save({"module.fc1.weight": torch.zeros(64, 8)}, c / HEAD_FILES[1]),
      "proprio_projector--0_checkpoint.pt: lacks 3 tensors, e.g. fc1.bias"),
     (lambda c: torch.save({**torch.load(c / HEAD_FILES[1]), "module.fc3.weight": torch.zeros(1)}, c / HEAD_FILES[1]),

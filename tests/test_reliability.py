@@ -459,3 +459,41 @@ def test_nightly_config_values_are_checked(tmp_path, line, message):
     cfg.write_text(f'models = ["zero"]\n{line}\n')
     with pytest.raises(UserError, match=re.escape(message)):
         load_config(cfg, tmp_path / "store")
+
+
+# -- 9: smaller ----------------------------------------------------------------------------------
+
+def test_an_error_before_the_first_episode_prints_nothing_on_stdout(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    code, out, err = _cli(capsys, *RUN_ZERO, "--out", str(blocker / "sub"))
+    assert code == 2 and err.startswith("error: cannot create output folder") and out == ""
+
+
+def test_a_pickled_head_is_one_plain_line_without_the_weights_only_advice(tmp_path):
+    import torch
+
+    from libero_ivra.errors import UserError
+    from libero_ivra.policies.oft.loading import read_head
+
+    path = tmp_path / "action_head--0_checkpoint.pt"
+    torch.save({"weight": os.system}, path)  # a pickle that would call a function
+    with pytest.raises(UserError) as exc:
+        read_head(path, torch.nn.Linear(2, 2))
+    text = str(exc.value)
+    assert text.startswith(f"could not read {path.name}: it holds objects other than tensors, which are never unpickled")
+    assert "\x1b" not in text and "weights_only" not in text and "\n" not in text and len(text) < 300
+
+
+@pytest.mark.parametrize("content", [b"", None])
+def test_a_store_file_without_episodes_says_nothing_is_stored(tmp_path, content):
+    import sqlite3
+
+    from libero_ivra.store import stored_text
+
+    path = tmp_path / STORE_NAME
+    if content is None:
+        sqlite3.connect(path).execute("CREATE TABLE t (x)").connection.close()  # SQLite, but no episodes table
+    else:
+        path.write_bytes(content)
+    assert stored_text(path, ["goal-zero-1234"]) == ""

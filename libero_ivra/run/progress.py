@@ -26,11 +26,11 @@ class RunProgress:
         self._done = self._successes = self._errors = 0
 
     def __enter__(self) -> "RunProgress":
-        self._progress.__enter__()
-        return self
+        return self  # the bar starts with the first episode: a command that stops before it prints no blank line
 
     def __exit__(self, *exc: object) -> None:
-        self._progress.__exit__(*exc)
+        if self._task is not None:
+            self._progress.__exit__(*exc)
 
     def start(self, run: str, plan) -> None:
         already = plan.total - len(plan.todo)
@@ -41,6 +41,7 @@ class RunProgress:
             self._progress.console.print(f"resuming run {run}: {already} of {plan.total} episodes already stored")
         else:
             self._progress.console.print(f"run {run}: {plan.total} episodes")
+        self._progress.start()
         self._task = self._progress.add_task(run, total=len(plan.todo), success="-")
 
     def advance(self, rec: EpisodeRecord) -> None:

@@ -20,13 +20,14 @@ in their place; any file missing or wrong is a one-line ``UserError``.
 from __future__ import annotations
 
 import pickle
+import re
 from collections.abc import Mapping
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import UserError, shorten
 from libero_ivra.policies import CHECKPOINT_FILES, hub
 from libero_ivra.policies.meta_init import assign_tensors, check_materialised
 from libero_ivra.policies.oft.modeling import OpenVLAOFT
@@ -69,13 +70,28 @@ def head_file(folder: Path, head: str) -> Path:
     return found[0]
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _load_failure(error: BaseException) -> str:
+    """torch.load's failure in one plain line: its message is long, carries terminal escapes and,
+    for a file holding more than tensors, advises loading it with ``weights_only=False``, which
+    would run the pickle's code: that is never done here, so the line names what was refused."""
+    lines = [line.strip() for line in _ANSI.sub("", str(error)).splitlines() if line.strip()]
+    if not lines:
+        return type(error).__name__
+    if lines[0].startswith("Weights only load failed"):
+        cause = [line for line in lines[1:] if "weights_only" not in line and not line.startswith("Check the documentation")]
+        return "it holds objects other than tensors, which are never unpickled" + (f" ({shorten(cause[0], 120)})" if cause else "")
+    return shorten(lines[0], 160)
+
+
 def read_head(path: Path, module: nn.Module) -> dict[str, torch.Tensor]:
     """The state dict in ``path`` for ``module``: leading ``module.`` stripped, names and shapes checked."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as e:
-        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise UserError(f"could not read {path.name}: {reason}") from None
+        raise UserError(f"could not read {path.name}: {_load_failure(e)}") from None
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise UserError(f"{path.name} does not hold a state dict of tensors")
     tensors = {(k[len(_DDP_PREFIX):] if k.startswith(_DDP_PREFIX) else k): v for k, v in state.items()}
