@@ -497,3 +497,22 @@ def test_a_store_file_without_episodes_says_nothing_is_stored(tmp_path, content)
     else:
         path.write_bytes(content)
     assert stored_text(path, ["goal-zero-1234"]) == ""
+
+
+def test_report_md_escapes_html_from_paths(tmp_path):
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).parent))
+    from planted_stores import add_run, open_store, spec
+
+    from libero_ivra.report.compare import compare
+    from libero_ivra.report.writer import write_comparison
+
+    ckpt = tmp_path / "<img src=x onerror=alert(1)>"
+    ckpt.mkdir()
+    store = open_store(tmp_path)
+    a = add_run(store, spec(model="openvla", checkpoint=str(ckpt)), lambda k: True)
+    b = add_run(store, spec(model="openvla", checkpoint=str(ckpt), ivra=True), lambda k: k.trial % 2 == 0)
+    write_comparison(tmp_path / "report", tmp_path / STORE_NAME, compare(store, [(a, b)]))
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "<img" not in md and "&lt;img src=x onerror=alert(1)&gt;" in md

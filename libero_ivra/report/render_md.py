@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import html
+
 from libero_ivra.report import fmt
 from libero_ivra.report.compare import (
     DELTA_INTERVAL,
@@ -16,15 +18,21 @@ from libero_ivra.report.sweep import MULTIPLE_COMPARISONS, SuiteSweep, Sweep, Sw
 from libero_ivra.report.verdict import NightlyReport
 
 
+def _text(value: str) -> str:
+    """Text from data (paths, labels, messages) as Markdown shows it: raw HTML in it is escaped,
+    so a checkpoint path holding ``<img ...>`` is shown, not rendered."""
+    return html.escape(value, quote=False)
+
+
 def _table(headers: list[str], rows: list[list[str]]) -> list[str]:
     def line(cells: list[str]) -> str:
-        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+        return "| " + " | ".join(_text(c).replace("|", "\\|") for c in cells) + " |"
 
     return [line(headers), "|" + "|".join("---" for _ in headers) + "|", *(line(r) for r in rows), ""]
 
 
 def _warnings(lines: list[str]) -> list[str]:
-    return [f"> **WARNING** {w}" for w in lines] + ([""] if lines else [])
+    return [f"> **WARNING** {_text(w)}" for w in lines] + ([""] if lines else [])
 
 
 def _method(label_a: str, label_b: str, alpha: float) -> list[str]:
