@@ -516,3 +516,22 @@ def test_report_md_escapes_html_from_paths(tmp_path):
     write_comparison(tmp_path / "report", tmp_path / STORE_NAME, compare(store, [(a, b)]))
     md = (tmp_path / "report" / "report.md").read_text()
     assert "<img" not in md and "&lt;img src=x onerror=alert(1)&gt;" in md
+
+
+def test_compare_runs_leaves_error_episodes_out_and_says_so(tmp_path, capsys):
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).parent))
+    from planted_stores import add_run, open_store, spec
+
+    store = open_store(tmp_path)
+    a = add_run(store, spec(), lambda k: True)
+    b = add_run(store, spec(ivra=True), lambda k: k.trial != 0,
+                error=lambda k: "policy: RuntimeError: boom" if k.trial == 0 else None)
+    store.close()
+    main(["compare", "--runs", a, b, "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert f"goal: 2 paired episodes left out: they ended with an error in {a} or {b}" in " ".join(out.split())
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    (suite,) = report["comparison"]["suites"] if "comparison" in report else report["suites"]
+    assert suite["errors_left_out"] == 2 and suite["pooled"]["episodes"] == 18  # 2 tasks x 10 trials, trial 0 left out

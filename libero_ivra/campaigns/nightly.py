@@ -168,7 +168,7 @@ def _check(store: Store, run: str, baseline: str | None, thresholds: Thresholds)
         hint = f"libero-ivra baseline accept {run} --store {store.path.parent}"
         return ConfigCheck(label, run, None, None, Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`"))
     try:
-        pair = compare_runs(store, baseline, run)
+        pair = compare_runs(store, baseline, run, exclude_errors=False)  # errors count as failures
     except UserError as e:
         return ConfigCheck(label, run, baseline, None, Verdict(NOT_COMPARABLE, f"not comparable with its baseline: {e}"))
     return ConfigCheck(label, run, baseline, pair, judge(pair.pooled, thresholds))
@@ -194,7 +194,7 @@ def build_report(store_dir: Path, night: str, checks: list[tuple[str, str | None
         results = [_check(store, run, baseline, thresholds) for run, baseline in checks]
         effect: list[Comparison] = []
         for pairs in _ivra_pairs(store, [run for run, _ in checks]).values():
-            effect.append(compare(store, pairs))
+            effect.append(compare(store, pairs, exclude_errors=False))
     return NightlyReport(night, str(store_dir), thresholds, fail_on_drift, results, effect)
 
 

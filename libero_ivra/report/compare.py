@@ -178,6 +178,7 @@ class PairComparison:
     fingerprint_changes: list[FieldChange]
     frame_mismatches: list[EpisodeKey]
     alpha: float = ALPHA
+    errors_left_out: int = 0  # shared keys left out because A or B ended the episode with an error
 
     @property
     def suite_name(self) -> str:
@@ -189,14 +190,18 @@ class PairComparison:
         return table_detectable(self.pooled.table, self.alpha)
 
     def warnings(self, label_a: str, label_b: str) -> list[str]:
-        return drift_warnings(f"{label_b} ({self.b.run})", f"{label_a} ({self.a.run})", self.fingerprint_changes,
-                              self.frame_mismatches, self.pooled.table.n)
+        left_out = ([f"{self.suite_name}: {self.errors_left_out} paired episode{'s' if self.errors_left_out != 1 else ''}"
+                     f" left out: they ended with an error in {self.a.run} or {self.b.run} (an error is no "
+                     "outcome; rerun the runs to replace them)"] if self.errors_left_out else [])
+        return left_out + drift_warnings(f"{label_b} ({self.b.run})", f"{label_a} ({self.a.run})",
+                                         self.fingerprint_changes, self.frame_mismatches, self.pooled.table.n)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "suite_name": self.suite_name, "run_a": self.a.run, "run_b": self.b.run,
             "pooled": self.pooled.to_dict(), "detectable_difference": self.detectable,
             "episodes_only_in_a": self.only_a, "episodes_only_in_b": self.only_b,
+            "errors_left_out": self.errors_left_out,
             "published_a": self.a.published, "published_b": self.b.published,
             "fingerprint_changes": [{"field": c.field, "a": c.before, "b": c.after} for c in self.fingerprint_changes],
             "first_frame_mismatches": [[k.suite, k.task_id, k.trial] for k in self.frame_mismatches],
@@ -258,8 +263,13 @@ def check_pair(a: RunRow, b: RunRow) -> None:
                         f"{'; '.join(diffs)}")
 
 
-def compare_runs(store: Store, run_a: str, run_b: str) -> PairComparison:
-    """Pair two stored runs on their shared episode keys (refusing invalid pairs)."""
+def compare_runs(store: Store, run_a: str, run_b: str, exclude_errors: bool = True) -> PairComparison:
+    """Pair two stored runs on their shared episode keys (refusing invalid pairs).
+
+    A key whose episode ended with an error in either run is left out of the pairs and counted
+    (``errors_left_out``, with a warning): an error is no outcome. ``exclude_errors=False`` counts
+    them as failures instead (the nightly's verdicts do, and say so).
+    """
     row_a, row_b = store.get_run(run_a), store.get_run(run_b)
     check_pair(row_a, row_b)
     eps_a, eps_b = store.episodes(run_a), store.episodes(run_b)
@@ -269,6 +279,12 @@ def compare_runs(store: Store, run_a: str, run_b: str) -> PairComparison:
     if not shared:
         raise UserError(f"runs {run_a!r} ({len(by_a)} episodes) and {run_b!r} ({len(by_b)} episodes) "
                         "share no episode keys")
+    errored = [k for k in shared if by_a[k].error is not None or by_b[k].error is not None] if exclude_errors else []
+    if errored:
+        shared = [k for k in shared if k not in set(errored)]
+        if not shared:
+            raise UserError(f"every episode runs {run_a!r} and {run_b!r} share ended with an error in one of them; "
+                            "rerun them to replace the errors")
     per_task: dict[tuple[str, int], list[EpisodeKey]] = defaultdict(list)
     for key in shared:
         per_task[(key.suite, key.task_id)].append(key)
@@ -281,9 +297,10 @@ def compare_runs(store: Store, run_a: str, run_b: str) -> PairComparison:
     pooled = sum((t.result.table for t in tasks), PairedTable(0, 0, 0, 0))
     return PairComparison(
         a=RunInfo.of(row_a, eps_a), b=RunInfo.of(row_b, eps_b), tasks=tasks, pooled=PairedResult.of(pooled),
-        only_a=len(by_a) - len(shared), only_b=len(by_b) - len(shared),
+        only_a=len(by_a) - len(shared) - len(errored), only_b=len(by_b) - len(shared) - len(errored),
         fingerprint_changes=fingerprint_changes(row_a.fingerprint, row_b.fingerprint),
         frame_mismatches=frame_mismatches([by_a[k] for k in shared], [by_b[k] for k in shared]),
+        errors_left_out=len(errored),
     )
 
 
@@ -296,11 +313,12 @@ def side_labels(pairs: list[PairComparison]) -> tuple[str, str]:
     return "A", "B"
 
 
-def compare(store: Store, pairs: list[tuple[str, str]], labels: tuple[str, str] | None = None) -> Comparison:
-    """Compare several run pairs (e.g. one per suite) and pool them."""
+def compare(store: Store, pairs: list[tuple[str, str]], labels: tuple[str, str] | None = None,
+            exclude_errors: bool = True) -> Comparison:
+    """Compare several run pairs (e.g. one per suite) and pool them (see ``compare_runs`` for errors)."""
     if not pairs:
         raise UserError("nothing to compare")
-    results = [compare_runs(store, a, b) for a, b in pairs]
+    results = [compare_runs(store, a, b, exclude_errors) for a, b in pairs]
     overall = sum((p.pooled.table for p in results), PairedTable(0, 0, 0, 0))
     label_a, label_b = labels or side_labels(results)
     return Comparison(label_a, label_b, results, PairedResult.of(overall))
