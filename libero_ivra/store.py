@@ -241,6 +241,39 @@ def writer_lock(path: Path, wait: bool = False, on_wait: Callable[[str], None] |
         os.close(fd)  # releases the lock
 
 
+def _read_only_uri(path: Path) -> str | None:
+    """The URI to open a store that cannot be written, or None when it can.
+
+    A file that is not writable opens ``mode=ro``; one in a folder that is not writable (a
+    read-only mount, an archive) opens ``immutable=1``, since SQLite could not create the WAL
+    index beside it, so ``results`` and the reports read archived stores. Writing one then fails
+    with the read-only line (``store_error``).
+    """
+    folder_writable = _folder_writable(path)
+    if folder_writable and os.access(path, os.W_OK):
+        return None
+    return reader_uri(path)
+
+
+def _folder_writable(path: Path) -> bool:
+    return os.access(path.parent, os.W_OK | os.X_OK) and not _on_read_only_mount(path.parent)
+
+
+def reader_uri(path: Path) -> str:
+    """The URI a reader opens ``path`` with: ``mode=ro``, or ``immutable=1`` where its folder cannot be
+    written (SQLite could not create the WAL index a read-only open of a WAL store needs)."""
+    from urllib.parse import quote
+
+    return f"file:{quote(str(path.resolve()))}?{'mode=ro' if _folder_writable(path) else 'immutable=1'}"
+
+
+def _on_read_only_mount(folder: Path) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
 def _remove_with_journals(path: Path) -> None:
     for name in (path.name, f"{path.name}-journal", f"{path.name}-wal", f"{path.name}-shm"):
         path.with_name(name).unlink(missing_ok=True)
@@ -270,8 +303,12 @@ class Store:
         try:
             cls._check_foreign(path)
             try:
-                conn = sqlite3.connect(path, timeout=30.0)
-                conn.execute("PRAGMA journal_mode=WAL")
+                readonly = _read_only_uri(path) if not created else None
+                if readonly:  # an archived store: read it without writing journals beside it
+                    conn = sqlite3.connect(readonly, uri=True, timeout=30.0)
+                else:
+                    conn = sqlite3.connect(path, timeout=30.0)
+                    conn.execute("PRAGMA journal_mode=WAL")
                 conn.execute("PRAGMA foreign_keys=ON")
             except sqlite3.DatabaseError as e:
                 raise store_error(path, e) from None
@@ -291,7 +328,7 @@ class Store:
             raise UserError(f"{path} is an empty file (as `sqlite3 {path.name}` leaves one), not a libero-ivra "
                             "results store; remove it or choose another --out")
         try:
-            conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
+            conn = sqlite3.connect(reader_uri(path), uri=True, timeout=30.0)
             try:
                 row = conn.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
                 version = conn.execute("SELECT value FROM meta WHERE key='version'").fetchone()
@@ -478,7 +515,7 @@ def stored_counts(path: Path, runs: list[str]) -> dict[str, int] | None:
     except OSError:
         return None
     try:
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
+        conn = sqlite3.connect(reader_uri(path), uri=True, timeout=30.0)
         try:
             marks = ",".join("?" * len(runs))
             counts = dict(conn.execute(f"SELECT run, COUNT(*) FROM episodes WHERE run IN ({marks}) GROUP BY run", runs))

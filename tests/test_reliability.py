@@ -535,3 +535,26 @@ def test_compare_runs_leaves_error_episodes_out_and_says_so(tmp_path, capsys):
     report = json.loads((tmp_path / "report" / "report.json").read_text())
     (suite,) = report["comparison"]["suites"] if "comparison" in report else report["suites"]
     assert suite["errors_left_out"] == 2 and suite["pooled"]["episodes"] == 18  # 2 tasks x 10 trials, trial 0 left out
+
+
+def test_results_reads_a_store_on_a_read_only_mount(tmp_path, capsys, monkeypatch):
+    """The mount is simulated (statvfs's read-only flag): the store opens immutable, writing nothing beside it."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).parent))
+    from planted_stores import add_run, open_store, spec
+
+    from libero_ivra import store as store_module
+
+    st = open_store(tmp_path)
+    run = add_run(st, spec(), lambda k: True)
+    st.close()
+    before = sorted(p.name for p in tmp_path.iterdir())
+    opened = []
+    real_connect = store_module.sqlite3.connect
+    monkeypatch.setattr(store_module, "_on_read_only_mount", lambda folder: True)
+    monkeypatch.setattr(store_module.sqlite3, "connect", lambda *a, **k: opened.append(a[0]) or real_connect(*a, **k))
+    main(["results", str(tmp_path)])
+    assert run in capsys.readouterr().out
+    assert opened and all(str(uri).endswith("?immutable=1") for uri in opened)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
