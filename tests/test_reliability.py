@@ -66,7 +66,7 @@ def test_a_changed_checkpoint_folder_is_not_resumed(tmp_path, capsys, hash_cache
     with Store.open(out / STORE_NAME) as store:
         assert [r.run for r in store.runs()] == [first.run] and len(store.episodes(first.run)) == 1
 
-    main([*run, "--trials", "2", "--fresh"])
+    main([*run, "--trials", "1", "--fresh"])  # one episode is enough to pair with the first run
     with Store.open(out / STORE_NAME) as store:
         runs = store.runs()
     assert len(runs) == 2 and runs[1].fingerprint["checkpoint"]["digest"] != digest
