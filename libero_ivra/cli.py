@@ -444,6 +444,7 @@ def sweep(
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
+    yes: bool = typer.Option(False, "--yes", help="Run a grid over the cap of 1000 grid points."),
     options: Any = None,
 ) -> None:
     """Sweep IVRA settings: one baseline (IVRA off) and one paired run per grid point; a heatmap per suite."""
@@ -457,12 +458,17 @@ def sweep(
                      layer_counts=_parse_ints(ivra_layer_count, "--ivra-layer-count"),
                      lambdas=_parse_floats(ivra_lambda, "--ivra-lambda"),
                      positions=_parse_names(ivra_position, "--ivra-position"))
+    console.print(f"sweep: {grid.size_text}", highlight=False)
+    grid.check_size(yes)
+
+    def announce(baseline, cells: int) -> None:
+        keys = len(baseline.episode_keys())
+        console.print(f"{baseline.suite.name}: {keys} episodes x ({cells} cells + 1 baseline) = "
+                      f"{keys * (cells + 1)} episodes", highlight=False)
+
     plans = sweep_specs(list(_parse_names(suite, "--suite")), model, grid, tasks=_parse_ints(tasks, "--tasks"),
                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
-                        ivra_clip=ivra_clip)
-    for plan in plans:
-        console.print(f"{plan.baseline.suite.name}: {len(plan.baseline.episode_keys())} episodes x "
-                      f"({len(plan.cells)} cells + 1 baseline) = {plan.episodes} episodes", highlight=False)
+                        ivra_clip=ivra_clip, on_suite=announce)
     with _Executor(options, fresh=fresh, wait=wait) as execute:
         runs = run_sweep(plans, out, execute)
         store_path = out / STORE_NAME
@@ -738,6 +744,7 @@ def main(argv: list[str] | None = None) -> None:
     command = typer.main.get_command(app)
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        _refuse_empty_out(sys.argv[1:] if argv is None else argv)
         command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
     except Stopped as e:
         err_console.print(f"interrupted: {e.stored or 'nothing stored'}", markup=False, highlight=False, soft_wrap=True)
@@ -757,6 +764,15 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+def _refuse_empty_out(argv: list[str]) -> None:
+    """``--out ""`` reaches a command as ``Path(".")``, the current folder: refuse it before parsing."""
+    for i, arg in enumerate(argv):
+        if arg == "--":
+            return
+        if (arg == "--out" and i + 1 < len(argv) and not argv[i + 1].strip()) or arg.strip() == "--out=":
+            raise UserError("--out must name a folder (or a file where the command writes one), got ''")
 
 
 def _fail(message: str, code: int = 2) -> None:

@@ -8,8 +8,9 @@ Tables:
   seed, the actions taken (zlib-compressed float64 ``[steps, 7]``) and their digest, a hash of
   the first rendered frames, and a video path.
 
-One process writes a store at a time: a writer holds ``results.sqlite.lock`` (an ``flock``
-that the kernel releases when the process ends, however it ends; the file names the holder).
+One process writes a store at a time: a writer holds ``results.sqlite.lock`` beside the real
+file (links resolved; an ``flock`` that the kernel releases when the process ends, however it
+ends; the file names the holder).
 A new store is built under a temporary name (in rollback-journal mode, so that every byte of it
 is in the one file when its transaction commits) and linked into place, so no reader ever sees a
 half-created one; a creation that fails, a full disk included, leaves nothing behind. SQLite
@@ -80,6 +81,14 @@ CREATE TABLE IF NOT EXISTS episodes (
     PRIMARY KEY (run, suite, task_id, trial)
 );
 """
+
+
+#: Each table's columns, as ``_DDL`` makes them: a store lacking one is refused when opened.
+_COLUMNS = {
+    "runs": ("run", "spec", "spec_hash", "policy_hash", "protocol_hash", "fingerprint", "started_at", "ended_at"),
+    "episodes": ("run", "suite", "task_id", "trial", "success", "steps", "wall_s", "error", "seed", "actions",
+                 "action_digest", "first_frame_hash", "video_path", "finished_at"),
+}
 
 
 def encode_actions(actions: np.ndarray) -> bytes:
@@ -188,9 +197,11 @@ def writer_lock(path: Path, wait: bool = False, on_wait: Callable[[str], None] |
 
     ``on_wait`` hears, once, whom a waiting writer waits for. The holder removes the lock file
     before it lets go, so a folder is left as it was found; a process that locked a file already
-    removed tries again on the new one.
+    removed tries again on the new one. The lock sits beside the real file, links resolved, so two
+    paths to one store (a symlinked ``results.sqlite`` or output folder) share one lock.
     """
-    lock = path.with_name(path.name + ".lock")
+    real = path.resolve()
+    lock = real.with_name(real.name + ".lock")
     told = False
     while True:
         try:
@@ -230,6 +241,39 @@ def writer_lock(path: Path, wait: bool = False, on_wait: Callable[[str], None] |
         os.close(fd)  # releases the lock
 
 
+def _read_only_uri(path: Path) -> str | None:
+    """The URI to open a store that cannot be written, or None when it can.
+
+    A file that is not writable opens ``mode=ro``; one in a folder that is not writable (a
+    read-only mount, an archive) opens ``immutable=1``, since SQLite could not create the WAL
+    index beside it, so ``results`` and the reports read archived stores. Writing one then fails
+    with the read-only line (``store_error``).
+    """
+    folder_writable = _folder_writable(path)
+    if folder_writable and os.access(path, os.W_OK):
+        return None
+    return reader_uri(path)
+
+
+def _folder_writable(path: Path) -> bool:
+    return os.access(path.parent, os.W_OK | os.X_OK) and not _on_read_only_mount(path.parent)
+
+
+def reader_uri(path: Path) -> str:
+    """The URI a reader opens ``path`` with: ``mode=ro``, or ``immutable=1`` where its folder cannot be
+    written (SQLite could not create the WAL index a read-only open of a WAL store needs)."""
+    from urllib.parse import quote
+
+    return f"file:{quote(str(path.resolve()))}?{'mode=ro' if _folder_writable(path) else 'immutable=1'}"
+
+
+def _on_read_only_mount(folder: Path) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
 def _remove_with_journals(path: Path) -> None:
     for name in (path.name, f"{path.name}-journal", f"{path.name}-wal", f"{path.name}-shm"):
         path.with_name(name).unlink(missing_ok=True)
@@ -259,8 +303,12 @@ class Store:
         try:
             cls._check_foreign(path)
             try:
-                conn = sqlite3.connect(path, timeout=30.0)
-                conn.execute("PRAGMA journal_mode=WAL")
+                readonly = _read_only_uri(path) if not created else None
+                if readonly:  # an archived store: read it without writing journals beside it
+                    conn = sqlite3.connect(readonly, uri=True, timeout=30.0)
+                else:
+                    conn = sqlite3.connect(path, timeout=30.0)
+                    conn.execute("PRAGMA journal_mode=WAL")
                 conn.execute("PRAGMA foreign_keys=ON")
             except sqlite3.DatabaseError as e:
                 raise store_error(path, e) from None
@@ -280,11 +328,12 @@ class Store:
             raise UserError(f"{path} is an empty file (as `sqlite3 {path.name}` leaves one), not a libero-ivra "
                             "results store; remove it or choose another --out")
         try:
-            conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
+            conn = sqlite3.connect(reader_uri(path), uri=True, timeout=30.0)
             try:
                 row = conn.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
                 version = conn.execute("SELECT value FROM meta WHERE key='version'").fetchone()
                 damage = conn.execute("PRAGMA quick_check(1)").fetchone()[0] if row and row[0] == SCHEMA else "ok"
+                columns = {t: {r[1] for r in conn.execute(f"PRAGMA table_info({t})")} for t in _COLUMNS}
             finally:
                 conn.close()
         except sqlite3.DatabaseError as e:
@@ -296,8 +345,14 @@ class Store:
         if damage != "ok":
             detail = " ".join(line for line in damage.splitlines() if not line.startswith("***"))
             raise UserError(f"{path} is damaged ({detail}); copy it away and recover it with `sqlite3 {path.name} .recover`")
-        if version is None or int(version[0]) != SCHEMA_VERSION:
-            raise UserError(f"{path} has store schema version {version and version[0]}, expected {SCHEMA_VERSION}")
+        if version is None or version[0] != str(SCHEMA_VERSION):
+            raise UserError(f"{path} has store schema version {version and version[0]!r}, expected {SCHEMA_VERSION}")
+        for table, wanted in _COLUMNS.items():
+            lacking = [c for c in wanted if c not in columns[table]]
+            if lacking:
+                what = f"no {table} table" if not columns[table] else f"table {table} lacks column {lacking[0]}"
+                raise UserError(f"{path} is a damaged libero-ivra results store ({what}); move it away or choose "
+                                "another --out")
 
     @staticmethod
     def _initialise(path: Path) -> bool:
@@ -383,7 +438,13 @@ class Store:
         if row is None:
             known = ", ".join(self.run_names()) or "none"
             raise UserError(f"no run {run!r} in {self.path} (runs: {known})")
-        return RunRow(row[0], json.loads(row[1]), row[2], row[3], row[4], json.loads(row[5]), row[6], row[7])
+        try:
+            spec, fingerprint = json.loads(row[1]), json.loads(row[5])
+        except (TypeError, ValueError) as e:
+            raise UserError(f"run {run!r} in {self.path} is damaged: its spec or fingerprint is not JSON ({e})") from None
+        if not isinstance(spec, dict) or not isinstance(fingerprint, dict):
+            raise UserError(f"run {run!r} in {self.path} is damaged: its spec or fingerprint is not a JSON object")
+        return RunRow(row[0], spec, row[2], row[3], row[4], fingerprint, row[6], row[7])
 
     def runs(self) -> list[RunRow]:
         return [self.get_run(r) for r in self.run_names()]
@@ -448,15 +509,22 @@ class Store:
 
 def stored_counts(path: Path, runs: list[str]) -> dict[str, int] | None:
     """How many episodes each of ``runs`` holds in the store at ``path`` (read-only; None when it cannot be read)."""
-    if not runs or not path.exists():
-        return {r: 0 for r in runs}
     try:
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
+        if not runs or not path.exists() or path.stat().st_size == 0:  # an empty file holds nothing
+            return {r: 0 for r in runs}
+    except OSError:
+        return None
+    try:
+        conn = sqlite3.connect(reader_uri(path), uri=True, timeout=30.0)
         try:
             marks = ",".join("?" * len(runs))
             counts = dict(conn.execute(f"SELECT run, COUNT(*) FROM episodes WHERE run IN ({marks}) GROUP BY run", runs))
         finally:
             conn.close()
+    except sqlite3.OperationalError as e:
+        if "no such table" in str(e):  # SQLite without our tables (not a store, or one not yet created): nothing held
+            return {r: 0 for r in runs}
+        return None
     except sqlite3.Error:
         return None
     return {r: counts.get(r, 0) for r in runs}
