@@ -7,6 +7,10 @@ Tables:
 - ``episodes``: keyed by ``(run, suite, task_id, trial)``: success, steps, wall seconds, error,
   seed, the actions taken (zlib-compressed float64 ``[steps, 7]``) and their digest, a hash of
   the first rendered frames, and a video path.
+- ``episode_nodes``: which Ray node ran an episode (node id, IP address, host name), for runs on
+  the Ray backend. It only says where an episode ran, never what it found: no hash, resume or
+  comparison reads it. Added with the first episode that carries a node, so older stores stay
+  as they are (schema version 1 either way).
 
 One process writes a store at a time: a writer holds ``results.sqlite.lock`` (an ``flock``
 that the kernel releases when the process ends, however it ends; the file names the holder).
@@ -81,6 +85,19 @@ CREATE TABLE IF NOT EXISTS episodes (
 );
 """
 
+_NODES_DDL = """
+CREATE TABLE IF NOT EXISTS episode_nodes (
+    run TEXT NOT NULL,
+    suite TEXT NOT NULL,
+    task_id INTEGER NOT NULL,
+    trial INTEGER NOT NULL,
+    node_id TEXT NOT NULL,
+    ip TEXT NOT NULL,
+    host TEXT NOT NULL,
+    PRIMARY KEY (run, suite, task_id, trial)
+)
+"""
+
 
 def encode_actions(actions: np.ndarray) -> bytes:
     return zlib.compress(np.ascontiguousarray(actions, dtype="<f8").tobytes(), 6)
@@ -103,6 +120,20 @@ def store_path(out: Path) -> Path:
 
 
 @dataclass(frozen=True)
+class Node:
+    """A Ray node that ran episodes: its id (hex), its IP address and its host name."""
+
+    node_id: str
+    ip: str
+    host: str
+
+    @property
+    def label(self) -> str:
+        """Short and unique on a cluster (several nodes may share a host and an address)."""
+        return f"{self.host} {self.node_id[:8]}"
+
+
+@dataclass(frozen=True)
 class EpisodeRecord:
     key: EpisodeKey
     success: bool
@@ -113,6 +144,7 @@ class EpisodeRecord:
     actions: np.ndarray  # [steps, 7] float64: the policy's actions (the settle phase is not included)
     first_frame_hash: str | None = None
     video_path: str | None = None
+    node: Node | None = None  # the Ray node that ran it (not part of any hash)
 
     @property
     def digest(self) -> str:
@@ -242,6 +274,7 @@ class Store:
         self._conn = conn
         self.path = path
         self._created = created  # this handle made the file (see discard)
+        self._has_nodes: bool | None = None  # whether the episode_nodes table exists (asked once)
 
     @classmethod
     def open(cls, path: str | Path, create: bool = False) -> "Store":
@@ -417,8 +450,9 @@ class Store:
             self._insert_episode(run, rec)
 
     def _insert_episode(self, run: str, rec: EpisodeRecord) -> None:
+        where = (run, rec.key.suite, rec.key.task_id, rec.key.trial)
         self._conn.execute("DELETE FROM episodes WHERE run=? AND suite=? AND task_id=? AND trial=? AND error IS NOT NULL",
-                           (run, rec.key.suite, rec.key.task_id, rec.key.trial))
+                           where)
         self._conn.execute(
             "INSERT INTO episodes (run, suite, task_id, trial, success, steps, wall_s, error, seed, actions,"
             " action_digest, first_frame_hash, video_path, finished_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
@@ -426,6 +460,18 @@ class Store:
              rec.error, rec.seed, encode_actions(rec.actions), rec.digest, rec.first_frame_hash,
              rec.video_path, time.time()),
         )
+        try:
+            if rec.node is not None and not self._nodes_table():
+                self._conn.execute(_NODES_DDL)  # inside this episode's transaction
+                self._has_nodes = True
+            if self._nodes_table():  # the node of the stored error this episode replaces goes with it
+                self._conn.execute("DELETE FROM episode_nodes WHERE run=? AND suite=? AND task_id=? AND trial=?", where)
+                if rec.node is not None:
+                    self._conn.execute("INSERT INTO episode_nodes (run, suite, task_id, trial, node_id, ip, host)"
+                                       " VALUES (?,?,?,?,?,?,?)", (*where, rec.node.node_id, rec.node.ip, rec.node.host))
+        except BaseException:
+            self._has_nodes = None  # the transaction rolls back, a table it created included
+            raise
 
     def episodes(self, run: str) -> list[EpisodeRow]:
         rows = self._conn.execute(
@@ -434,6 +480,19 @@ class Store:
             (run,),
         )
         return [EpisodeRow(r[0], r[1], r[2], r[3], bool(r[4]), r[5], r[6], r[7], r[8], r[9], r[10], r[11]) for r in rows]
+
+    def _nodes_table(self) -> bool:
+        if not self._has_nodes:
+            self._has_nodes = self._conn.execute(
+                "SELECT 1 FROM sqlite_master WHERE type='table' AND name='episode_nodes'").fetchone() is not None
+        return self._has_nodes
+
+    def episode_nodes(self, run: str) -> dict[EpisodeKey, Node]:
+        """Which Ray node ran each episode of ``run`` (empty for runs on the local backend)."""
+        if not self._nodes_table():
+            return {}
+        rows = self._conn.execute("SELECT suite, task_id, trial, node_id, ip, host FROM episode_nodes WHERE run=?", (run,))
+        return {EpisodeKey(s, t, i): Node(n, ip, h) for s, t, i, n, ip, h in rows}
 
     def episode_actions(self, run: str, key: EpisodeKey) -> np.ndarray:
         row = self._conn.execute(

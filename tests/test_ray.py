@@ -1,25 +1,32 @@
-"""The Ray backend: a private local cluster, listening on loopback only, gives the records of a local run and
-resumes after a lost actor; bad or silent addresses fail cleanly, within a deadline, and Ctrl-C works.
+"""The Ray backend: actors pull keys from the driver's queue and absorb lost actors and nodes, giving the
+records of a local run; bad or silent addresses fail cleanly, within a deadline, and Ctrl-C works.
 
-Every cluster these tests start listens on 127.0.0.1 only (a test that sees anything else fails).
+Two kinds of cluster: a private one that the command starts itself, and one multi-node cluster
+(``ray.cluster_utils.Cluster``: a head without CPUs and two worker nodes of one CPU each, each its
+own raylet), shared by the tests of this module and joined with ``--ray-address``. Every process of
+both listens on 127.0.0.1 only (a test that sees anything else fails).
 """
 
 from __future__ import annotations
 
+import json
 import os
-import re
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
 from planted_stores import episode_records
 
 from libero_ivra.cli import main
+from libero_ivra.policies.plumbing import SLOWDOWN_ENV
+from libero_ivra.run.ray_backend import LOOPBACK_ENV
 from libero_ivra.store import STORE_NAME, Store
 
 QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
@@ -102,14 +109,21 @@ class Listeners(threading.Thread):
 LOOPBACK = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
 
 
-def _kill_shard_actors() -> list[int]:
-    pids = [p for p in _descendants() if _comm(p).startswith("ray::ShardActor")]
+def _kill_actors() -> list[int]:
+    pids = [p for p in _descendants() if _comm(p).startswith("ray::PullActor")]
     for pid in pids:
         os.kill(pid, signal.SIGKILL)
     return pids
 
 
-def test_a_private_loopback_cluster_gives_the_records_of_a_local_run_and_resumes_a_lost_actor(
+def _assert_loopback_only(listeners: Listeners) -> None:
+    names = {name for name, _ in listeners.seen}
+    assert {"gcs_server", "raylet"} <= names and any(n.startswith("ray::") for n in names), listeners.seen
+    wide = {key: pid for key, pid in listeners.seen.items() if key[1] not in LOOPBACK}
+    assert not wide, f"Ray processes listen beyond the loopback interface: {wide}"
+
+
+def test_a_private_loopback_cluster_absorbs_lost_actors_and_gives_the_records_of_a_local_run(
         quick_random_reference, tmp_path, capsys, monkeypatch):
     # A cluster the command was not given must not be joined: this address answers nothing.
     monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:9")
@@ -121,34 +135,116 @@ def test_a_private_loopback_cluster_gives_the_records_of_a_local_run_and_resumes
     def insert_then_kill_the_actors(store, run, rec):
         real_insert(store, run, rec)
         if not killed:
-            killed.extend(_kill_shard_actors())
+            killed.extend(_kill_actors())
 
     monkeypatch.setattr(Store, "_insert_episode", insert_then_kill_the_actors)
     listeners = Listeners()
     listeners.start()
     try:
-        with pytest.raises(SystemExit) as exc:
-            main(args)
-        err = capsys.readouterr().err.strip()
-        monkeypatch.setattr(Store, "_insert_episode", real_insert)
-        with Store.open(out / STORE_NAME) as store:
-            (run,) = store.run_names()
-            stored = len(store.episodes(run))
-        assert len(killed) == 2 and exc.value.code == 2 and 1 <= stored < 3
-        (line,) = err.splitlines()  # one line on stderr (Ray's own notice of the dead workers goes to stdout)
-        # Which shard's episode was committed first is a race: each shard says how many it did not run.
-        assert line.startswith("error: Ray actors failed (shard ") and re.search(r"\d+ episodes? not run", line)
-        assert line.endswith(f"({stored} episode{'s' if stored > 1 else ''} of run {run} stored; rerunning resumes)")
-
-        main(args)  # the same command resumes with exactly the missing episodes
+        main(args)  # both actors die after the first episode: their keys run on the replacements
     finally:
         listeners.stop()
-    assert "already stored" in capsys.readouterr().out
-    assert episode_records(out, run) == quick_random_reference
-    names = {name for name, _ in listeners.seen}
-    assert {"gcs_server", "raylet"} <= names and any(n.startswith("ray::") for n in names), listeners.seen
-    wide = {key: pid for key, pid in listeners.seen.items() if key[1] not in LOOPBACK}
-    assert not wide, f"Ray processes listen beyond the loopback interface: {wide}"
+    assert len(killed) == 2
+    with Store.open(out / STORE_NAME) as store:
+        (run,) = store.run_names()
+    assert episode_records(out, run) == quick_random_reference  # nothing missing, nothing twice
+    _assert_loopback_only(listeners)
+
+
+# -- a multi-node cluster on this host, shared by the tests below -------------------------------
+
+SLOWDOWN = 5  # the slow node's plumbing policies run this many times slower
+
+
+@pytest.fixture(scope="module")
+def nodes():
+    """A head (no CPUs: it runs no actor) and two worker nodes, the second slowed; all on 127.0.0.1.
+
+    Yields ``(cluster, fast node, slow node, listeners)``; everything it started is stopped after.
+    """
+    os.environ[LOOPBACK_ENV] = "0"  # this process's Ray (the cluster's nodes) binds to 127.0.0.1
+    from ray.cluster_utils import Cluster
+
+    listeners = Listeners()
+    listeners.start()
+    cluster = Cluster(initialize_head=True,
+                      head_node_args={"num_cpus": 0, "include_dashboard": False, "dashboard_host": "127.0.0.1"})
+    try:
+        fast = cluster.add_node(num_cpus=1)
+        slow = cluster.add_node(num_cpus=1, env_vars={SLOWDOWN_ENV: str(SLOWDOWN)})
+        cluster.wait_for_nodes()
+        yield cluster, fast, slow, listeners
+    finally:
+        cluster.shutdown()
+        listeners.stop()
+        os.environ.pop(LOOPBACK_ENV, None)
+
+
+def _node_counts(out: Path) -> dict[str, int]:
+    with Store.open(out / STORE_NAME) as store:
+        (run,) = store.run_names()
+        return dict(Counter(n.node_id for n in store.episode_nodes(run).values()))
+
+
+def test_a_slow_node_takes_fewer_keys_and_the_summary_counts_episodes_per_node(nodes, tmp_path, capsys):
+    cluster, fast, slow, _ = nodes
+    out = tmp_path / "slow"
+    trials = 10
+    main(["run", "--suite", "goal", "--model", str(QUICK_RANDOM), "--tasks", "0", "--trials", str(trials),
+          "--max-steps", "10", "--workers", "1", "--backend", "ray", "--ray-actors", "2",
+          "--ray-address", cluster.address, "--out", str(out)])
+    counts = _node_counts(out)
+    # Pulled keys: the node 5x slower runs about a sixth (1.7 of 10); static shards gave each node 5.
+    assert set(counts) == {fast.node_id, slow.node_id} and sum(counts.values()) == trials, counts
+    assert counts[fast.node_id] >= 7, counts
+    shown = capsys.readouterr().out
+    assert "episodes per Ray node" in shown and fast.node_id in shown and slow.node_id in shown
+    main(["results", str(out), "--json"])
+    (summary,) = json.loads(capsys.readouterr().out)
+    assert {n["node_id"]: n["episodes"] for n in summary["nodes"]} == counts
+
+
+def test_a_node_removed_mid_run_costs_only_its_keys_in_flight_when_joining_a_loopback_cluster_without_a_variable(
+        nodes, quick_random_reference, tmp_path):
+    cluster, fast, slow, listeners = nodes
+    out = tmp_path / "removed"
+    env = {k: v for k, v in os.environ.items() if k != LOOPBACK_ENV}  # a user's shell: no variable set by hand
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "libero_ivra.cli", "run", "--suite", "goal", "--model", str(QUICK_RANDOM), "--tasks",
+         "0", "--trials", "3", "--max-steps", "6", "--workers", "1", "--backend", "ray", "--ray-actors", "2",
+         "--ray-address", cluster.address, "--out", str(out)],  # quick_random_spec
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not _stored(out) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()
+        cluster.remove_node(slow)  # its raylet and its actor, with the key it holds
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    with Store.open(out / STORE_NAME) as store:
+        (run,) = store.run_names()
+    assert episode_records(out, run) == quick_random_reference  # nothing missing, nothing twice
+    assert fast.node_id in _node_counts(out) and "episodes per Ray node" in stdout
+    _assert_loopback_only(listeners)
+
+
+def _stored(out: Path) -> int:
+    path = out / STORE_NAME
+    if not path.exists():
+        return 0
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)
+        try:
+            return conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return 0
 
 
 @pytest.mark.parametrize("address, message", [

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,16 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
         "settings_text": meta.stored_spec.protocol.settings_text,
         "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
         "tasks": [{"suite": s, "task_id": t, **_summarise(rs)} for (s, t), rs in sorted(by_task.items())],
+        "nodes": node_counts(store, run),
     }
+
+
+def node_counts(store: Store, run: str) -> list[dict[str, Any]]:
+    """The Ray nodes that ran the stored episodes of ``run``, most episodes first (empty for local runs)."""
+    nodes = store.episode_nodes(run)
+    counts = Counter(nodes.values())
+    return [{"node_id": n.node_id, "ip": n.ip, "host": n.host, "label": n.label, "episodes": c}
+            for n, c in sorted(counts.items(), key=lambda item: (-item[1], item[0].node_id))]
 
 
 def results_summary(store: Store) -> list[dict[str, Any]]:
@@ -76,11 +85,26 @@ def _task_table(summary: dict[str, Any]) -> Table:
     return table
 
 
+def _node_table(summary: dict[str, Any]) -> Table:
+    table = Table(title=f"{summary['run']}: episodes per Ray node")
+    for col, justify in (("node", "left"), ("address", "left"), ("node id", "left"), ("episodes", "right")):
+        table.add_column(col, justify=justify)
+    for n in summary["nodes"]:
+        table.add_row(n["host"], n["ip"], n["node_id"], str(n["episodes"]))
+    return table
+
+
+def _print_summary(console: Console, summary: dict[str, Any]) -> None:
+    console.print(_task_table(summary))
+    if summary["nodes"]:
+        console.print(_node_table(summary))
+
+
 def print_results(console: Console, summaries: list[dict[str, Any]]) -> None:
     if not summaries:
         console.print("the store holds no runs")
     for summary in summaries:
-        console.print(_task_table(summary))
+        _print_summary(console, summary)
 
 
 def print_run_table(console: Console, store_path: Path, run: str, spec: RunSpec) -> None:
@@ -91,4 +115,4 @@ def print_run_table(console: Console, store_path: Path, run: str, spec: RunSpec)
         summary = run_summary(store, run)
     wanted = set(spec.tasks)
     summary["tasks"] = [t for t in summary["tasks"] if t["task_id"] in wanted]
-    console.print(_task_table(summary))
+    _print_summary(console, summary)

@@ -1,6 +1,8 @@
-"""A rich progress bar for a run: episodes done out of total, success so far, ETA."""
+"""A rich progress bar for a run: episodes done out of total, success so far, ETA, and episodes per Ray node."""
 
 from __future__ import annotations
+
+from collections import Counter
 
 from rich.console import Console
 from rich.markup import escape
@@ -19,11 +21,13 @@ class RunProgress:
             TimeElapsedColumn(),
             TextColumn("ETA"),
             TimeRemainingColumn(),
+            TextColumn("{task.fields[nodes]}"),
             console=console,
             transient=False,
         )
         self._task = None
         self._done = self._successes = self._errors = 0
+        self._nodes: Counter[str] = Counter()  # episodes per Ray node label (Ray backend only)
 
     def __enter__(self) -> "RunProgress":
         self._progress.__enter__()
@@ -41,14 +45,17 @@ class RunProgress:
             self._progress.console.print(f"resuming run {run}: {already} of {plan.total} episodes already stored")
         else:
             self._progress.console.print(f"run {run}: {plan.total} episodes")
-        self._task = self._progress.add_task(run, total=len(plan.todo), success="-")
+        self._task = self._progress.add_task(run, total=len(plan.todo), success="-", nodes="")
 
     def advance(self, rec: EpisodeRecord) -> None:
         self._done += 1
         self._successes += rec.success
         self._errors += rec.error is not None
         text = f"{self._successes}/{self._done}" + (f" ({self._errors} errors)" if self._errors else "")
-        self._progress.update(self._task, advance=1, success=text)
+        if rec.node is not None:
+            self._nodes[rec.node.label] += 1
+        nodes = "  ".join(f"{label}: {n}" for label, n in self._nodes.most_common())
+        self._progress.update(self._task, advance=1, success=text, nodes=f"nodes {nodes}" if nodes else "")
         if rec.error:
             self._progress.console.print(
                 f"[yellow]episode {rec.key.suite} task {rec.key.task_id} trial {rec.key.trial} failed with an error:[/] {escape(rec.error)}",

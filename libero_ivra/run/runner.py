@@ -7,8 +7,8 @@ episode, and a new store that no run was written to is removed again, so a run t
 its first episode leaves nothing behind.
 
 Locally the policy stays in this process and the simulators run in worker processes
-(``libero_ivra.run.workers``); with the Ray backend the episode keys are sharded over actors
-and this process only commits what they send back. Either way this process is the only
+(``libero_ivra.run.workers``); with the Ray backend actors pull the episode keys from one
+queue that this process holds, and this process only commits what they send back. Either way this process is the only
 writer of the store, and it holds the store's writer lock from planning to the end.
 
 A run that stops early (Ctrl-C, SIGTERM, a full disk, a store that cannot be written, a
@@ -146,7 +146,7 @@ def _execute(
 
         cluster = ray_backend.connect(options.ray_address)
         try:
-            _run_and_commit(spec, out, run, todo, on_start, on_episode, lambda commit: ray_backend.run_sharded(
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, lambda commit: ray_backend.run_pulled(
                 cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run)))
         finally:
             cluster.shutdown()

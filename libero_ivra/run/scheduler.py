@@ -1,7 +1,8 @@
 """Continuous scheduling of episodes over env slots, with one batched policy call per step.
 
 A slot whose episode ends takes the next episode key from the queue, so no slot waits for
-the slowest episode. The policy is asked only for the slots that are active this step.
+the slowest episode. The keys come from a list, or from a ``KeyFeed`` that hands them out as
+slots free up (a Ray actor's share of the driver's queue, ``libero_ivra.run.ray_backend``). The policy is asked only for the slots that are active this step.
 Everything stochastic is seeded from the episode key, so results do not depend on the
 number of slots or on which episodes share a batch.
 
@@ -22,6 +23,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -33,6 +35,27 @@ from libero_ivra.store import EpisodeRecord
 from libero_ivra.video import Clip, VideoRecorder
 
 MAX_RETRIES = 2
+
+
+@runtime_checkable
+class KeyFeed(Protocol):
+    """Where a loop's episode keys come from when they are not all known at its start."""
+
+    def take(self, n: int, wait: bool) -> list[EpisodeKey] | None:
+        """Up to ``n`` keys (``n`` >= 1); with ``wait``, block until at least one comes.
+
+        ``None``: no key will ever come again. Without ``wait`` an empty list means none for now.
+        """
+
+
+class _ListFeed:
+    def __init__(self, keys: Iterable[EpisodeKey]) -> None:
+        self._keys = deque(keys)
+
+    def take(self, n: int, wait: bool) -> list[EpisodeKey] | None:
+        if not self._keys:
+            return None
+        return [self._keys.popleft() for _ in range(min(n, len(self._keys)))]
 
 
 @dataclass
@@ -71,7 +94,7 @@ class _Episode:
 def evaluate(
     pool,
     policy: Policy,
-    keys: Iterable[EpisodeKey],
+    keys: Iterable[EpisodeKey] | KeyFeed,
     *,
     max_steps: int,
     base_seed: int,
@@ -83,10 +106,15 @@ def evaluate(
     An episode succeeds on the first ``done``; running out of ``max_steps`` policy steps is a
     failure; an exception in the env or the policy is recorded as an error with its message. A
     set-up failure raises ``SetupFailure`` (the episodes in flight are not recorded).
+
+    ``keys`` from a ``KeyFeed`` are asked for as slots free up, never more than the free slots;
+    the loop ends when the feed says no key will come again and every episode has ended.
     """
     stats = LoopStats()
     loop_started = time.monotonic()
-    queue = deque(keys)
+    feed = keys if isinstance(keys, KeyFeed) else _ListFeed(keys)
+    fed = True  # the feed may still give keys
+    queue: deque[EpisodeKey] = deque()  # keys taken from the feed, and episodes to run again, first
     free = list(range(pool.n_slots))
     active: dict[int, _Episode] = {}
     attempts: dict[EpisodeKey, int] = {}
@@ -106,7 +134,17 @@ def evaluate(
             stats.retries += 1
             queue.appendleft(ep.key)
 
-    while queue or active:
+    while True:
+        if fed and len(free) > len(queue):
+            got = feed.take(len(free) - len(queue), wait=not (queue or active))
+            if got is None:
+                fed = False
+            else:
+                queue.extend(got)
+        if not (queue or active):
+            if fed:
+                continue
+            break
         assignments = {}
         while free and queue:
             assignments[free.pop(0)] = queue.popleft()
