@@ -106,7 +106,7 @@ Device = Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")]
 Workers = Annotated[str, typer.Option(help="Simulator processes (N or auto: one per usable core), per actor with Ray.")]
 BatchSize = Annotated[Optional[int], typer.Option(
     "--batch-size", help="Env slots per batched policy call (default: one per worker).")]
-Backend = Annotated[str, typer.Option(help="local, or ray (shards episodes over Ray actors, one GPU each).")]
+Backend = Annotated[str, typer.Option(help="local, or ray (Ray actors, one GPU each, pull episodes from one queue).")]
 RayAddress = Annotated[Optional[str], typer.Option(
     "--ray-address", help="Existing Ray cluster (host:port, ray://host:port, auto); default: start a local one.")]
 RayActors = Annotated[Optional[int], typer.Option(

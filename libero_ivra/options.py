@@ -42,7 +42,7 @@ class ExecutionOptions:
     """device: auto, cpu, cuda or cuda:N (resolved once, in ``policies.build_policy``).
     workers: simulator processes (per Ray actor with the Ray backend), N or "auto".
     batch_size: env slots per batched policy call (default: one per worker).
-    backend: "local", or "ray" (shards episodes over actors, one GPU each).
+    backend: "local", or "ray" (actors, one GPU each, pull episodes from one queue).
     ray_address / ray_actors: an existing cluster and the number of actors (Ray only).
     video: film the first that many trials of each task.
     render_every_step: render the cameras on every simulator step, read or not (the slower
