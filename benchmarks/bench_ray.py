@@ -17,7 +17,8 @@ episodes' span (first start to last end, env builds included) and over the whole
 node; with one node slowed 3x >= 1.25x (ideal 4/3 = 1.33x; static shards, as before, gave
 0.67x, the slow half finishing last).
 
-    .venv/bin/python benchmarks/bench_ray.py        # about 5 min on an idle 2-core machine
+    .venv/bin/python benchmarks/bench_ray.py                                        # CPU-bound, about 8 min
+    BENCH_RAY_PACE=4 BENCH_RAY_STEPS=40 .venv/bin/python benchmarks/bench_ray.py    # policy-bound
 """
 
 from __future__ import annotations
@@ -45,11 +46,15 @@ from libero_ivra.store import STORE_NAME, Store  # noqa: E402
 
 EPISODES = int(os.environ.get("BENCH_RAY_EPISODES", "16"))
 STEPS = int(os.environ.get("BENCH_RAY_STEPS", "150"))
+#: Every node's plumbing policy paced this many times slower (1: none). Above 1 the policy call
+#: dominates each step, as on GPU nodes, and the nodes need a fraction of a CPU each: how to see the
+#: scheduling on a machine whose cores are shared with other work.
+PACE = float(os.environ.get("BENCH_RAY_PACE", "1"))
 SLOW = 3.0
 LAYOUTS = {  # name -> the environment of each worker node (one CPU each)
-    "1 node": [{}],
-    "2 nodes": [{}, {}],
-    "2 nodes, one slowed 3x": [{}, {SLOWDOWN_ENV: f"{SLOW:g}"}],
+    "1 node": [{SLOWDOWN_ENV: f"{PACE:g}"}],
+    "2 nodes": [{SLOWDOWN_ENV: f"{PACE:g}"}, {SLOWDOWN_ENV: f"{PACE:g}"}],
+    "2 nodes, one slowed 3x": [{SLOWDOWN_ENV: f"{PACE:g}"}, {SLOWDOWN_ENV: f"{PACE * SLOW:g}"}],
 }
 TARGETS = {"2 nodes": 1.6, "2 nodes, one slowed 3x": 1.25}
 
@@ -60,7 +65,7 @@ def measure(spec, nodes: list[dict[str, str]], out: Path) -> dict:
     cluster = Cluster(initialize_head=True,
                       head_node_args={"num_cpus": 0, "include_dashboard": False, "dashboard_host": "127.0.0.1"})
     try:
-        ids = [cluster.add_node(num_cpus=1, env_vars=env or None).node_id for env in nodes]
+        ids = [cluster.add_node(num_cpus=1, env_vars=env).node_id for env in nodes]
         cluster.wait_for_nodes()
         started = time.monotonic()
         run, _ = execute(spec, out, ExecutionOptions(workers=1, backend="ray", ray_address=cluster.address,
@@ -106,7 +111,9 @@ def main() -> None:
             results[name] = measure(spec, nodes, Path(tmp) / name.replace(" ", "_").replace(",", ""))
     base = results["1 node"]
     same = all(r["records"] == base["records"] for r in results.values())
-    table = Table(title=f"zero policy, LIBERO-Goal task 0, {EPISODES} episodes x {STEPS} steps, one actor per node")
+    paced = f", every policy call paced {PACE:g}x" if PACE != 1 else ""
+    table = Table(title=f"zero policy{paced}, LIBERO-Goal task 0, {EPISODES} episodes x {STEPS} steps, "
+                        "one actor per node")
     for col in ("layout", "episodes per node", "warm episodes/h", "vs 1 node", "target", "span episodes/h",
                 "vs 1 node", "command s", "command episodes/h", "vs 1 node"):
         table.add_column(col, justify="left" if col in ("layout", "episodes per node") else "right")
