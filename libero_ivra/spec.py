@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError, shorten
-from libero_ivra.policies import locate_checkpoint
+from libero_ivra.policies import MODEL_KINDS, locate_checkpoint, takes_ivra
 from libero_ivra.policies.hub import Unavailable, is_hub_id, locate_weights
-from libero_ivra.presets import MAX_STEPS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
+from libero_ivra.presets import MAX_STEPS, PLUMBING_KINDS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 log = logging.getLogger(__name__)
 
@@ -296,6 +296,8 @@ def build_spec(
     check_layout_stream(preset.protocol, suite_p.benchmark, suite_p.n_tasks)
     if numerics is not None:
         preset = preset.with_numerics(numerics)
+    given = {"--ivra-layer": ivra_layers, "--ivra-lambda": ivra_lambda, "--ivra-position": ivra_position,
+             "--ivra-source": ivra_source, "--ivra-clip": ivra_clip, "--ivra-spans": ivra_spans}
     overrides = {
         "enabled": ivra,
         "layers": ivra_layers,
@@ -309,8 +311,14 @@ def build_spec(
         ivra_cfg = replace(preset.ivra, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as e:
         raise UserError(str(e)) from None
+    dropped = [flag for flag, value in given.items() if value is not None]
+    if dropped and not ivra:
+        raise UserError(f"{dropped[0]} sets IVRA, which is off: add --ivra, or leave {dropped[0]} out")
+    if ivra and takes_ivra(preset.kind) is False:
+        raise UserError(f"the {preset.name} policy loads no model, so IVRA would change nothing: run it without "
+                        f"--ivra (IVRA applies to {', '.join(MODEL_KINDS)})")
     checkpoint = resolve_checkpoint(checkpoint)
-    plumbing = preset.kind in ("zero", "random")  # they load nothing, so their runs ignore it
+    plumbing = preset.kind in PLUMBING_KINDS  # they load nothing, so their runs ignore it
     return _with_sources_located(RunSpec(
         suite=suite_p,
         preset=preset,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import sqlite3
 from collections.abc import Callable
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from libero_ivra.presets import PLUMBING_KINDS
 from libero_ivra.store import STORE_NAME, EpisodeRecord, Store
 from libero_ivra.spec import EpisodeKey, RunSpec, build_spec
 
@@ -25,6 +27,8 @@ FINGERPRINT = {
 
 #: Any folder: a planted model run names a checkpoint, and a spec needs it there, but nothing loads it.
 PLANTED_CHECKPOINT = str(Path(__file__).parent)
+#: A random-action preset that accepts --ivra (stand_in_policy.py), for campaigns that pair IVRA off and on.
+STAND_IN = str(Path(__file__).parent / "fixtures" / "stand-in.toml")
 
 _names = itertools.count()
 
@@ -33,8 +37,13 @@ Outcome = Callable[[EpisodeKey], bool]
 
 def spec(suite: str = "goal", model: str = "random", ivra: bool = False, tasks: tuple[int, ...] = (0, 1),
          trials: int = 10, max_steps: int = 20, checkpoint: str | None = None) -> RunSpec:
-    return build_spec(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, ivra=ivra,
-                      checkpoint=checkpoint)
+    """A planted run's spec. Planted runs never run, so a plumbing policy may stand for a model here:
+    "random + IVRA" is the IVRA-off spec with IVRA set on (which ``build_spec`` refuses for a run)."""
+    common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint)
+    if ivra and model in PLUMBING_KINDS:
+        off = build_spec(**common)
+        return dataclasses.replace(off, ivra=dataclasses.replace(off.ivra, enabled=True))
+    return build_spec(**common, ivra=ivra)
 
 
 def fingerprint(**versions: str) -> dict:

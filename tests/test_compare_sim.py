@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 
+from planted_stores import STAND_IN
+
 from libero_ivra.cli import main
 from libero_ivra.store import STORE_NAME, Store
 
 
 def test_compare_runs_the_paired_ab_and_reports(tmp_path):
     # compare takes the execution options of run (here a video and an explicit batch).
-    main(["compare", "--suite", "goal", "--model", "random", "--tasks", "0", "--trials", "1", "--max-steps", "2",
+    main(["compare", "--suite", "goal", "--model", STAND_IN, "--tasks", "0", "--trials", "1", "--max-steps", "2",
           "--out", str(tmp_path), "--video", "1", "--batch-size", "1"])
     doc = json.loads((tmp_path / "report" / "report.json").read_text())
     assert doc["kind"] == "compare" and doc["overall"]["episodes"] == 1

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from planted_stores import add_run, fake_executor, open_store, spec, stored_episode_count
+from planted_stores import STAND_IN, add_run, fake_executor, open_store, spec, stored_episode_count
 
 from libero_ivra import cli
 from libero_ivra.cli import main
@@ -109,7 +109,7 @@ def test_accept_latest_on_an_empty_store(tmp_path, capsys):
 
 def test_interrupted_nightly_writes_no_report(tmp_path, monkeypatch, capsys):
     config = tmp_path / "nightly.toml"
-    config.write_text('suites = ["goal"]\nmodels = ["random"]\ntasks = [0]\ntrials = 2\nmax_steps = 5\n')
+    config.write_text(f'suites = ["goal"]\nmodels = ["{STAND_IN}"]\ntasks = [0]\ntrials = 2\nmax_steps = 5\n')
     store_dir = tmp_path / "store"
     finished = fake_executor(lambda k: True)
     calls = []

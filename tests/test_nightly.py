@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from planted_stores import fake_executor, fingerprint, open_store
+from planted_stores import STAND_IN, fake_executor, fingerprint, open_store
 
 from libero_ivra import cli
 from libero_ivra.campaigns.baselines import accept, latest_runs, load_baselines
@@ -17,7 +17,7 @@ from libero_ivra.stats import PairedTable
 
 CONFIG = """
 suites = ["goal"]
-models = ["random"]
+models = ["{model}"]
 tasks = [0, 1]
 trials = 10
 max_steps = 20
@@ -30,7 +30,7 @@ min_effect = 5.0
 
 def _config(tmp_path, extra: str = ""):
     path = tmp_path / "nightly.toml"
-    path.write_text(CONFIG.format(extra=extra))
+    path.write_text(CONFIG.format(extra=extra, model=STAND_IN))
     return load_config(path, store=tmp_path / "store")
 
 
@@ -49,7 +49,7 @@ def _baseline_night(cfg):
 def test_config_defaults_and_validation(tmp_path):
     cfg = _config(tmp_path)
     assert cfg.ivra == (False, True) and cfg.report == tmp_path / "store" / "report"
-    assert [s.label for s in cfg.specs()] == ["goal random", "goal random+IVRA"]
+    assert [s.label for s in cfg.specs()] == ["goal stand-in", "goal stand-in+IVRA"]
     bad = tmp_path / "bad.toml"
     bad.write_text('suites = ["goal"]\nmodels = ["random"]\nnights = 3\n')
     with pytest.raises(UserError, match="unknown keys nights"):
@@ -117,7 +117,7 @@ def test_fail_on_drift(tmp_path):
 
 def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, capsys):
     path = tmp_path / "nightly.toml"
-    path.write_text(CONFIG.format(extra=""))
+    path.write_text(CONFIG.format(extra="", model=STAND_IN))
     store = tmp_path / "store"
     outcomes = {"now": lambda k: k.trial < 8}
     planted = fake_executor(lambda k: outcomes["now"](k))
@@ -136,7 +136,7 @@ def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, cap
     cli.main(["baseline", "accept", "--latest", "--store", str(store)])
     assert len(load_baselines(store)) == 2
     cli.main(["baseline", "list", "--store", str(store)])
-    assert "goal random+IVRA" in capsys.readouterr().out
+    assert "goal stand-in+IVRA" in capsys.readouterr().out
     assert nightly() == 0
     outcomes["now"] = lambda k: False
     assert nightly() == 1

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from PIL import Image, ImageStat
-from planted_stores import PLANTED_CHECKPOINT, add_run, add_sweep, fake_executor, open_store, spec
+from planted_stores import PLANTED_CHECKPOINT, STAND_IN, add_run, add_sweep, fake_executor, open_store, spec
 
 from libero_ivra.campaigns.baselines import accept, latest_runs
 from libero_ivra.campaigns.nightly import load_config, night, write_night
@@ -97,7 +97,7 @@ def test_comparison_html_renders_with_plots(tmp_path):
 
 def test_nightly_and_history_html_render(tmp_path):
     path = tmp_path / "nightly.toml"
-    path.write_text('suites = ["goal"]\nmodels = ["random"]\ntasks = [0, 1]\ntrials = 10\nmax_steps = 20\n')
+    path.write_text(f'suites = ["goal"]\nmodels = ["{STAND_IN}"]\ntasks = [0, 1]\ntrials = 10\nmax_steps = 20\n')
     cfg = load_config(path, store=tmp_path / "store")
     night(cfg, fake_executor(lambda k: k.trial < 8))
     with open_store(cfg.store) as store:

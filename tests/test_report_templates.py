@@ -6,7 +6,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-from planted_stores import add_run, fake_executor, open_store
+from planted_stores import STAND_IN, add_run, fake_executor, open_store
 
 from libero_ivra.campaigns.nightly import load_config, night, write_night
 from libero_ivra.report.compare import compare
@@ -29,7 +29,7 @@ def test_paths_and_stored_errors_reach_the_pages_escaped(tmp_path):
     comparison = write_comparison(tmp_path / "report", tmp_path / "runs" / STORE_NAME, compare(store, [(a, b)]))
     store.close()
     config = tmp_path / "nightly.toml"
-    config.write_text('suites = ["goal"]\nmodels = ["random"]\ntasks = [0]\ntrials = 2\nmax_steps = 5\n')
+    config.write_text(f'suites = ["goal"]\nmodels = ["{STAND_IN}"]\ntasks = [0]\ntrials = 2\nmax_steps = 5\n')
     cfg = load_config(config, store=tmp_path / HOSTILE / "nightly")
     nightly = write_night(cfg.report, night(cfg, fake_executor(lambda k: True)))
 

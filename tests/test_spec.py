@@ -23,15 +23,25 @@ def test_selection_does_not_change_the_run_identity():
     assert len(large.episode_keys()) == 500
 
 
-def test_ivra_changes_policy_hash_but_not_protocol_hash():
-    off = build_spec(suite="goal", model="random", tasks=(0,), trials=1)
-    on = build_spec(suite="goal", model="random", tasks=(0,), trials=1, ivra=True)
-    tuned = build_spec(suite="goal", model="random", tasks=(0,), trials=1, ivra=True, ivra_lambda=0.5)
+def test_ivra_changes_policy_hash_but_not_protocol_hash(tmp_path):
+    common = dict(suite="goal", model="openvla", tasks=(0,), trials=1, checkpoint=str(tmp_path))  # nothing loads it
+    off = build_spec(**common)
+    on = build_spec(**common, ivra=True)
+    tuned = build_spec(**common, ivra=True, ivra_lambda=0.5)
     assert off.protocol_hash == on.protocol_hash == tuned.protocol_hash
     assert len({off.policy_hash, on.policy_hash, tuned.policy_hash}) == 3
-    assert on.label == "goal random+IVRA" and on.run_prefix == "goal-random-ivra"
-    # Disabled IVRA settings are irrelevant to the outcome, so they do not split runs.
-    assert build_spec(suite="goal", model="random", ivra_lambda=0.9).spec_hash == off.spec_hash
+    assert on.label == "goal openvla+IVRA" and on.run_prefix == "goal-openvla-ivra"
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"model": "openvla", "ivra_lambda": 0.9}, "--ivra-lambda sets IVRA, which is off: add --ivra"),
+    ({"model": "openvla", "ivra_clip": False}, "--ivra-clip sets IVRA, which is off"),
+    ({"model": "zero", "ivra": True}, "the zero policy loads no model, so IVRA would change nothing"),
+    ({"model": "random", "ivra": True, "ivra_lambda": 0.5}, "the random policy loads no model"),
+])
+def test_settings_that_would_do_nothing_are_refused(tmp_path, kwargs, message):
+    with pytest.raises(UserError, match=message):
+        build_spec(suite="goal", checkpoint=str(tmp_path), **kwargs)
 
 
 @pytest.mark.parametrize("setting, value", [("layouts", "first"), ("simulator", "robosuite-1.4.0"), ("reference_loop", "flower")])

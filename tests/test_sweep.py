@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from planted_stores import PLANTED_CHECKPOINT, add_sweep, fake_executor, open_store
+from planted_stores import PLANTED_CHECKPOINT, STAND_IN, add_sweep, fake_executor, open_store
 
 from libero_ivra.campaigns.reports import rerender
 from libero_ivra.cli import main
@@ -152,7 +152,7 @@ def test_a_sweep_needs_a_baseline_without_ivra(tmp_path):
 def test_bad_sweep_input_is_one_line_exit_2(tmp_path, capsys, args, message):
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exc:
-        main(["sweep", "--suite", "goal", "--model", "random", "--tasks", "0", "--trials", "1", *args,
+        main(["sweep", "--suite", "goal", "--model", STAND_IN, "--tasks", "0", "--trials", "1", *args,
               "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and err.startswith("error: ") and message in err and len(err.splitlines()) == 1

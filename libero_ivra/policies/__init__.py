@@ -33,6 +33,47 @@ CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
     "flower": ("model.safetensors", "config.yaml", "config.json", "florence2_config.json", "tokenizer.json"),
 }
 MODEL_KINDS = tuple(CHECKPOINT_FILES)
+#: A preset may also name its own policy class by import path, ``module.path:ClassName`` (docs/policies.md).
+IMPORT_PATH_FORM = "module.path:ClassName"
+
+
+def kind_names() -> tuple[str, ...]:
+    """Every built-in kind a preset may name: the models, then the plumbing policies."""
+    return MODEL_KINDS + PLUMBING_KINDS
+
+
+def is_import_path(kind: str) -> bool:
+    """Whether ``kind`` names a policy class by import path (``module.path:ClassName``)."""
+    module, sep, name = kind.partition(":")
+    return bool(sep) and all(p.isidentifier() for p in module.split(".")) and name.isidentifier()
+
+
+def check_kind(kind: str, what: str) -> str:
+    """``kind`` if it is a built-in kind or an import path, else a UserError listing the valid ones."""
+    if kind in kind_names() or is_import_path(kind):
+        return kind
+    raise UserError(f"{what}: unknown kind {kind!r}; valid: {', '.join(kind_names())}, or {IMPORT_PATH_FORM}")
+
+
+def takes_ivra(kind: str) -> bool | None:
+    """Whether a kind can apply IVRA: True for the models, False for the plumbing policies, None for a
+    class named by import path (its ``applies_ivra`` attribute says, once it is imported)."""
+    if kind in PLUMBING_KINDS:
+        return False
+    return None if is_import_path(kind) else True
+
+
+def policy_class(kind: str) -> type[Policy]:
+    """The ``Policy`` subclass an import-path kind names; a UserError when it cannot be had."""
+    module_name, _, name = kind.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise UserError(f"policy kind {kind!r}: cannot import {module_name!r} ({e}); is it on PYTHONPATH?") from None
+    cls = getattr(module, name, None)
+    if not (isinstance(cls, type) and issubclass(cls, Policy)):
+        raise UserError(f"policy kind {kind!r}: {module_name} has no Policy subclass {name!r}")
+    return cls
 
 
 def locate_checkpoint(preset: PolicyPreset, suite: Suite, checkpoint: str | None) -> hub.Checkpoint | None:
@@ -40,25 +81,44 @@ def locate_checkpoint(preset: PolicyPreset, suite: Suite, checkpoint: str | None
     for the plumbing policies, which load nothing. A hub id comes from the cache or is fetched."""
     if preset.kind in PLUMBING_KINDS:
         return None
-    if preset.kind not in CHECKPOINT_FILES:
-        raise UserError(f"model preset {preset.name!r} has unknown kind {preset.kind!r}")
     source = checkpoint or preset.checkpoint_for(suite)
+    if is_import_path(preset.kind):  # a policy of one's own loads a checkpoint only when one is named
+        return hub.resolve(source, ("*",)) if source else None
+    check_kind(preset.kind, f"model preset {preset.name!r}")
+    ways_out = (f"pass --checkpoint DIR, or try it without weights: libero-ivra make-tiny {preset.kind} "
+                f"tiny/{preset.kind}, then --checkpoint tiny/{preset.kind}")
     if not source:
-        raise UserError(f"there is no released {preset.name} checkpoint for {suite.checkpoint_suite}; "
-                        "pass --checkpoint")
-    return hub.resolve(source, CHECKPOINT_FILES[preset.kind])
+        raise UserError(f"there is no released {preset.name} checkpoint for {suite.checkpoint_suite}; {ways_out}")
+    try:
+        return hub.resolve(source, CHECKPOINT_FILES[preset.kind])
+    except UserError as e:
+        if checkpoint:  # the user named it: the hub's line says what is wrong with it
+            raise
+        raise UserError(f"{e} (--checkpoint DIR); without weights: libero-ivra make-tiny {preset.kind} "
+                        f"tiny/{preset.kind}, then --checkpoint tiny/{preset.kind}") from None
 
 
 def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Policy:
     """Instantiate the policy a run spec names, on the device the execution options name."""
     preset = spec.preset
+    device_name = (options or ExecutionOptions()).device
     if preset.kind in PLUMBING_KINDS:
         from libero_ivra.policies.plumbing import RandomPolicy, ZeroPolicy
 
+        if device_name not in ("auto", "cpu"):  # the same rule for every policy: a named device must exist
+            from libero_ivra.policies.device import resolve_device
+
+            resolve_device(device_name)
         return (ZeroPolicy if preset.kind == "zero" else RandomPolicy)(preset.protocol)
     checkpoint = locate_checkpoint(preset, spec.suite, spec.checkpoint)
     from libero_ivra.policies.device import resolve_device
 
-    device = resolve_device((options or ExecutionOptions()).device)
+    device = resolve_device(device_name)
+    if is_import_path(preset.kind):
+        cls = policy_class(preset.kind)
+        if spec.ivra.enabled and not getattr(cls, "applies_ivra", False):
+            raise UserError(f"policy {preset.kind} does not apply IVRA (its class sets no applies_ivra = True): "
+                            "run it without --ivra")
+        return cls(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra, device=device)
     module = importlib.import_module(f"libero_ivra.policies.{preset.kind}")
     return module.build_policy(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra, device=device)

@@ -202,7 +202,7 @@ class PolicyPreset:
     """A model preset: protocol overrides, checkpoint per suite, IVRA defaults, model settings."""
 
     name: str
-    kind: str  # "zero", "random", "openvla", "flower"
+    kind: str  # a built-in kind ("openvla", "flower", "zero", ...) or a class by import path "module.path:ClassName"
     protocol: Protocol
     checkpoints: dict[str, str] = field(default_factory=dict)
     ivra: IVRAConfig = field(default_factory=IVRAConfig)
@@ -401,7 +401,9 @@ def load_policy_preset(name_or_path: str) -> PolicyPreset:
     if not all(isinstance(v, str) and v for v in checkpoints.values()):
         raise UserError(f"{what}: [checkpoints] maps benchmark names to checkpoint folders or hub ids")
     try:
-        kind = _typed(d, "kind", str, what, default=name)
+        from libero_ivra.policies import check_kind  # torch-free, like this module
+
+        kind = check_kind(_typed(d, "kind", str, what, default=name), what)
         model = dict(_typed(d, "model", dict, what, default={}))
         if kind not in PLUMBING_KINDS:
             # Stated in every model preset's settings (and so in the policy hash), default or not.

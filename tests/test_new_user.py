@@ -1,0 +1,89 @@
+"""What a new user meets first, through the CLI: settings that mean what they say, the no-weights path,
+progress in logs, report folders, unfinished runs marked, a policy of one's own, help from the registry."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from libero_ivra.cli import main
+
+ROOT = Path(__file__).parent.parent
+SMALL = ["--suite", "goal", "--tasks", "0", "--trials", "1", "--max-steps", "2"]
+
+
+def _cli(capsys, *args):
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+    captured = capsys.readouterr()
+    return exc.value.code, captured.out, captured.err.strip()
+
+
+def _ok(capsys, *args):
+    main(list(args))
+    captured = capsys.readouterr()
+    return captured.out, captured.err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["run", *SMALL, "--model", "zero", "--ivra-lambda", "0.5"], "--ivra-lambda sets IVRA, which is off: add --ivra"),
+    (["run", *SMALL, "--model", "openvla", "--ivra-layer", "19"], "--ivra-layer sets IVRA, which is off"),
+    (["run", *SMALL, "--model", "zero", "--ivra"], "the zero policy loads no model, so IVRA would change nothing"),
+    (["compare", *SMALL, "--model", "random"], "the random policy loads no model"),
+    (["sweep", *SMALL, "--model", "zero", "--ivra-lambda", "0.3"], "the zero policy loads no model"),
+    (["affinity", "--suite", "goal", "--model", "zero"], "the zero policy loads no model"),
+])
+def test_settings_that_would_do_nothing_are_one_line_exit_2(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    code, _, err = _cli(capsys, *args, *(["--out", str(out)] if args[0] != "affinity" else []))
+    assert code == 2 and err.startswith("error: ") and message in err and len(err.splitlines()) == 1, err
+    assert not (out / "results.sqlite").exists()
+
+
+def test_a_device_that_is_not_there_is_refused_for_every_policy(tmp_path, capsys, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "out"
+    code, _, err = _cli(capsys, "run", *SMALL, "--model", "zero", "--device", "cuda", "--out", str(out))
+    assert code == 2 and "device 'cuda' requested but CUDA is not available" in err and len(err.splitlines()) == 1
+    assert not (out / "results.sqlite").exists()  # refused before any episode ran
+
+
+def test_the_shipped_nightly_config_asks_only_for_what_it_can_run():
+    from libero_ivra.campaigns.nightly import load_config
+
+    specs = load_config(ROOT / "nightly.toml").specs()  # build_spec refuses IVRA on a plumbing policy
+    assert specs and all(not s.ivra.enabled for s in specs if s.preset.kind in ("zero", "random"))
+
+
+def test_a_policy_of_ones_own_runs_by_import_path_as_docs_policies_md_shows(tmp_path, capsys, monkeypatch):
+    """The example of docs/policies.md, through the CLI: its preset names the class by import path."""
+    from libero_ivra.store import Store, store_path
+
+    monkeypatch.syspath_prepend(str(ROOT / "docs" / "examples"))
+    out = tmp_path / "out"
+    text, _ = _ok(capsys, "run", *SMALL[:4], "--trials", "1", "--max-steps", "3", "--model",
+                  str(ROOT / "docs" / "examples" / "lift.toml"), "--out", str(out))
+    assert "libero_goal" in text
+    with Store.open(store_path(out)) as store:
+        (row,) = store.episodes(store.runs()[0].run)
+    assert row.error is None and row.steps == 3  # it ran (no success in 3 steps), nothing failed
+    code, _, err = _cli(capsys, "run", *SMALL, "--model", str(ROOT / "docs" / "examples" / "lift.toml"), "--ivra",
+                        "--out", str(out))
+    assert code == 2 and "does not apply IVRA (its class sets no applies_ivra = True)" in err
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("openvlaa", "unknown kind 'openvlaa'; valid: openvla, oft, flower"),
+    ("nosuchmodule_xyz:Policy", "cannot import 'nosuchmodule_xyz'"),
+    ("libero_ivra.options:ExecutionOptions", "has no Policy subclass 'ExecutionOptions'"),
+])
+def test_an_unknown_kind_lists_the_valid_ones(tmp_path, capsys, kind, message):
+    preset = tmp_path / "mine.toml"
+    preset.write_text((ROOT / "docs" / "examples" / "lift.toml").read_text().replace("lift_policy:LiftPolicy", kind))
+    code, _, err = _cli(capsys, "run", *SMALL, "--model", str(preset), "--out", str(tmp_path / "out"))
+    assert code == 2 and message in err and len(err.splitlines()) == 1, err
+    if ":" not in kind:
+        assert "zero, random, or module.path:ClassName" in err
