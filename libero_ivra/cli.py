@@ -181,11 +181,28 @@ EXECUTION = _OptionGroup.of(
     render_every_step=(RenderEveryStep, False), hard_reset=(HardReset, False))
 
 
+def _listed(names: tuple[str, ...] | list[str], last: str = ", ") -> str:
+    return ", ".join(names[:-1]) + last + names[-1] if len(names) > 1 else "".join(names)
+
+
+def _registry() -> tuple[list[str], tuple[str, ...]]:
+    """The shipped policy presets and the model kinds, read from the registry so help texts never go stale."""
+    from libero_ivra.policies import MODEL_KINDS
+    from libero_ivra.presets import policy_names
+
+    return policy_names(), MODEL_KINDS
+
+
+PRESETS, KINDS = _registry()
+
+
 @app.command()
 @_with(IVRA_OVERRIDES, EXECUTION)
 def run(
-    suite: str = typer.Option(..., help="Suite name (spatial, object, goal, long, 90, ...) or a suite TOML file."),
-    model: str = typer.Option(..., help="Policy preset (openvla, flower, zero, random) or a preset TOML file."),
+    suite: str = typer.Option(..., help="Suite name (spatial, object, goal, long, 90, ...; or LIBERO's, e.g. "
+                                        "libero_goal) or a suite TOML file."),
+    model: str = typer.Option(..., help=f"Policy preset ({_listed(PRESETS)}) or a preset TOML file "
+                                        "(its kind may name your own class: docs/policies.md)."),
     tasks: Tasks = None,
     trials: Trials = None,
     max_steps: MaxSteps = None,
@@ -265,7 +282,7 @@ def results(
 
 @app.command("make-tiny")
 def make_tiny(
-    model: str = typer.Argument(..., help="openvla or flower."),
+    model: str = typer.Argument(..., help=f"Model kind: {_listed(KINDS, ' or ')}."),
     out: Path = typer.Argument(..., help="Folder to write the checkpoint into."),
     seed: int = typer.Option(0, help="Seed of the random weights."),
 ) -> None:
@@ -381,7 +398,8 @@ def _note(text: str) -> None:
 @_with(IVRA_OVERRIDES, EXECUTION)
 def compare(
     suite: Optional[str] = typer.Option(None, help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
-    model: Optional[str] = typer.Option(None, help="Policy preset run with IVRA off (A) and on (B)."),
+    model: Optional[str] = typer.Option(None, help=f"Policy preset ({_listed(PRESETS)}) or TOML file, run "
+                                                                 "with IVRA off (A) and on (B)."),
     runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead."),
     tasks: Tasks = None,
     trials: Trials = None,
@@ -653,7 +671,7 @@ def show(
 @app.command()
 @_with(IVRA_OVERRIDES)
 def affinity(
-    model: str = typer.Option(..., help="openvla or flower (or a preset of either)."),
+    model: str = typer.Option(..., help=f"A preset of a model kind ({_listed(KINDS, ' or ')})."),
     suite: str = typer.Option(..., help="Suite name."),
     task: int = typer.Option(0, help="Task id."),
     trial: int = typer.Option(0, help="Trial (initial-state index)."),

@@ -87,3 +87,28 @@ def test_an_unknown_kind_lists_the_valid_ones(tmp_path, capsys, kind, message):
     assert code == 2 and message in err and len(err.splitlines()) == 1, err
     if ":" not in kind:
         assert "zero, random, or module.path:ClassName" in err
+
+
+def test_help_lists_come_from_the_registry(capsys, monkeypatch):
+    from libero_ivra.policies import MODEL_KINDS
+    from libero_ivra.presets import policy_names
+
+    monkeypatch.setenv("COLUMNS", "400")  # one help line per option: names are not wrapped apart
+    for command, names in (("run", policy_names()), ("compare", policy_names()), ("make-tiny", MODEL_KINDS),
+                           ("affinity", MODEL_KINDS)):
+        text, _ = _ok(capsys, command, "--help")
+        assert all(n in text for n in names), (command, text)
+    assert "oft_combined" in policy_names() and "oft" in MODEL_KINDS
+
+
+@pytest.mark.parametrize("args", [
+    ["run", "--suite", "libero_goal", "--model", "openvla", "--tasks", "0", "--trials", "1"],
+    ["compare", "--suite", "libero_10", "--model", "openvla", "--tasks", "0", "--trials", "1"],
+])
+def test_libero_suite_names_are_accepted_everywhere(tmp_path, capsys, monkeypatch, args):
+    # Past the suite: the (absent) checkpoint is the first thing missing, and its line names both ways out.
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    code, _, err = _cli(capsys, *args, "--out", str(tmp_path))
+    assert code == 2 and "unknown suite" not in err and "--checkpoint" in err and "make-tiny openvla" in err, err
+    out, _ = _ok(capsys, "plan", "--effect", "5", "--discordance", "0.1", "--suite", "libero_spatial")
+    assert "spatial" in out

@@ -323,8 +323,21 @@ def _typed(d: dict[str, Any], key: str, kind: type, what: str, default: Any = No
 SUITE_KEYS = ("name", "benchmark", "n_tasks", "max_steps", "trials", "base")
 
 
+def suite_for_benchmark(name: str) -> str:
+    """The shipped suite whose benchmark is ``name`` (``libero_goal`` -> ``goal``), so that every command takes
+    LIBERO's names as well as the short ones; anything else (a suite name, a file) is returned as it is."""
+    files = _package_files("suites")
+    if name in files or name.endswith(".toml") or Path(name).is_file():
+        return name
+    for suite in suite_names():
+        if tomllib.loads(files[suite].read_text(encoding="utf-8")).get("benchmark") == name:
+            return suite
+    return name
+
+
 def load_suite(name_or_path: str) -> Suite:
     """A suite protocol with its fields type-checked (the benchmark itself is checked by ``check_suite``)."""
+    name_or_path = suite_for_benchmark(name_or_path)
     name, d = _resolve(name_or_path, "suites", "suite")
     what = f"suite {shorten(name_or_path)!r}"
     _check_keys(d, SUITE_KEYS, what)
