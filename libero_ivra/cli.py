@@ -341,7 +341,7 @@ class _Executor:
         from libero_ivra.run.progress import RunProgress
         from libero_ivra.run.runner import execute
 
-        with RunProgress(console) as progress:
+        with RunProgress(console, log_dir=out / "logs") as progress:
             name, _ = execute(spec, out, self._options, fresh=self._fresh, wait=self._wait, on_wait=_note,
                               on_start=progress.start, on_episode=progress.advance)
         return name

@@ -112,3 +112,33 @@ def test_libero_suite_names_are_accepted_everywhere(tmp_path, capsys, monkeypatc
     assert code == 2 and "unknown suite" not in err and "--checkpoint" in err and "make-tiny openvla" in err, err
     out, _ = _ok(capsys, "plan", "--effect", "5", "--discordance", "0.1", "--suite", "libero_spatial")
     assert "spatial" in out
+
+
+def test_progress_in_a_log_one_line_per_episode_a_summary_and_a_log_file(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("LIBERO_IVRA_SUMMARY_S", "0")  # a summary after every episode (default: every 5 minutes)
+    out = tmp_path / "out"
+    text, _ = _ok(capsys, "run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "2",
+                  "--max-steps", "2", "--out", str(out))
+    lines = text.splitlines()
+    run = lines[0].split()[1].rstrip(":")
+    episodes = [ln for ln in lines if ln.startswith(f"{run}: libero_goal task 0 trial ")]
+    assert [ln.split(": ")[2] for ln in episodes] == ["failure, 2 steps, " + ln.split(", ")[-1] for ln in episodes]
+    assert len(episodes) == 2 and all(ln.endswith(" s") for ln in episodes)
+    assert f"{run}: 2/2 episodes, success 0/2 (0.0%), elapsed 0:00:" in text
+    log = (out / "logs" / f"{run}.log").read_text()
+    assert log.count(" libero_goal task 0 trial ") == 2 and f"run {run}: 2 episodes" in log
+
+
+def test_the_terminal_bar_keeps_its_times_at_80_columns():
+    import io
+
+    from libero_ivra.run.progress import RunProgress
+    from libero_ivra.run.runner import RunPlan
+
+    screen = io.StringIO()
+    console = __import__("rich.console").console.Console(file=screen, force_terminal=True, width=80, color_system=None)
+    run = "goal_swap-oft_combined-ivra-0123abcd-456789"
+    with RunProgress(console) as progress:
+        progress.start(run, RunPlan(run, [object()] * 500, 500))
+    last = [ln for ln in screen.getvalue().replace("\r", "\n").splitlines() if "ETA" in ln][-1]
+    assert "0:00:00 ETA" in last and "0/500" in last and len(last.rstrip()) <= 80, last
