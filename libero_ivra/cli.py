@@ -408,7 +408,8 @@ def compare(
     numerics: Numerics = None,
     fresh: Fresh = False,
     wait: Wait = False,
-    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
+                                                         "OUT/reports/A_vs_B/, listed in OUT/reports/index.html."),
     ivra_overrides: dict = None,
     options: Any = None,
 ) -> None:
@@ -416,7 +417,7 @@ def compare(
     from libero_ivra.campaigns.ab import ab_specs, run_ab
     from libero_ivra.report.compare import compare as compare_pairs
     from libero_ivra.report.terminal import print_comparison
-    from libero_ivra.report.writer import write_comparison
+    from libero_ivra.report.writer import REPORTS_DIR, comparison_folder, write_comparison, write_index
     from libero_ivra.store import STORE_NAME, Store
 
     if runs and (suite or model):
@@ -434,7 +435,9 @@ def compare(
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:
             comparison = compare_pairs(store, pairs)
-        html = write_comparison(out / "report", store_path, comparison)
+        reports = out / REPORTS_DIR
+        html = write_comparison(reports / comparison_folder([tuple(p) for p in pairs]), store_path, comparison)
+        write_index(reports)
         print_comparison(console, comparison, html)
     execute.exit_on_errors()
 
@@ -539,12 +542,24 @@ def plan(
 def report(
     folder: Path = typer.Argument(..., help="A report folder (holding report.json) or the folder above it."),
 ) -> None:
-    """Re-render a comparison, sweep or nightly report from the stored runs its report.json names."""
-    from libero_ivra.campaigns.reports import rerender
+    """Re-render a comparison, sweep or nightly report from the stored runs its report.json names.
 
-    target = folder / "report" if not (folder / "report.json").exists() and (folder / "report").is_dir() else folder
-    for path in rerender(target):
-        console.print(f"re-rendered {path}", highlight=False, markup=False, soft_wrap=True)
+    An output folder re-renders every comparison under OUT/reports/ (and the index page)."""
+    from libero_ivra.campaigns.reports import rerender
+    from libero_ivra.report.writer import REPORTS_DIR, write_index
+
+    reports = folder / REPORTS_DIR
+    if (folder / "report.json").exists():
+        targets = [folder]
+    elif reports.is_dir() and any((p / "report.json").is_file() for p in reports.iterdir()):
+        targets = sorted(p for p in reports.iterdir() if (p / "report.json").is_file())
+    else:  # an output folder of an older version (one comparison in OUT/report/), or a sweep's folder above it
+        targets = [folder / "report" if (folder / "report").is_dir() else folder]
+    for target in targets:
+        for path in rerender(target):
+            console.print(f"re-rendered {path}", highlight=False, markup=False, soft_wrap=True)
+    if targets[0].parent == reports:
+        console.print(f"re-rendered {write_index(reports)}", highlight=False, markup=False, soft_wrap=True)
 
 
 @app.command()

@@ -91,6 +91,12 @@ def add_sweep(store: Store, cells: list[tuple[dict, Outcome]], baseline: Outcome
     return base, runs
 
 
+def report_dir(out: Path) -> Path:
+    """The one comparison report folder ``compare`` wrote under ``out`` (``OUT/reports/A_vs_B``)."""
+    (folder,) = [p for p in (out / "reports").iterdir() if p.is_dir()]
+    return folder
+
+
 def stored_episode_count(path: Path) -> int:
     """Episodes in a store another process is writing (read-only; 0 while it does not exist yet)."""
     if not path.exists():

@@ -6,7 +6,7 @@ import json
 from dataclasses import replace
 
 import pytest
-from planted_stores import PLANTED_CHECKPOINT, add_run, add_sweep, fingerprint, open_store, spec
+from planted_stores import PLANTED_CHECKPOINT, add_run, add_sweep, fingerprint, open_store, report_dir, spec
 
 from libero_ivra.cli import main
 from libero_ivra.errors import UserError
@@ -135,14 +135,14 @@ def test_cli_compare_runs_writes_reports_and_rerenders(tmp_path, capsys):
     store.close()
     main(["compare", "--runs", a, b, "--out", str(tmp_path)])
     for name in REPORT_FILES:
-        assert (tmp_path / "report" / name).is_file()
-    doc = json.loads((tmp_path / "report" / "report.json").read_text())
+        assert (report_dir(tmp_path) / name).is_file()
+    doc = json.loads((report_dir(tmp_path) / "report.json").read_text())
     assert doc["kind"] == "compare" and doc["source"]["pairs"] == [[a, b]]
     assert doc["overall"]["b"] == 2 and doc["overall"]["c"] == 10
     assert "McNemar" in doc["tests"]["paired_test"] and "Newcombe" in doc["tests"]["delta_interval"]
-    (tmp_path / "report" / "report.html").unlink()
-    rerender(tmp_path / "report")
-    assert (tmp_path / "report" / "report.html").is_file()
+    (report_dir(tmp_path) / "report.html").unlink()
+    rerender(report_dir(tmp_path))
+    assert (report_dir(tmp_path) / "report.html").is_file()
 
 
 def test_results_and_reports_show_layouts_and_simulator(tmp_path, capsys):
@@ -154,7 +154,7 @@ def test_results_and_reports_show_layouts_and_simulator(tmp_path, capsys):
     settings = json.loads(capsys.readouterr().out)[0]["settings"]
     assert settings == {"layouts": "reference", "reference_loop": "openvla", "simulator": "robosuite-1.4.1"}
     main(["compare", "--runs", a, b, "--out", str(tmp_path)])
-    md = (tmp_path / "report" / "report.md").read_text()
+    md = (report_dir(tmp_path) / "report.md").read_text()
     assert "layouts reference (openvla loop), simulator robosuite-1.4.1" in md
 
 
@@ -183,12 +183,12 @@ def test_every_report_states_the_detectable_difference(tmp_path, capsys):
     assert small is not None and mcnemar_power(20, 0.6, small) >= 0.8
     terminal = capsys.readouterr().out
     assert "Detectable (pts)" in terminal and f"{100 * small:.1f}" in terminal and "80% power" in terminal
-    doc = json.loads((tmp_path / "report" / "report.json").read_text())
+    doc = json.loads((report_dir(tmp_path) / "report.json").read_text())
     assert doc["suites"][0]["detectable_difference"] == pytest.approx(small)
     assert doc["alpha"] == 0.05 and "80% power" in doc["tests"]["detectable"]
-    md = (tmp_path / "report" / "report.md").read_text()
+    md = (report_dir(tmp_path) / "report.md").read_text()
     assert "| delta 95% CI | detectable (pts) |" in md and f"| {100 * small:.1f} |" in md
-    assert f"<td>{100 * small:.1f}</td>" in (tmp_path / "report" / "report.html").read_text()
+    assert f"<td>{100 * small:.1f}</td>" in (report_dir(tmp_path) / "report.html").read_text()
 
     with Store.open(tmp_path / STORE_NAME) as s:
         c = compare(s, [(a, b), tuple(bigger)])
@@ -204,13 +204,14 @@ def test_a_moved_output_folder_rerenders_from_its_own_store_and_lists_every_file
     main(["compare", "--runs", a, b, "--out", str(first)])
     moved = tmp_path / "moved"
     first.rename(moved)  # the store the report was made from is not where it was
-    (moved / "report" / "report.md").unlink()
+    (report_dir(moved) / "report.md").unlink()
     capsys.readouterr()
     main(["report", str(moved)])
-    assert capsys.readouterr().out.splitlines() == [f"re-rendered {moved / 'report' / name}" for name in REPORT_FILES]
-    doc = json.loads((moved / "report" / "report.json").read_text())
-    assert doc["source"]["store"] == f"../{STORE_NAME}" and doc["overall"]["c"] == 10
-    assert (moved / "report" / "report.md").is_file()
+    assert capsys.readouterr().out.splitlines() == [f"re-rendered {report_dir(moved) / name}" for name in REPORT_FILES] + [
+        f"re-rendered {moved / 'reports' / 'index.html'}"]
+    doc = json.loads((report_dir(moved) / "report.json").read_text())
+    assert doc["source"]["store"] == f"../../{STORE_NAME}" and doc["overall"]["c"] == 10
+    assert (report_dir(moved) / "report.md").is_file()
 
 
 def test_a_sweep_report_with_a_nan_alpha_is_refused(tmp_path, capsys):

@@ -3,6 +3,7 @@ progress in logs, report folders, unfinished runs marked, a policy of one's own,
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -142,3 +143,22 @@ def test_the_terminal_bar_keeps_its_times_at_80_columns():
         progress.start(run, RunPlan(run, [object()] * 500, 500))
     last = [ln for ln in screen.getvalue().replace("\r", "\n").splitlines() if "ETA" in ln][-1]
     assert "0:00:00 ETA" in last and "0/500" in last and len(last.rstrip()) <= 80, last
+
+
+def test_each_comparison_keeps_its_own_report_folder_listed_on_an_index_page(tmp_path, capsys):
+    from planted_stores import add_run, open_store, spec
+
+    store = open_store(tmp_path)
+    first = (add_run(store, spec(), lambda k: k.trial < 5), add_run(store, spec(ivra=True), lambda k: k.trial < 7))
+    second = (add_run(store, spec(trials=4), lambda k: True), add_run(store, spec(trials=4, ivra=True), lambda k: False))
+    store.close()
+    for a, b in (first, second):
+        _ok(capsys, "compare", "--runs", a, b, "--out", str(tmp_path))
+    folders = sorted(p.name for p in (tmp_path / "reports").iterdir() if p.is_dir())
+    assert folders == sorted(f"{a}_vs_{b}" for a, b in (first, second))
+    for a, b in (first, second):  # the later comparison replaced nothing
+        doc = json.loads((tmp_path / "reports" / f"{a}_vs_{b}" / "report.json").read_text())
+        assert doc["source"]["pairs"] == [[a, b]]
+        assert (tmp_path / "reports" / f"{a}_vs_{b}" / "report.html").is_file()
+    index = (tmp_path / "reports" / "index.html").read_text()
+    assert all(f'href="{a}_vs_{b}/report.html"' in index and f"{a} vs {b}" in index for a, b in (first, second))

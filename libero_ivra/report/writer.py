@@ -9,6 +9,7 @@ re-renders from its own store.
 
 from __future__ import annotations
 
+import html
 import json
 import os
 import time
@@ -61,6 +62,44 @@ def _write(report_dir: Path, files: dict[str, str]) -> None:
 def _json(kind: str, source: dict[str, Any], body: dict[str, Any], warnings: list[str]) -> str:
     doc = {"kind": kind, "generated_at": time.time(), "source": source, "warnings": warnings, **body}
     return json.dumps(doc, indent=2, sort_keys=False) + "\n"
+
+
+#: Where ``compare`` writes under OUT: one folder per comparison, named after its pair, and an index page.
+REPORTS_DIR = "reports"
+INDEX_FILE = "index.html"
+
+
+def comparison_folder(pairs: list[tuple[str, str]]) -> str:
+    """The folder of a comparison, named after its (first) pair: ``A_vs_B``, ``A_vs_B_and_2_more`` for three suites."""
+    (a, b), more = pairs[0], len(pairs) - 1
+    return f"{a}_vs_{b}" + (f"_and_{more}_more" if more else "")
+
+
+def write_index(reports_dir: Path) -> Path:
+    """``index.html`` listing every report folder under ``reports_dir``, newest first."""
+    rows = []
+    for folder in sorted(p for p in reports_dir.iterdir() if (p / "report.json").is_file()):
+        try:
+            doc = json.loads((folder / "report.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError, UnicodeDecodeError):
+            continue  # a folder being written, or another tool's: the index lists the reports it can read
+        pairs = doc.get("source", {}).get("pairs") or []
+        warnings = doc.get("warnings") or []
+        rows.append((float(doc.get("generated_at") or 0), folder.name, doc.get("kind", "?"),
+                     "; ".join(" vs ".join(p) for p in pairs), len(warnings)))
+    rows.sort(reverse=True)
+    items = "\n".join(
+        f'<tr><td><a href="{html.escape(quote(name))}/report.html">{html.escape(name)}</a></td><td>{html.escape(kind)}</td>'
+        f'<td>{html.escape(pairs)}</td><td>{time.strftime("%Y-%m-%d %H:%M", time.localtime(at))}</td>'
+        f'<td>{warned or ""}</td></tr>'
+        for at, name, kind, pairs, warned in rows)
+    page = ("<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>libero-ivra reports</title>"
+            "<style>body{font-family:sans-serif;margin:2em}td,th{padding:.2em .8em;text-align:left}</style></head>\n"
+            f"<body><h1>Reports in {html.escape(str(reports_dir.parent.name or reports_dir.parent))}</h1>\n"
+            "<table><tr><th>report</th><th>kind</th><th>runs</th><th>written</th><th>warnings</th></tr>\n"
+            f"{items}\n</table></body></html>\n")
+    _write(reports_dir, {INDEX_FILE: page})
+    return reports_dir / INDEX_FILE
 
 
 def write_comparison(report_dir: Path, store_path: Path, comparison: Comparison) -> Path:
