@@ -55,16 +55,18 @@ def fingerprint(**versions: str) -> dict:
 def add_run(store: Store, run_spec: RunSpec, outcome: Outcome, *, fp: dict | None = None,
             frame: Callable[[EpisodeKey], str] = lambda k: f"frame-{k.task_id}-{k.trial}",
             video: Callable[[EpisodeKey], str | None] = lambda k: None, name: str | None = None,
-            error: Callable[[EpisodeKey], str | None] = lambda k: None) -> str:
-    """Store a finished run of ``run_spec`` whose episode ``key`` succeeds when ``outcome(key)``."""
+            error: Callable[[EpisodeKey], str | None] = lambda k: None, stop_after: int | None = None) -> str:
+    """Store a finished run of ``run_spec`` whose episode ``key`` succeeds when ``outcome(key)``; with
+    ``stop_after``, a run interrupted after that many episodes (no end time)."""
     run = name or f"{run_spec.run_prefix}-{next(_names)}"
     store.create_run(run, run_spec.to_dict(), run_spec.spec_hash, run_spec.policy_hash, run_spec.protocol_hash,
                      fp or FINGERPRINT)
-    for key in run_spec.episode_keys():
+    for key in run_spec.episode_keys()[:stop_after]:
         ok = outcome(key)
         store.add_episode(run, EpisodeRecord(key, ok, 5 if ok else run_spec.max_steps, 0.1, error(key), key.seed(),
                                              np.zeros((2, 7)), frame(key), video(key)))
-    store.mark_ended(run)
+    if stop_after is None:
+        store.mark_ended(run)
     return run
 
 

@@ -98,6 +98,32 @@ class PairedResult:
         }
 
 
+def protocol_departures(spec_dict: dict[str, Any], spec: Any) -> list[str]:
+    """How a stored run departs from the full protocol its published rates were measured on: fewer tasks or
+    trials than its suite has, a lower step limit than the protocol's; empty for a full-protocol run."""
+    suite = spec_dict.get("suite_file", {})
+    out = []
+    n_tasks, trials = suite.get("n_tasks"), suite.get("trials")
+    if n_tasks and len(spec.tasks) < n_tasks:
+        out.append(f"{len(spec.tasks)} of {n_tasks} tasks")
+    if trials and spec.trials < trials:
+        out.append(f"{spec.trials} of {trials} trials")
+    full_steps = spec.protocol.max_steps or _suite_steps(spec.suite_name)
+    if full_steps and spec.max_steps < full_steps:
+        out.append(f"{spec.max_steps} of {full_steps} steps")
+    return out
+
+
+def _suite_steps(name: str) -> int | None:
+    from libero_ivra.presets import load_suite
+
+    try:
+        return load_suite(name).max_steps
+    except UserError:  # a suite file that is not there any more: its step limit is unknown
+        return None
+
+
+
 @dataclass(frozen=True)
 class RunInfo:
     """What a report shows about one run: its configuration, hashes and fingerprint."""
@@ -120,11 +146,14 @@ class RunInfo:
     episodes: int
     errors: int
     settings: str  # layouts and simulator, e.g. "layouts reference (openvla loop), simulator robosuite-1.4.1"
+    asked: int = 0  # episodes the run's spec asks for (tasks x trials)
+    departures: tuple[str, ...] = ()  # how the run departs from the full protocol (see ``protocol_departures``)
 
     @classmethod
     def of(cls, row: RunRow, episodes: list[EpisodeRow]) -> "RunInfo":
         spec = row.stored_spec
         return cls(
+            asked=len(spec.tasks) * spec.trials, departures=tuple(protocol_departures(row.spec, spec)),
             run=row.run, suite_name=spec.suite_name, benchmark=spec.benchmark, model=spec.model, kind=spec.kind,
             checkpoint=spec.checkpoint, ivra=spec.ivra, numerics=spec.numerics, max_steps=spec.max_steps,
             spec_hash=row.spec_hash,
@@ -136,6 +165,16 @@ class RunInfo:
     @property
     def ivra_enabled(self) -> bool:
         return self.ivra.enabled
+
+    @property
+    def finished(self) -> bool:
+        """Whether the run stored its last episode (an interrupted run has no end time)."""
+        return self.ended_at is not None
+
+    @property
+    def status(self) -> str:
+        """``finished``, or e.g. ``unfinished: 45 of 500 episodes``."""
+        return "finished" if self.finished else f"unfinished: {self.episodes} of {self.asked} episodes"
 
     @property
     def policy_text(self) -> str:
@@ -154,6 +193,8 @@ class RunInfo:
             "protocol_hash": self.protocol_hash, "fingerprint": self.fingerprint, "started_at": self.started_at,
             "ended_at": self.ended_at, "episodes": self.episodes, "errors": self.errors,
             "published_success": self.published, "settings": self.settings,
+            "finished": self.finished, "episodes_asked": self.asked, "full_protocol": not self.departures,
+            "departures": list(self.departures),
         }
 
 
@@ -187,6 +228,15 @@ class PairComparison:
     def detectable(self) -> float | None:
         """The smallest paired difference the pooled sample detects (see ``DETECTABLE``)."""
         return table_detectable(self.pooled.table, self.alpha)
+
+    def notes(self) -> list[str]:
+        """Unfinished runs and departures from the full protocol (what published rates were measured on)."""
+        lines = [f"run {r.run} is {r.status}" for r in (self.a, self.b) if not r.finished]
+        departed = self.a.departures or self.b.departures
+        if departed:
+            lines.append(f"{self.suite_name}: not the full protocol ({', '.join(departed)}); published rates, "
+                         "measured on the full protocol, are not comparable")
+        return lines
 
     def warnings(self, label_a: str, label_b: str) -> list[str]:
         return drift_warnings(f"{label_b} ({self.b.run})", f"{label_a} ({self.a.run})", self.fingerprint_changes,
@@ -222,6 +272,9 @@ class Comparison:
     def warnings(self) -> list[str]:
         return [w for p in self.pairs for w in p.warnings(self.label_a, self.label_b)]
 
+    def notes(self) -> list[str]:
+        return [n for p in self.pairs for n in p.notes()]
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "label_a": self.label_a, "label_b": self.label_b,
@@ -230,6 +283,7 @@ class Comparison:
             "alpha": self.alpha, "overall": self.overall.to_dict(),
             "overall_detectable_difference": self.overall_detectable, "suites": [p.to_dict() for p in self.pairs],
             "runs": {r.run: r.to_dict() for p in self.pairs for r in (p.a, p.b)},
+            "notes": self.notes(),
         }
 
 

@@ -33,8 +33,16 @@ def pvalue(p: float) -> str:
     return "1" if p >= 0.99995 else f"{p:.4f}" if p >= 1e-4 else f"{p:.1e}"
 
 
-def published(x: float | None) -> str:
-    return "-" if x is None else f"{x:.1f}%"
+def published(x: float | None, comparable: bool = True) -> str:
+    """A published rate; in parentheses, marked, next to a run that departs from the full protocol."""
+    if x is None:
+        return "-"
+    return f"{x:.1f}%" if comparable else f"({x:.1f}%, full protocol)"
+
+
+def full_protocol(pair: PairComparison) -> bool:
+    """Whether both runs of a pair ran the full protocol that published rates were measured on."""
+    return not (pair.a.departures or pair.b.departures)
 
 
 def when(ts: float | None) -> str:
@@ -86,8 +94,10 @@ def run_rows(info: RunInfo) -> list[tuple[str, str]]:
     rows = [("run", info.run), ("policy", info.policy_text), ("checkpoint", info.checkpoint or "-"),
             ("numerics", info.numerics or "-"),
             ("suite", f"{info.suite_name} ({info.benchmark})"), ("max steps", str(info.max_steps)),
-            ("episodes", f"{info.episodes} ({info.errors} with errors)"),
-            ("started", when(info.started_at)), ("ended", when(info.ended_at)),
+            ("episodes", f"{info.episodes} of {info.asked} ({info.errors} with errors)"),
+            ("protocol", "full" if not info.departures else "not full: " + ", ".join(info.departures)),
+            ("started", when(info.started_at)),
+            ("ended", when(info.ended_at) if info.finished else f"- ({info.status})"),
             ("spec hash", info.spec_hash[:16]), ("policy hash", info.policy_hash[:16]),
             ("protocol hash", info.protocol_hash[:16]), ("scene and simulator", info.settings)]
     return rows + [(name, fingerprint_value(info.fingerprint, path)) for name, path in FINGERPRINT_ROWS]

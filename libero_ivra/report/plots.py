@@ -17,6 +17,7 @@ from libero_ivra.report.history import Series  # noqa: E402
 from libero_ivra.report.published import PUBLISHED_NOTE  # noqa: E402
 
 COLOR_A, COLOR_B = "#7f8c9a", "#d9622b"
+PUBLISHED_GREY = "#9a9a9a"  # published diamonds beside runs that depart from the full protocol
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,7 @@ class SuccessGroup:
     ci_b: tuple[float, float]
     published_a: float | None = None
     published_b: float | None = None
+    published_comparable: bool = True  # False: the runs depart from the full protocol (grey diamonds)
 
 
 def _data_uri(fig: plt.Figure) -> str:
@@ -47,7 +49,7 @@ def success_plot(groups: list[SuccessGroup], label_a: str, label_b: str, title: 
     """Grouped bars of A and B success per group with Wilson 95% whiskers; published values as markers."""
     fig, ax = plt.subplots(figsize=(max(4.5, 1.5 * len(groups) + 2), 3.6))
     width = 0.36
-    published_shown = False
+    shown: set[str] = set()  # legend entries already drawn
     for i, g in enumerate(groups):
         lo, hi = _whiskers(g.rate_a, g.ci_a)
         ax.bar(i - width / 2, 100 * g.rate_a, width, color=COLOR_A, yerr=[lo, hi], capsize=4,
@@ -57,9 +59,11 @@ def success_plot(groups: list[SuccessGroup], label_a: str, label_b: str, title: 
                label=label_b if i == 0 else None)
         for x, pub in ((i - width / 2, g.published_a), (i + width / 2, g.published_b)):
             if pub is not None:
-                ax.plot(x, pub, marker="D", color="black", markerfacecolor="white", linestyle="none",
-                        label=None if published_shown else PUBLISHED_NOTE)
-                published_shown = True
+                grey = not g.published_comparable
+                note = f"{PUBLISHED_NOTE} (full protocol; not comparable here)" if grey else PUBLISHED_NOTE
+                ax.plot(x, pub, marker="D", color=PUBLISHED_GREY if grey else "black", markerfacecolor="white",
+                        linestyle="none", alpha=0.6 if grey else 1.0, label=None if note in shown else note)
+                shown.add(note)
     ax.set_xticks(range(len(groups)), [g.name for g in groups])
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")

@@ -95,9 +95,9 @@ def _pair_section(pair: PairComparison, label_a: str, label_b: str, link: VideoL
 
 def _comparison(c: Comparison, link: VideoLink) -> dict[str, Any]:
     groups = [SuccessGroup(p.suite_name, p.pooled.rate_a or 0.0, p.pooled.ci_a, p.pooled.rate_b or 0.0, p.pooled.ci_b,
-                           p.a.published, p.b.published) for p in c.pairs]
-    rows = [Row([p.suite_name, *fmt.summary_cells(p.pooled, p.detectable), fmt.published(p.a.published),
-                 fmt.published(p.b.published)]) for p in c.pairs]
+                           p.a.published, p.b.published, fmt.full_protocol(p)) for p in c.pairs]
+    rows = [Row([p.suite_name, *fmt.summary_cells(p.pooled, p.detectable), fmt.published(p.a.published, fmt.full_protocol(p)),
+                 fmt.published(p.b.published, fmt.full_protocol(p))]) for p in c.pairs]
     if len(c.pairs) > 1:
         o = c.overall
         groups.append(SuccessGroup("all suites", o.rate_a or 0.0, o.ci_a, o.rate_b or 0.0, o.ci_b))
@@ -113,7 +113,7 @@ def _comparison(c: Comparison, link: VideoLink) -> dict[str, Any]:
 
 def comparison_html(c: Comparison, link: VideoLink) -> str:
     return _render("comparison.html", f"Paired comparison: {c.label_a} vs {c.label_b}", warnings=c.warnings(),
-                   comparison=_comparison(c, link))
+                   notes=c.notes(), comparison=_comparison(c, link))
 
 
 def nightly_html(r: NightlyReport, link: VideoLink) -> str:

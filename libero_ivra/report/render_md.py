@@ -27,6 +27,10 @@ def _warnings(lines: list[str]) -> list[str]:
     return [f"> **WARNING** {w}" for w in lines] + ([""] if lines else [])
 
 
+def _notes(lines: list[str]) -> list[str]:
+    return [f"> **NOTE** {n}" for n in lines] + ([""] if lines else [])
+
+
 def _method(label_a: str, label_b: str, alpha: float) -> list[str]:
     return [
         f"A = {label_a}, B = {label_b}, paired on identical episode keys (same initial state and seed).",
@@ -38,8 +42,8 @@ def _method(label_a: str, label_b: str, alpha: float) -> list[str]:
 
 
 def _summary(comparison: Comparison) -> list[str]:
-    rows = [[p.suite_name, *fmt.summary_cells(p.pooled, p.detectable), fmt.published(p.a.published),
-             fmt.published(p.b.published)] for p in comparison.pairs]
+    rows = [[p.suite_name, *fmt.summary_cells(p.pooled, p.detectable), fmt.published(p.a.published, fmt.full_protocol(p)),
+             fmt.published(p.b.published, fmt.full_protocol(p))] for p in comparison.pairs]
     if len(comparison.pairs) > 1:
         rows.append(["all suites", *fmt.summary_cells(comparison.overall, comparison.overall_detectable), "", ""])
     headers = ["suite", *fmt.SUMMARY_HEADERS, f"A {PUBLISHED_NOTE}", f"B {PUBLISHED_NOTE}"]
@@ -71,7 +75,7 @@ def comparison_body(c: Comparison, heading: str = "##") -> list[str]:
 
 
 def comparison_markdown(c: Comparison) -> str:
-    out = [f"# Paired comparison: {c.label_a} vs {c.label_b}", ""] + _warnings(c.warnings()) + comparison_body(c)
+    out = [f"# Paired comparison: {c.label_a} vs {c.label_b}", ""] + _warnings(c.warnings()) + _notes(c.notes()) + comparison_body(c)
     return "\n".join(out)
 
 

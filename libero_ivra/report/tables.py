@@ -9,6 +9,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from libero_ivra.report.compare import protocol_departures
 from libero_ivra.spec import RunSpec
 from libero_ivra.stats import wilson_interval
 from libero_ivra.store import EpisodeRow, Store
@@ -36,8 +37,15 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
         by_suite[r.suite].append(r)
         by_task[(r.suite, r.task_id)].append(r)
     meta = store.get_run(run)
+    spec = meta.stored_spec
+    asked = len(spec.tasks) * spec.trials
     return {
         "run": run,
+        # An interrupted run has no end time: it is marked in every table and in the JSON.
+        "finished": meta.ended_at is not None,
+        "episodes_stored": len(rows),
+        "episodes_asked": asked,
+        "departures": protocol_departures(meta.spec, spec),
         "label": meta.stored_spec.label,
         "policy": meta.stored_spec.policy_text,
         "numerics": meta.stored_spec.numerics,
@@ -47,6 +55,9 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
         "settings_text": meta.stored_spec.protocol.settings_text,
         "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
         "tasks": [{"suite": s, "task_id": t, **_summarise(rs)} for (s, t), rs in sorted(by_task.items())],
+        "episodes": [{"suite": r.suite, "task_id": r.task_id, "trial": r.trial, "success": r.success, "steps": r.steps,
+                      "wall_s": r.wall_s, "error": r.error, "seed": r.seed, "video": r.video_path}
+                     for r in sorted(rows, key=lambda r: r.key)],
     }
 
 
@@ -61,7 +72,12 @@ def _pct(x: float | None) -> str:
 def _task_table(summary: dict[str, Any]) -> Table:
     numerics = f", {summary['numerics']} numerics" if summary["numerics"] else ""
     title = f"{summary['run']}  ({summary['policy']}{numerics})"
-    table = Table(title=title, caption=summary["settings_text"])
+    if not summary["finished"]:
+        title += f"  UNFINISHED: {summary['episodes_stored']} of {summary['episodes_asked']} episodes"
+    caption = summary["settings_text"]
+    if summary["departures"]:
+        caption += f"; not the full protocol: {', '.join(summary['departures'])}"
+    table = Table(title=title, caption=caption)
     for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
                          ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
         table.add_column(col, justify=justify)

@@ -25,6 +25,8 @@ def _warn(console: Console, lines: list[str]) -> None:
 
 def print_comparison(console: Console, c: Comparison, html: Path) -> None:
     _warn(console, c.warnings())
+    for n in c.notes():
+        console.print(Text.assemble(("NOTE ", "bold"), n))
     table = Table(title=f"A = {c.label_a}   B = {c.label_b}")
     for h in ["suite", *fmt.SUMMARY_HEADERS]:
         table.add_column(h, justify="left" if h == "suite" else "right")
