@@ -25,11 +25,19 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="LIBERO bench
 LOG_WIDTH = 10_000
 
 
+class _OutputConsole(Console):
+    def on_broken_pipe(self) -> None:
+        """``libero-ivra suites | head``: the reader closed the pipe, having what it wanted; exit 0 quietly
+        (rich would exit 1)."""
+        _quiet_stdout()
+        raise SystemExit(0)
+
+
 def _output_console() -> Console:
     """The console of command output. A terminal keeps its width; anything else (a log, ``| tee``, cron
     mail) gets lines as long as their content, so tables keep every column (rich would lay them out
     at 80 and elide) and long lines stay whole."""
-    out = Console()
+    out = _OutputConsole()
     if not out.is_terminal:
         out.width = LOG_WIDTH
     return out
@@ -339,11 +347,14 @@ class _Executor:
 
     def _run(self, spec, out: Path) -> str:
         from libero_ivra.run.progress import RunProgress
-        from libero_ivra.run.runner import execute
+        from libero_ivra.run.runner import execute, video_folder
 
         with RunProgress(console, log_dir=out / "logs") as progress:
             name, _ = execute(spec, out, self._options, fresh=self._fresh, wait=self._wait, on_wait=_note,
                               on_start=progress.start, on_episode=progress.advance)
+        if self._options.video and (out / video_folder(name)).is_dir():
+            console.print(f"videos: {out / video_folder(name)}/ (the first {self._options.video} trial(s) of each "
+                          "task)", highlight=False, markup=False, soft_wrap=True)
         return name
 
     def _remember(self, out: Path, runs: tuple[str, ...]) -> None:
@@ -782,6 +793,16 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(130)
     except Exit as e:
         sys.exit(e.exit_code)
+    except BrokenPipeError:  # `libero-ivra suites | head`: the reader has what it wanted
+        _quiet_stdout()
+        sys.exit(0)
+    except SystemExit as e:
+        # click ends a command whose output pipe closed (EPIPE) with status 1, once it has wrapped stdout so that
+        # nothing more is written; the reader closing the pipe early is no failure.
+        if e.code == 1 and type(sys.stdout).__name__.endswith("PacifyFlushWrapper"):
+            _quiet_stdout()
+            sys.exit(0)
+        raise
     except TyperException as e:  # usage errors raised by typer's command-line parser
         if type(e).__name__ == "NoArgsIsHelpError":
             e.show()
@@ -790,6 +811,16 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that flushing it at exit raises no second broken pipe."""
+    import os
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # no file descriptor (a captured stream): nothing left to flush
+        pass
 
 
 def _fail(message: str, code: int = 2) -> None:

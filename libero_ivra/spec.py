@@ -217,6 +217,9 @@ def resolve_checkpoint(value: str | None) -> str | None:
     return value
 
 
+_WARNED_FLOW_SOURCES: set[str] = set()
+
+
 def resolve_flow_embedding_source(value: str) -> str:
     """The located base table (its stable identity), or the checkpoint stand-in with a warning.
 
@@ -232,7 +235,9 @@ def resolve_flow_embedding_source(value: str) -> str:
     try:
         return locate_weights(value).identity
     except Unavailable as e:
-        log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
+        if value not in _WARNED_FLOW_SOURCES:  # once per source: a command builds a spec per run
+            _WARNED_FLOW_SOURCES.add(value)
+            log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
         return FLOW_EMBEDDING_STAND_IN
     except (OSError, ValueError) as e:  # a name too long for a path, or no valid hub id (huggingface_hub's check)
         reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e).splitlines()[0]

@@ -59,7 +59,7 @@ def print_sweep(console: Console, s: Sweep, html: Path) -> None:
         best = suite.best
         table = Table(title=f"{suite.suite_name}: IVRA minus baseline {suite.baseline.run} "
                             f"(detectable {fmt.detectable(suite.detectable)} pts)")
-        for h in ("layers", "setting", "episodes", "delta (pts)", "delta 95% CI", "McNemar p", "Holm p", ""):
+        for h in ("layers", "setting", "episodes", "delta (pts)", "delta 95% CI", "McNemar p", "Holm p", "best"):
             table.add_column(h, justify="left" if h in ("layers", "setting") else "right")
         for c in suite.cells:
             r = c.pair.pooled
