@@ -91,6 +91,25 @@ def _parse_names(value: str | None, what: str) -> tuple[str, ...] | None:
     return tuple(entries)
 
 
+def _whole_run_names(store_file: Path, names: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Run names as stored: a name is taken as it is, a unique prefix of one stored run as that run's name."""
+    from libero_ivra.store import Store
+
+    with Store.open(store_file) as store:
+        stored = store.run_names()
+    whole = []
+    for name in names:
+        matches = [r for r in stored if r.startswith(name)]
+        if name in stored or not matches:
+            whole.append(name)  # an unknown name is the store's to refuse, listing the runs
+        elif len(matches) == 1:
+            whole.append(matches[0])
+        else:
+            raise UserError(f"{name!r} is the start of {len(matches)} run names ({', '.join(matches[:5])}"
+                            f"{', ...' if len(matches) > 5 else ''}): give more of it")
+    return tuple(whole)
+
+
 # Options shared by every command that runs episodes or builds an IVRA configuration: each is
 # declared once here, so their names, defaults and help texts cannot drift apart.
 Tasks = Annotated[Optional[str], typer.Option(help="Comma-separated task ids (default: all).")]
@@ -411,7 +430,8 @@ def compare(
     suite: Optional[str] = typer.Option(None, help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
     model: Optional[str] = typer.Option(None, help=f"Policy preset ({_listed(PRESETS)}) or TOML file, run "
                                                                  "with IVRA off (A) and on (B)."),
-    runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead."),
+    runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead "
+                                                                        "(a unique start of a name will do)."),
     tasks: Tasks = None,
     trials: Trials = None,
     max_steps: MaxSteps = None,
@@ -437,7 +457,7 @@ def compare(
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
     with _Executor(options, fresh=fresh, wait=wait) as execute:
         if runs:
-            pairs = [runs]
+            pairs = [_whole_run_names(out / STORE_NAME, runs)]
         else:
             specs = ab_specs(list(_parse_names(suite, "--suite")), model, tasks=_parse_ints(tasks, "--tasks"),
                              trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
@@ -531,6 +551,7 @@ def plan(
         from libero_ivra.report.compare import compare_runs
         from libero_ivra.store import Store, store_path
 
+        from_runs = _whole_run_names(store_path(out), from_runs)
         with Store.open(store_path(out)) as store:
             pair = compare_runs(store, *from_runs)
         pooled = pair.pooled.table
@@ -649,7 +670,7 @@ def baseline_list(
 
 @app.command()
 def show(
-    run_name: str = typer.Argument(..., metavar="RUN", help="Run name (see `libero-ivra results`)."),
+    run_name: str = typer.Argument(..., metavar="RUN", help="Run name, or a unique start of one (see `libero-ivra results`)."),
     task: int = typer.Option(..., help="Task id."),
     trial: int = typer.Option(..., help="Trial (initial-state index)."),
     out: Path = typer.Option(Path("runs"), help="Output folder holding results.sqlite."),
@@ -665,6 +686,7 @@ def show(
     from libero_ivra.store import STORE_NAME, Store
     from libero_ivra.video import inside
 
+    (run_name,) = _whole_run_names(out / STORE_NAME, [run_name])
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)
         stored = meta.stored_spec
