@@ -28,10 +28,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 
-# The HTML report test renders the page in headless Chromium (Debian's package).
+# The HTML report test renders the page in headless Chromium (Debian's package); apt-get needs root.
+# LIBERO_IVRA_SKIP_BROWSER=1 skips that test (and this install) on purpose; CI keeps it on.
 chromium:
-	@command -v chromium >/dev/null 2>&1 || { \
-		echo "installing Debian's chromium for the HTML report test"; \
+	@[ "$$LIBERO_IVRA_SKIP_BROWSER" = 1 ] || command -v chromium >/dev/null 2>&1 || { \
+		echo "installing Debian's chromium for the HTML report test (apt-get, needs root; LIBERO_IVRA_SKIP_BROWSER=1 skips it)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
 test: $(STAMP) chromium
@@ -55,15 +56,17 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_ivra.py
 	$(BIN)/python benchmarks/bench_runner.py
 
-# Plumbing demo: a tiny random OpenVLA checkpoint on one goal task, IVRA off and on.
+# Plumbing demo: a tiny random OpenVLA checkpoint on one goal task, IVRA off and on, and their comparison report.
 DEMO_CKPT := build/tiny-openvla
 demo: $(STAMP)
+	@echo "demo: a tiny random-weight OpenVLA, IVRA off and on, 2 episodes each; this takes minutes on a CPU"
 	$(BIN)/libero-ivra make-tiny openvla $(DEMO_CKPT)
-	$(BIN)/libero-ivra run --suite goal --model openvla --checkpoint $(DEMO_CKPT) --tasks 0 --trials 2 --max-steps 15 --out build/demo --no-ivra
-	$(BIN)/libero-ivra run --suite goal --model openvla --checkpoint $(DEMO_CKPT) --tasks 0 --trials 2 --max-steps 15 --out build/demo --ivra
+	$(BIN)/libero-ivra compare --suite goal --model openvla --checkpoint $(DEMO_CKPT) --tasks 0 --trials 2 --max-steps 10 --out build/demo
 
+# make nightly [CONFIG=nightly.toml] [STORE=folder]
+CONFIG ?= nightly.toml
 nightly: $(STAMP)
-	$(BIN)/libero-ivra nightly --config nightly.toml
+	$(BIN)/libero-ivra nightly --config $(CONFIG) $(if $(STORE),--store $(STORE))
 
 # Removes the environment and build outputs; results under runs/ are kept.
 clean:

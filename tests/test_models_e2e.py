@@ -24,8 +24,9 @@ def test_plumbing_policies_run_with_the_defaults(tmp_path, model):
         assert (ep.error, ep.steps) == (None, 3)
 
 
-# Chunking models run past their first chunk (FLOWER 10 actions, OpenVLA-OFT 8).
-@pytest.mark.parametrize("model, steps", [("openvla", 3), ("oft", 9), ("flower", 12)])
+# Chunking models run past their first chunk (FLOWER 10 actions, OpenVLA-OFT 8). OpenVLA takes this path in
+# test_new_user.py, as the README's first commands: make-tiny, then compare (IVRA off and on).
+@pytest.mark.parametrize("model, steps", [("oft", 9), ("flower", 12)])
 def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, steps):
     ckpt, out = tmp_path / "ckpt", tmp_path / "out"
     main(["make-tiny", model, str(ckpt)])

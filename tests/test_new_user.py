@@ -119,7 +119,7 @@ def test_progress_in_a_log_one_line_per_episode_a_summary_and_a_log_file(tmp_pat
     monkeypatch.setenv("LIBERO_IVRA_SUMMARY_S", "0")  # a summary after every episode (default: every 5 minutes)
     out = tmp_path / "out"
     text, _ = _ok(capsys, "run", "--suite", "goal", "--model", "zero", "--tasks", "0", "--trials", "2",
-                  "--max-steps", "2", "--out", str(out))
+                  "--max-steps", "2", "--out", str(out), "--video", "1")
     lines = text.splitlines()
     run = lines[0].split()[1].rstrip(":")
     episodes = [ln for ln in lines if ln.startswith(f"{run}: libero_goal task 0 trial ")]
@@ -128,6 +128,9 @@ def test_progress_in_a_log_one_line_per_episode_a_summary_and_a_log_file(tmp_pat
     assert f"{run}: 2/2 episodes, success 0/2 (0.0%), elapsed 0:00:" in text
     log = (out / "logs" / f"{run}.log").read_text()
     assert log.count(" libero_goal task 0 trial ") == 2 and f"run {run}: 2 episodes" in log
+    # --video says where the videos went
+    assert f"videos: {out / 'videos' / run}/ (the first 1 trial(s) of each task)" in text
+    assert len(list((out / "videos" / run).rglob("*.mp4"))) == 1
 
 
 def test_the_terminal_bar_keeps_its_times_at_80_columns():
@@ -162,3 +165,162 @@ def test_each_comparison_keeps_its_own_report_folder_listed_on_an_index_page(tmp
         assert (tmp_path / "reports" / f"{a}_vs_{b}" / "report.html").is_file()
     index = (tmp_path / "reports" / "index.html").read_text()
     assert all(f'href="{a}_vs_{b}/report.html"' in index and f"{a} vs {b}" in index for a, b in (first, second))
+
+
+def _readme_first_commands() -> list[list[str]]:
+    """The libero-ivra commands of the README's first code block (its first screen), as argument lists."""
+    import shlex
+
+    text = (ROOT / "README.md").read_text()
+    start = text.index("```bash\n")
+    assert text[:start].count("\n") < 10, "the first commands sit on the README's first screen"
+    block = text[start + len("```bash\n"):text.index("```", start + 8)].replace("\\\n", " ")
+    commands = []
+    for line in block.splitlines():
+        words = shlex.split(line, comments=True)
+        if words and words[0].endswith("libero-ivra"):
+            commands.append(words[1:])
+    return commands
+
+
+def test_the_readme_opens_with_a_no_weights_path_to_an_ab_report(tmp_path, capsys, monkeypatch):
+    """The README's first commands, run as written (one trial of one step instead of 2 x 10, for time)."""
+    monkeypatch.chdir(tmp_path)
+    commands = _readme_first_commands()
+    assert [c[0] for c in commands] == ["make-tiny", "compare"]
+    for args in commands:
+        _ok(capsys, *args, *(["--trials", "1", "--max-steps", "1"] if args[0] == "compare" else []))
+    out = Path(commands[1][commands[1].index("--out") + 1])
+    (report,) = (out / "reports").glob("*_vs_*/report.html")
+    assert "IVRA" in report.read_text() and report.parent.name in (out / "reports" / "index.html").read_text()
+    from libero_ivra.store import Store, store_path
+
+    with Store.open(store_path(out)) as store:  # the tiny OpenVLA ran with the defaults, IVRA off and on
+        off, on = sorted(store.runs(), key=lambda r: r.spec["policy"]["ivra"]["enabled"])
+        assert off.protocol_hash == on.protocol_hash and off.policy_hash != on.policy_hash
+        assert on.spec["policy"]["ivra"]["enabled"] and on.spec["policy"]["ivra"]["spans"] == "patches"
+        assert [(e.error, e.steps) for r in (off, on) for e in store.episodes(r.run)] == [(None, 1), (None, 1)]
+    demo = (ROOT / "Makefile").read_text().split("\ndemo:")[1].split("\n\n")[0]
+    assert "takes minutes on a CPU" in demo and "libero-ivra compare " in demo.splitlines()[-1]
+
+
+def test_unfinished_runs_and_protocol_departures_are_marked_everywhere(tmp_path, capsys):
+    from planted_stores import PLANTED_CHECKPOINT, add_run, open_store, report_dir, spec
+
+    store = open_store(tmp_path)
+    common = dict(model="openvla", checkpoint=PLANTED_CHECKPOINT)  # 2 of 10 tasks, 10 of 50 trials, 20 of 300 steps
+    a = add_run(store, spec(**common), lambda k: k.trial < 5)
+    b = add_run(store, spec(**common, ivra=True), lambda k: k.trial < 6, stop_after=5)  # interrupted: 5 of 20
+    store.close()
+    text = " ".join(_ok(capsys, "results", str(tmp_path))[0].split())  # titles and captions wrap at the table's width
+    assert text.count("UNFINISHED") == 1 and f"{b}" in text and "UNFINISHED: 5 of 20 episodes" in text
+    assert text.count("not the full protocol: 2 of 10 tasks, 10 of 50 trials, 20 of 300 steps") == 2
+    runs = {r["run"]: r for r in json.loads(_ok(capsys, "results", str(tmp_path), "--json")[0])}
+    assert (runs[a]["finished"], runs[b]["finished"]) == (True, False)
+    assert (runs[b]["episodes_stored"], runs[b]["episodes_asked"]) == (5, 20)
+    assert len(runs[a]["episodes"]) == 20 and runs[b]["episodes"][0] == {
+        "suite": "libero_goal", "task_id": 0, "trial": 0, "success": True, "steps": 5, "wall_s": 0.1, "error": None,
+        "seed": runs[b]["episodes"][0]["seed"], "video": None}
+
+    terminal, _ = _ok(capsys, "compare", "--runs", a, b, "--out", str(tmp_path))
+    assert f"NOTE run {b} is unfinished: 5 of 20 episodes" in terminal
+    folder = report_dir(tmp_path)
+    doc = json.loads((folder / "report.json").read_text())
+    assert doc["runs"][b]["finished"] is False and doc["runs"][a]["finished"] is True
+    assert doc["runs"][a]["departures"] == ["2 of 10 tasks", "10 of 50 trials", "20 of 300 steps"]
+    assert any("not the full protocol" in n and "published rates" in n for n in doc["notes"])
+    md = (folder / "report.md").read_text()
+    assert f"> **NOTE** run {b} is unfinished: 5 of 20 episodes" in md
+    assert "(79.2%, full protocol)" in md and "| 79.2% |" not in md  # the published rate, marked
+    html = (folder / "report.html").read_text()
+    assert "unfinished: 5 of 20 episodes" in html and "not full: 2 of 10 tasks" in html
+
+
+def test_published_diamonds_turn_grey_beside_a_departing_run(monkeypatch):
+    from matplotlib.axes import Axes
+
+    from libero_ivra.report.plots import PUBLISHED_GREY, SuccessGroup, success_plot
+
+    drawn = []
+    plot = Axes.plot
+    monkeypatch.setattr(Axes, "plot", lambda self, *a, **kw: drawn.append((kw.get("color"), kw.get("label"))) or plot(self, *a, **kw))
+    for comparable in (True, False):
+        success_plot([SuccessGroup("goal", 0.5, (0.3, 0.7), 0.6, (0.4, 0.8), 79.2, 81.2, comparable)], "A", "B", "t")
+    assert [c for c, _ in drawn] == ["black", "black", PUBLISHED_GREY, PUBLISHED_GREY]
+    assert drawn[2][1].endswith("(full protocol; not comparable here)") and drawn[3][1] is None
+
+
+def test_the_browser_test_names_what_is_missing_and_skips_only_when_asked(monkeypatch):
+    import shutil
+
+    import test_report_html
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    monkeypatch.setattr(test_report_html, "CHROMIUM", "/nonexistent/chromium")
+    monkeypatch.delenv("LIBERO_IVRA_SKIP_BROWSER", raising=False)
+    with pytest.raises(pytest.fail.Exception, match="no `chromium` on PATH and no /nonexistent/chromium.*as root"):
+        test_report_html._chromium()
+    monkeypatch.setenv("LIBERO_IVRA_SKIP_BROWSER", "0")  # only 1 skips
+    with pytest.raises(pytest.fail.Exception, match="LIBERO_IVRA_SKIP_BROWSER=1 to skip this test on purpose"):
+        test_report_html._chromium()
+    monkeypatch.setenv("LIBERO_IVRA_SKIP_BROWSER", "1")
+    with pytest.raises(pytest.skip.Exception, match="LIBERO_IVRA_SKIP_BROWSER=1"):
+        test_report_html._chromium()
+
+
+def test_small_things(tmp_path, capsys, monkeypatch, caplog):
+    import subprocess
+    import sys
+
+    from planted_stores import PLANTED_CHECKPOINT
+
+    from libero_ivra import spec as spec_module
+
+    # `libero-ivra suites | head -1` exits 0, quietly
+    proc = subprocess.Popen([sys.executable, "-m", "libero_ivra.cli", "suites"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, cwd=ROOT, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    proc.stdout.readline()
+    proc.stdout.close()
+    assert proc.wait(timeout=120) == 0
+    assert "Traceback" not in proc.stderr.read().decode()
+
+    # the <Flow> fallback warning once per command (A and B specs both fall back; the hub is offline in the tests)
+    import torch
+
+    monkeypatch.setattr(spec_module, "_WARNED_FLOW_SOURCES", set())
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    code, _, err = _cli(capsys, "compare", *SMALL, "--model", "flower", "--checkpoint", PLANTED_CHECKPOINT,
+                        "--device", "cuda", "--out", str(tmp_path))
+    assert code == 2 and "CUDA is not available" in err
+    assert [r.getMessage() for r in caplog.records].count(next(
+        r.getMessage() for r in caplog.records if r.getMessage().startswith("<Flow> embedding:"))) == 1
+
+
+def test_the_sweep_table_names_every_column(tmp_path):
+    from planted_stores import add_sweep, open_store
+    from rich.console import Console
+
+    from libero_ivra.report.sweep import sweep
+    from libero_ivra.report.terminal import print_sweep
+
+    store = open_store(tmp_path)
+    base, runs = add_sweep(store, [(dict(ivra_lambda=0.3), lambda k: k.trial < 6)], lambda k: k.trial < 5)
+    console = Console(record=True, width=200)
+    print_sweep(console, sweep(store, [(base, runs)]), tmp_path / "sweep" / "report.html")
+    header = next(line for line in console.export_text().splitlines() if "layers" in line and "Holm p" in line)
+    assert header.rstrip(" ┃|").endswith("best"), header
+
+
+def test_a_unique_start_of_a_run_name_will_do(tmp_path, capsys):
+    from planted_stores import add_run, open_store, spec
+
+    store = open_store(tmp_path)
+    a = add_run(store, spec(), lambda k: k.trial < 5, name="goal-random-aaaa")
+    b = add_run(store, spec(ivra=True), lambda k: k.trial < 7, name="goal-random-ivra-bbbb")
+    store.close()
+    _ok(capsys, "compare", "--runs", "goal-random-a", "goal-random-i", "--out", str(tmp_path))
+    assert (tmp_path / "reports" / f"{a}_vs_{b}" / "report.json").is_file()
+    text, _ = _ok(capsys, "show", "goal-random-i", "--task", "0", "--trial", "6", "--out", str(tmp_path))
+    assert f"run: {b}" in text and "outcome: success" in text
+    code, _, err = _cli(capsys, "show", "goal-random", "--task", "0", "--trial", "0", "--out", str(tmp_path))
+    assert code == 2 and f"'goal-random' is the start of 2 run names ({a}, {b}): give more of it" in err

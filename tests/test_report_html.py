@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -19,13 +20,19 @@ from libero_ivra.report.writer import write_comparison, write_sweep
 from libero_ivra.store import STORE_NAME
 
 CHROMIUM = "/usr/bin/chromium"
+#: Set to 1 to skip the browser tests on purpose (a machine without root for apt); CI keeps them on.
+SKIP_BROWSER = "LIBERO_IVRA_SKIP_BROWSER"
 
 
 def _chromium() -> str:
     path = shutil.which("chromium") or (CHROMIUM if Path(CHROMIUM).exists() else None)
     if path is None:
-        pytest.fail("Debian's chromium is required for the HTML report test and was not found "
-                    "(install it with `apt-get install -y chromium`; `make test` does this when missing)")
+        missing = f"no `chromium` on PATH and no {CHROMIUM}"
+        if os.environ.get(SKIP_BROWSER) == "1":
+            pytest.skip(f"{SKIP_BROWSER}=1: the HTML pages are not rendered in a browser ({missing})")
+        pytest.fail(f"the HTML report test renders the pages in Debian's chromium: {missing}. Install it with "
+                    "`apt-get install -y chromium` (as root; `make test` does this when it is missing), or set "
+                    f"{SKIP_BROWSER}=1 to skip this test on purpose")
     return path
 
 
