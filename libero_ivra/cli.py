@@ -801,10 +801,13 @@ def main(argv: list[str] | None = None) -> None:
     Ctrl-C and SIGTERM stop the command (typer would turn a KeyboardInterrupt into a silently
     dropped exit code): one line saying what is stored, exit status 130 or 143.
     """
+    from libero_ivra.spec import WARNED_FLOW_SOURCES
+
     command = typer.main.get_command(app)
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
+        with WARNED_FLOW_SOURCES.scope():  # a fallback warning once per command, not once per run
+            command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
     except Stopped as e:
         err_console.print(f"interrupted: {e.stored or 'nothing stored'}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(128 + e.signum)

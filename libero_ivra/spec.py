@@ -217,7 +217,30 @@ def resolve_checkpoint(value: str | None) -> str | None:
     return value
 
 
-_WARNED_FLOW_SOURCES: set[str] = set()
+class _Said:
+    """The ``<Flow>`` sources whose fallback a command has warned about (``cli.main`` scopes it to one
+    command; outside a command, as a library, every fallback warns)."""
+
+    def __init__(self) -> None:
+        self.said: set[str] = set()
+        self.active = False
+
+    def note(self, value: str) -> None:
+        if self.active:
+            self.said.add(value)
+
+    def scope(self) -> "_Said":
+        self.said, self.active = set(), True
+        return self
+
+    def __enter__(self) -> "_Said":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.said, self.active = set(), False
+
+
+WARNED_FLOW_SOURCES = _Said()
 
 
 def resolve_flow_embedding_source(value: str) -> str:
@@ -235,8 +258,8 @@ def resolve_flow_embedding_source(value: str) -> str:
     try:
         return locate_weights(value).identity
     except Unavailable as e:
-        if value not in _WARNED_FLOW_SOURCES:  # once per source: a command builds a spec per run
-            _WARNED_FLOW_SOURCES.add(value)
+        if value not in WARNED_FLOW_SOURCES.said:  # once per source and command: a command builds a spec per run
+            WARNED_FLOW_SOURCES.note(value)
             log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
         return FLOW_EMBEDDING_STAND_IN
     except (OSError, ValueError) as e:  # a name too long for a path, or no valid hub id (huggingface_hub's check)

@@ -81,9 +81,12 @@ def test_a_missing_checkpoint_is_the_first_and_only_line(tmp_path, command):
     (line,) = done.stderr.splitlines()  # no hub client retries, no <Flow> fallback before it
     assert line.startswith(f"error: checkpoint {checkpoint!r} is not in the Hugging Face cache")
     if hub == OFFLINE:
-        assert line.endswith("and HF_HUB_OFFLINE is set; download it once online or pass a local folder")
+        assert "and HF_HUB_OFFLINE is set; download it once online or pass a local folder" in line
     else:
         assert "and the Hugging Face hub (http://127.0.0.1:" in line and "cannot be reached" in line
+    kind = "openvla" if "openvla" in checkpoint else "flower"  # both ways out: a checkpoint, or a tiny one
+    assert line.endswith(f"(--checkpoint DIR); without weights: libero-ivra make-tiny {kind} tiny/{kind}, "
+                         f"then --checkpoint tiny/{kind}")
     assert not (tmp_path / "out").exists()  # nothing started, nothing written
 
 
@@ -112,9 +115,10 @@ def test_an_unreachable_hub_is_said_once_and_the_command_goes_on_offline(tmp_pat
     notice, *fallbacks = done.stderr.splitlines()
     assert notice.startswith("the Hugging Face hub (http://127.0.0.1:") and notice.endswith(GOING_OFFLINE)
     assert "Connection refused" in notice
-    # A and B each look up the <Flow> table: one request found the hub unreachable, the second made none.
+    # A and B each look up the <Flow> table: one request found the hub unreachable, the second made none;
+    # the fallback is said once.
     assert fallbacks == ["<Flow> embedding: microsoft/Florence-2-large is not in the Hugging Face cache; "
-                         "using the mean of the checkpoint's own embedding rows instead"] * 2
+                         "using the mean of the checkpoint's own embedding rows instead"]
     assert "goal" in done.stdout and "report:" in done.stdout
 
 

@@ -274,8 +274,6 @@ def test_small_things(tmp_path, capsys, monkeypatch, caplog):
 
     from planted_stores import PLANTED_CHECKPOINT
 
-    from libero_ivra import spec as spec_module
-
     # `libero-ivra suites | head -1` exits 0, quietly
     proc = subprocess.Popen([sys.executable, "-m", "libero_ivra.cli", "suites"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, cwd=ROOT, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
@@ -287,7 +285,6 @@ def test_small_things(tmp_path, capsys, monkeypatch, caplog):
     # the <Flow> fallback warning once per command (A and B specs both fall back; the hub is offline in the tests)
     import torch
 
-    monkeypatch.setattr(spec_module, "_WARNED_FLOW_SOURCES", set())
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     code, _, err = _cli(capsys, "compare", *SMALL, "--model", "flower", "--checkpoint", PLANTED_CHECKPOINT,
                         "--device", "cuda", "--out", str(tmp_path))

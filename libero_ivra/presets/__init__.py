@@ -327,7 +327,10 @@ def suite_for_benchmark(name: str) -> str:
     """The shipped suite whose benchmark is ``name`` (``libero_goal`` -> ``goal``), so that every command takes
     LIBERO's names as well as the short ones; anything else (a suite name, a file) is returned as it is."""
     files = _package_files("suites")
-    if name in files or name.endswith(".toml") or Path(name).is_file():
+    try:
+        if name in files or name.endswith(".toml") or Path(name).is_file():
+            return name
+    except OSError:  # e.g. a name longer than the file system allows: load_suite says so
         return name
     for suite in suite_names():
         if tomllib.loads(files[suite].read_text(encoding="utf-8")).get("benchmark") == name:
