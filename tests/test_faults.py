@@ -70,10 +70,11 @@ def test_interrupted_run_keeps_its_episodes_and_says_so(tmp_path, sig, to_group,
 def test_ctrl_c_between_the_runs_of_a_sweep_counts_what_they_stored(tmp_path):
     """SIGINT to the whole process group while the sweep's second run starts (its workers, its policy)."""
     store_path = tmp_path / STORE_NAME
-    args = ["sweep", "--suite", "goal", "--model", QUICK_RANDOM, "--tasks", "0", "--trials", "1", "--max-steps", "2",
+    args = ["sweep", "--suite", "goal", "--model", STAND_IN, "--tasks", "0", "--trials", "1", "--max-steps", "2",
             "--ivra-lambda", "0.5", "--out", str(tmp_path)]
+    tests = os.pathsep.join(p for p in (str(Path(__file__).parent), os.environ.get("PYTHONPATH")) if p)
     proc = subprocess.Popen(_subprocess_cli(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, env={**os.environ, "PYTHONPATH": tests})  # the stand-in's module
     deadline = time.monotonic() + 240
     while stored_episode_count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)

@@ -11,11 +11,12 @@ import pytest
 from libero_ivra.cli import main
 from libero_ivra.store import STORE_NAME, Store
 
-QUICK_RANDOM = Path(__file__).parent / "fixtures" / "quick-random.toml"  # 96 px, 2 settle steps
+#: 96 px, 2 settle steps, random actions; it accepts IVRA (the plumbing random policy refuses it)
+STAND_IN = Path(__file__).parent / "fixtures" / "stand-in.toml"
 
 
 def test_sweep_runs_a_paired_grid_and_resumes(tmp_path, capsys):
-    args = ["sweep", "--suite", "goal", "--model", str(QUICK_RANDOM), "--tasks", "0", "--trials", "2",
+    args = ["sweep", "--suite", "goal", "--model", str(STAND_IN), "--tasks", "0", "--trials", "2",
             "--max-steps", "3", "--ivra-lambda", "0.2,0.4", "--out", str(tmp_path)]
     main(args)
     assert "2 episodes x (2 cells + 1 baseline) = 6 episodes" in capsys.readouterr().out
