@@ -25,11 +25,19 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="LIBERO bench
 LOG_WIDTH = 10_000
 
 
+class _OutputConsole(Console):
+    def on_broken_pipe(self) -> None:
+        """``libero-ivra suites | head``: the reader closed the pipe, having what it wanted; exit 0 quietly
+        (rich would exit 1)."""
+        _quiet_stdout()
+        raise SystemExit(0)
+
+
 def _output_console() -> Console:
     """The console of command output. A terminal keeps its width; anything else (a log, ``| tee``, cron
     mail) gets lines as long as their content, so tables keep every column (rich would lay them out
     at 80 and elide) and long lines stay whole."""
-    out = Console()
+    out = _OutputConsole()
     if not out.is_terminal:
         out.width = LOG_WIDTH
     return out
@@ -81,6 +89,25 @@ def _parse_names(value: str | None, what: str) -> tuple[str, ...] | None:
     if repeated:
         raise UserError(f"{what} lists {repeated[0]!r} more than once")
     return tuple(entries)
+
+
+def _whole_run_names(store_file: Path, names: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Run names as stored: a name is taken as it is, a unique prefix of one stored run as that run's name."""
+    from libero_ivra.store import Store
+
+    with Store.open(store_file) as store:
+        stored = store.run_names()
+    whole = []
+    for name in names:
+        matches = [r for r in stored if r.startswith(name)]
+        if name in stored or not matches:
+            whole.append(name)  # an unknown name is the store's to refuse, listing the runs
+        elif len(matches) == 1:
+            whole.append(matches[0])
+        else:
+            raise UserError(f"{name!r} is the start of {len(matches)} run names ({', '.join(matches[:5])}"
+                            f"{', ...' if len(matches) > 5 else ''}): give more of it")
+    return tuple(whole)
 
 
 # Options shared by every command that runs episodes or builds an IVRA configuration: each is
@@ -181,11 +208,28 @@ EXECUTION = _OptionGroup.of(
     render_every_step=(RenderEveryStep, False), hard_reset=(HardReset, False))
 
 
+def _listed(names: tuple[str, ...] | list[str], last: str = ", ") -> str:
+    return ", ".join(names[:-1]) + last + names[-1] if len(names) > 1 else "".join(names)
+
+
+def _registry() -> tuple[list[str], tuple[str, ...]]:
+    """The shipped policy presets and the model kinds, read from the registry so help texts never go stale."""
+    from libero_ivra.policies import MODEL_KINDS
+    from libero_ivra.presets import policy_names
+
+    return policy_names(), MODEL_KINDS
+
+
+PRESETS, KINDS = _registry()
+
+
 @app.command()
 @_with(IVRA_OVERRIDES, EXECUTION)
 def run(
-    suite: str = typer.Option(..., help="Suite name (spatial, object, goal, long, 90, ...) or a suite TOML file."),
-    model: str = typer.Option(..., help="Policy preset (openvla, flower, zero, random) or a preset TOML file."),
+    suite: str = typer.Option(..., help="Suite name (spatial, object, goal, long, 90, ...; or LIBERO's, e.g. "
+                                        "libero_goal) or a suite TOML file."),
+    model: str = typer.Option(..., help=f"Policy preset ({_listed(PRESETS)}) or a preset TOML file "
+                                        "(its kind may name your own class: docs/policies.md)."),
     tasks: Tasks = None,
     trials: Trials = None,
     max_steps: MaxSteps = None,
@@ -265,7 +309,7 @@ def results(
 
 @app.command("make-tiny")
 def make_tiny(
-    model: str = typer.Argument(..., help="openvla or flower."),
+    model: str = typer.Argument(..., help=f"Model kind: {_listed(KINDS, ' or ')}."),
     out: Path = typer.Argument(..., help="Folder to write the checkpoint into."),
     seed: int = typer.Option(0, help="Seed of the random weights."),
 ) -> None:
@@ -322,11 +366,14 @@ class _Executor:
 
     def _run(self, spec, out: Path) -> str:
         from libero_ivra.run.progress import RunProgress
-        from libero_ivra.run.runner import execute
+        from libero_ivra.run.runner import execute, video_folder
 
-        with RunProgress(console) as progress:
+        with RunProgress(console, log_dir=out / "logs") as progress:
             name, _ = execute(spec, out, self._options, fresh=self._fresh, wait=self._wait, on_wait=_note,
                               on_start=progress.start, on_episode=progress.advance)
+        if self._options.video and (out / video_folder(name)).is_dir():
+            console.print(f"videos: {out / video_folder(name)}/ (the first {self._options.video} trial(s) of each "
+                          "task)", highlight=False, markup=False, soft_wrap=True)
         return name
 
     def _remember(self, out: Path, runs: tuple[str, ...]) -> None:
@@ -381,8 +428,10 @@ def _note(text: str) -> None:
 @_with(IVRA_OVERRIDES, EXECUTION)
 def compare(
     suite: Optional[str] = typer.Option(None, help="Suite name(s), comma-separated, e.g. goal or spatial,goal."),
-    model: Optional[str] = typer.Option(None, help="Policy preset run with IVRA off (A) and on (B)."),
-    runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead."),
+    model: Optional[str] = typer.Option(None, help=f"Policy preset ({_listed(PRESETS)}) or TOML file, run "
+                                                                 "with IVRA off (A) and on (B)."),
+    runs: Optional[tuple[str, str]] = typer.Option(None, "--runs", help="Compare two stored runs A B instead "
+                                                                        "(a unique start of a name will do)."),
     tasks: Tasks = None,
     trials: Trials = None,
     max_steps: MaxSteps = None,
@@ -390,7 +439,8 @@ def compare(
     numerics: Numerics = None,
     fresh: Fresh = False,
     wait: Wait = False,
-    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/report/."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
+                                                         "OUT/reports/A_vs_B/, listed in OUT/reports/index.html."),
     ivra_overrides: dict = None,
     options: Any = None,
 ) -> None:
@@ -398,7 +448,7 @@ def compare(
     from libero_ivra.campaigns.ab import ab_specs, run_ab
     from libero_ivra.report.compare import compare as compare_pairs
     from libero_ivra.report.terminal import print_comparison
-    from libero_ivra.report.writer import write_comparison
+    from libero_ivra.report.writer import REPORTS_DIR, comparison_folder, write_comparison, write_index
     from libero_ivra.store import STORE_NAME, Store
 
     if runs and (suite or model):
@@ -407,7 +457,7 @@ def compare(
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
     with _Executor(options, fresh=fresh, wait=wait) as execute:
         if runs:
-            pairs = [runs]
+            pairs = [_whole_run_names(out / STORE_NAME, runs)]
         else:
             specs = ab_specs(list(_parse_names(suite, "--suite")), model, tasks=_parse_ints(tasks, "--tasks"),
                              trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
@@ -416,7 +466,9 @@ def compare(
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:
             comparison = compare_pairs(store, pairs)
-        html = write_comparison(out / "report", store_path, comparison)
+        reports = out / REPORTS_DIR
+        html = write_comparison(reports / comparison_folder([tuple(p) for p in pairs]), store_path, comparison)
+        write_index(reports)
         print_comparison(console, comparison, html)
     execute.exit_on_errors()
 
@@ -505,6 +557,7 @@ def plan(
         from libero_ivra.report.compare import compare_runs
         from libero_ivra.store import Store, store_path
 
+        from_runs = _whole_run_names(store_path(out), from_runs)
         with Store.open(store_path(out)) as store:
             pair = compare_runs(store, *from_runs)
         pooled = pair.pooled.table
@@ -527,12 +580,24 @@ def plan(
 def report(
     folder: Path = typer.Argument(..., help="A report folder (holding report.json) or the folder above it."),
 ) -> None:
-    """Re-render a comparison, sweep or nightly report from the stored runs its report.json names."""
-    from libero_ivra.campaigns.reports import rerender
+    """Re-render a comparison, sweep or nightly report from the stored runs its report.json names.
 
-    target = folder / "report" if not (folder / "report.json").exists() and (folder / "report").is_dir() else folder
-    for path in rerender(target):
-        console.print(f"re-rendered {path}", highlight=False, markup=False, soft_wrap=True)
+    An output folder re-renders every comparison under OUT/reports/ (and the index page)."""
+    from libero_ivra.campaigns.reports import rerender
+    from libero_ivra.report.writer import REPORTS_DIR, write_index
+
+    reports = folder / REPORTS_DIR
+    if (folder / "report.json").exists():
+        targets = [folder]
+    elif reports.is_dir() and any((p / "report.json").is_file() for p in reports.iterdir()):
+        targets = sorted(p for p in reports.iterdir() if (p / "report.json").is_file())
+    else:  # an output folder of an older version (one comparison in OUT/report/), or a sweep's folder above it
+        targets = [folder / "report" if (folder / "report").is_dir() else folder]
+    for target in targets:
+        for path in rerender(target):
+            console.print(f"re-rendered {path}", highlight=False, markup=False, soft_wrap=True)
+    if targets[0].parent == reports:
+        console.print(f"re-rendered {write_index(reports)}", highlight=False, markup=False, soft_wrap=True)
 
 
 @app.command()
@@ -611,7 +676,7 @@ def baseline_list(
 
 @app.command()
 def show(
-    run_name: str = typer.Argument(..., metavar="RUN", help="Run name (see `libero-ivra results`)."),
+    run_name: str = typer.Argument(..., metavar="RUN", help="Run name, or a unique start of one (see `libero-ivra results`)."),
     task: int = typer.Option(..., help="Task id."),
     trial: int = typer.Option(..., help="Trial (initial-state index)."),
     out: Path = typer.Option(Path("runs"), help="Output folder holding results.sqlite."),
@@ -627,6 +692,7 @@ def show(
     from libero_ivra.store import STORE_NAME, Store
     from libero_ivra.video import inside
 
+    (run_name,) = _whole_run_names(out / STORE_NAME, [run_name])
     with Store.open(out / STORE_NAME) as store:
         meta = store.get_run(run_name)
         stored = meta.stored_spec
@@ -659,7 +725,7 @@ def show(
 @app.command()
 @_with(IVRA_OVERRIDES)
 def affinity(
-    model: str = typer.Option(..., help="openvla or flower (or a preset of either)."),
+    model: str = typer.Option(..., help=f"A preset of a model kind ({_listed(KINDS, ' or ')})."),
     suite: str = typer.Option(..., help="Suite name."),
     task: int = typer.Option(0, help="Task id."),
     trial: int = typer.Option(0, help="Trial (initial-state index)."),
@@ -741,11 +807,14 @@ def main(argv: list[str] | None = None) -> None:
     Ctrl-C and SIGTERM stop the command (typer would turn a KeyboardInterrupt into a silently
     dropped exit code): one line saying what is stored, exit status 130 or 143.
     """
+    from libero_ivra.spec import WARNED_FLOW_SOURCES
+
     command = typer.main.get_command(app)
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         _refuse_empty_out(sys.argv[1:] if argv is None else argv)
-        command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
+        with WARNED_FLOW_SOURCES.scope():  # a fallback warning once per command, not once per run
+            command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
     except Stopped as e:
         err_console.print(f"interrupted: {e.stored or 'nothing stored'}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(128 + e.signum)
@@ -756,6 +825,16 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(130)
     except Exit as e:
         sys.exit(e.exit_code)
+    except BrokenPipeError:  # `libero-ivra suites | head`: the reader has what it wanted
+        _quiet_stdout()
+        sys.exit(0)
+    except SystemExit as e:
+        # click ends a command whose output pipe closed (EPIPE) with status 1, once it has wrapped stdout so that
+        # nothing more is written; the reader closing the pipe early is no failure.
+        if e.code == 1 and type(sys.stdout).__name__.endswith("PacifyFlushWrapper"):
+            _quiet_stdout()
+            sys.exit(0)
+        raise
     except TyperException as e:  # usage errors raised by typer's command-line parser
         if type(e).__name__ == "NoArgsIsHelpError":
             e.show()
@@ -773,6 +852,16 @@ def _refuse_empty_out(argv: list[str]) -> None:
             return
         if (arg == "--out" and i + 1 < len(argv) and not argv[i + 1].strip()) or arg.strip() == "--out=":
             raise UserError("--out must name a folder (or a file where the command writes one), got ''")
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that flushing it at exit raises no second broken pipe."""
+    import os
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # no file descriptor (a captured stream): nothing left to flush
+        pass
 
 
 def _fail(message: str, code: int = 2) -> None:

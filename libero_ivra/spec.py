@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError, shorten
-from libero_ivra.policies import locate_checkpoint
+from libero_ivra.policies import MODEL_KINDS, locate_checkpoint, takes_ivra
 from libero_ivra.policies.hub import Unavailable, is_hub_id, locate_weights
-from libero_ivra.presets import MAX_STEPS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
+from libero_ivra.presets import MAX_STEPS, PLUMBING_KINDS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 log = logging.getLogger(__name__)
 
@@ -217,6 +217,32 @@ def resolve_checkpoint(value: str | None) -> str | None:
     return value
 
 
+class _Said:
+    """The ``<Flow>`` sources whose fallback a command has warned about (``cli.main`` scopes it to one
+    command; outside a command, as a library, every fallback warns)."""
+
+    def __init__(self) -> None:
+        self.said: set[str] = set()
+        self.active = False
+
+    def note(self, value: str) -> None:
+        if self.active:
+            self.said.add(value)
+
+    def scope(self) -> "_Said":
+        self.said, self.active = set(), True
+        return self
+
+    def __enter__(self) -> "_Said":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.said, self.active = set(), False
+
+
+WARNED_FLOW_SOURCES = _Said()
+
+
 def resolve_flow_embedding_source(value: str) -> str:
     """The located base table (its stable identity), or the checkpoint stand-in with a warning.
 
@@ -232,7 +258,9 @@ def resolve_flow_embedding_source(value: str) -> str:
     try:
         return locate_weights(value).identity
     except Unavailable as e:
-        log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
+        if value not in WARNED_FLOW_SOURCES.said:  # once per source and command: a command builds a spec per run
+            WARNED_FLOW_SOURCES.note(value)
+            log.warning("<Flow> embedding: %s; using the mean of the checkpoint's own embedding rows instead", e)
         return FLOW_EMBEDDING_STAND_IN
     except (OSError, ValueError) as e:  # a name too long for a path, or no valid hub id (huggingface_hub's check)
         reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e).splitlines()[0]
@@ -298,6 +326,8 @@ def build_spec(
         preset = preset.with_numerics(numerics)
     if ivra_source is not None and not ivra_source.strip():
         raise UserError("--ivra-source must name the affinity features (e.g. dino:-2), got ''")
+    given = {"--ivra-layer": ivra_layers, "--ivra-lambda": ivra_lambda, "--ivra-position": ivra_position,
+             "--ivra-source": ivra_source, "--ivra-clip": ivra_clip, "--ivra-spans": ivra_spans}
     overrides = {
         "enabled": ivra,
         "layers": ivra_layers,
@@ -311,8 +341,14 @@ def build_spec(
         ivra_cfg = replace(preset.ivra, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as e:
         raise UserError(str(e)) from None
+    dropped = [flag for flag, value in given.items() if value is not None]
+    if dropped and not ivra:
+        raise UserError(f"{dropped[0]} sets IVRA, which is off: add --ivra, or leave {dropped[0]} out")
+    if ivra and takes_ivra(preset.kind) is False:
+        raise UserError(f"the {preset.name} policy loads no model, so IVRA would change nothing: run it without "
+                        f"--ivra (IVRA applies to {', '.join(MODEL_KINDS)})")
     checkpoint = resolve_checkpoint(checkpoint)
-    plumbing = preset.kind in ("zero", "random")  # they load nothing, so their runs ignore it
+    plumbing = preset.kind in PLUMBING_KINDS  # they load nothing, so their runs ignore it
     return _with_sources_located(RunSpec(
         suite=suite_p,
         preset=preset,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import sqlite3
 from collections.abc import Callable
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from libero_ivra.presets import PLUMBING_KINDS
 from libero_ivra.store import STORE_NAME, EpisodeRecord, Store
 from libero_ivra.spec import EpisodeKey, RunSpec, build_spec
 
@@ -25,6 +27,8 @@ FINGERPRINT = {
 
 #: Any folder: a planted model run names a checkpoint, and a spec needs it there, but nothing loads it.
 PLANTED_CHECKPOINT = str(Path(__file__).parent)
+#: A random-action preset that accepts --ivra (stand_in_policy.py), for campaigns that pair IVRA off and on.
+STAND_IN = str(Path(__file__).parent / "fixtures" / "stand-in.toml")
 
 _names = itertools.count()
 
@@ -33,8 +37,13 @@ Outcome = Callable[[EpisodeKey], bool]
 
 def spec(suite: str = "goal", model: str = "random", ivra: bool = False, tasks: tuple[int, ...] = (0, 1),
          trials: int = 10, max_steps: int = 20, checkpoint: str | None = None) -> RunSpec:
-    return build_spec(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, ivra=ivra,
-                      checkpoint=checkpoint)
+    """A planted run's spec. Planted runs never run, so a plumbing policy may stand for a model here:
+    "random + IVRA" is the IVRA-off spec with IVRA set on (which ``build_spec`` refuses for a run)."""
+    common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint)
+    if ivra and model in PLUMBING_KINDS:
+        off = build_spec(**common)
+        return dataclasses.replace(off, ivra=dataclasses.replace(off.ivra, enabled=True))
+    return build_spec(**common, ivra=ivra)
 
 
 def fingerprint(**versions: str) -> dict:
@@ -46,16 +55,18 @@ def fingerprint(**versions: str) -> dict:
 def add_run(store: Store, run_spec: RunSpec, outcome: Outcome, *, fp: dict | None = None,
             frame: Callable[[EpisodeKey], str] = lambda k: f"frame-{k.task_id}-{k.trial}",
             video: Callable[[EpisodeKey], str | None] = lambda k: None, name: str | None = None,
-            error: Callable[[EpisodeKey], str | None] = lambda k: None) -> str:
-    """Store a finished run of ``run_spec`` whose episode ``key`` succeeds when ``outcome(key)``."""
+            error: Callable[[EpisodeKey], str | None] = lambda k: None, stop_after: int | None = None) -> str:
+    """Store a finished run of ``run_spec`` whose episode ``key`` succeeds when ``outcome(key)``; with
+    ``stop_after``, a run interrupted after that many episodes (no end time)."""
     run = name or f"{run_spec.run_prefix}-{next(_names)}"
     store.create_run(run, run_spec.to_dict(), run_spec.spec_hash, run_spec.policy_hash, run_spec.protocol_hash,
                      fp or FINGERPRINT)
-    for key in run_spec.episode_keys():
+    for key in run_spec.episode_keys()[:stop_after]:
         ok = outcome(key)
         store.add_episode(run, EpisodeRecord(key, ok, 5 if ok else run_spec.max_steps, 0.1, error(key), key.seed(),
                                              np.zeros((2, 7)), frame(key), video(key)))
-    store.mark_ended(run)
+    if stop_after is None:
+        store.mark_ended(run)
     return run
 
 
@@ -80,6 +91,12 @@ def add_sweep(store: Store, cells: list[tuple[dict, Outcome]], baseline: Outcome
     base = add_run(store, build_spec(**common, ivra=False), baseline)
     runs = [add_run(store, build_spec(**common, ivra=True, **ivra), outcome) for ivra, outcome in cells]
     return base, runs
+
+
+def report_dir(out: Path) -> Path:
+    """The one comparison report folder ``compare`` wrote under ``out`` (``OUT/reports/A_vs_B``)."""
+    (folder,) = [p for p in (out / "reports").iterdir() if p.is_dir()]
+    return folder
 
 
 def stored_episode_count(path: Path) -> int:

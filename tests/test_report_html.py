@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import pytest
 from PIL import Image, ImageStat
-from planted_stores import PLANTED_CHECKPOINT, add_run, add_sweep, fake_executor, open_store, spec
+from planted_stores import PLANTED_CHECKPOINT, STAND_IN, add_run, add_sweep, fake_executor, open_store, spec
 
 from libero_ivra.campaigns.baselines import accept, latest_runs
 from libero_ivra.campaigns.nightly import load_config, night, write_night
@@ -19,13 +20,19 @@ from libero_ivra.report.writer import write_comparison, write_sweep
 from libero_ivra.store import STORE_NAME
 
 CHROMIUM = "/usr/bin/chromium"
+#: Set to 1 to skip the browser tests on purpose (a machine without root for apt); CI keeps them on.
+SKIP_BROWSER = "LIBERO_IVRA_SKIP_BROWSER"
 
 
 def _chromium() -> str:
     path = shutil.which("chromium") or (CHROMIUM if Path(CHROMIUM).exists() else None)
     if path is None:
-        pytest.fail("Debian's chromium is required for the HTML report test and was not found "
-                    "(install it with `apt-get install -y chromium`; `make test` does this when missing)")
+        missing = f"no `chromium` on PATH and no {CHROMIUM}"
+        if os.environ.get(SKIP_BROWSER) == "1":
+            pytest.skip(f"{SKIP_BROWSER}=1: the HTML pages are not rendered in a browser ({missing})")
+        pytest.fail(f"the HTML report test renders the pages in Debian's chromium: {missing}. Install it with "
+                    "`apt-get install -y chromium` (as root; `make test` does this when it is missing), or set "
+                    f"{SKIP_BROWSER}=1 to skip this test on purpose")
     return path
 
 
@@ -97,7 +104,7 @@ def test_comparison_html_renders_with_plots(tmp_path):
 
 def test_nightly_and_history_html_render(tmp_path):
     path = tmp_path / "nightly.toml"
-    path.write_text('suites = ["goal"]\nmodels = ["random"]\ntasks = [0, 1]\ntrials = 10\nmax_steps = 20\n')
+    path.write_text(f'suites = ["goal"]\nmodels = ["{STAND_IN}"]\ntasks = [0, 1]\ntrials = 10\nmax_steps = 20\n')
     cfg = load_config(path, store=tmp_path / "store")
     night(cfg, fake_executor(lambda k: k.trial < 8))
     with open_store(cfg.store) as store:

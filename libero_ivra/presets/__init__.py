@@ -202,7 +202,7 @@ class PolicyPreset:
     """A model preset: protocol overrides, checkpoint per suite, IVRA defaults, model settings."""
 
     name: str
-    kind: str  # "zero", "random", "openvla", "flower"
+    kind: str  # a built-in kind ("openvla", "flower", "zero", ...) or a class by import path "module.path:ClassName"
     protocol: Protocol
     checkpoints: dict[str, str] = field(default_factory=dict)
     ivra: IVRAConfig = field(default_factory=IVRAConfig)
@@ -323,8 +323,24 @@ def _typed(d: dict[str, Any], key: str, kind: type, what: str, default: Any = No
 SUITE_KEYS = ("name", "benchmark", "n_tasks", "max_steps", "trials", "base")
 
 
+def suite_for_benchmark(name: str) -> str:
+    """The shipped suite whose benchmark is ``name`` (``libero_goal`` -> ``goal``), so that every command takes
+    LIBERO's names as well as the short ones; anything else (a suite name, a file) is returned as it is."""
+    files = _package_files("suites")
+    try:
+        if name in files or name.endswith(".toml") or Path(name).is_file():
+            return name
+    except OSError:  # e.g. a name longer than the file system allows: load_suite says so
+        return name
+    for suite in suite_names():
+        if tomllib.loads(files[suite].read_text(encoding="utf-8")).get("benchmark") == name:
+            return suite
+    return name
+
+
 def load_suite(name_or_path: str) -> Suite:
     """A suite protocol with its fields type-checked (the benchmark itself is checked by ``check_suite``)."""
+    name_or_path = suite_for_benchmark(name_or_path)
     name, d = _resolve(name_or_path, "suites", "suite")
     what = f"suite {shorten(name_or_path)!r}"
     _check_keys(d, SUITE_KEYS, what)
@@ -401,7 +417,9 @@ def load_policy_preset(name_or_path: str) -> PolicyPreset:
     if not all(isinstance(v, str) and v for v in checkpoints.values()):
         raise UserError(f"{what}: [checkpoints] maps benchmark names to checkpoint folders or hub ids")
     try:
-        kind = _typed(d, "kind", str, what, default=name)
+        from libero_ivra.policies import check_kind  # torch-free, like this module
+
+        kind = check_kind(_typed(d, "kind", str, what, default=name), what)
         model = dict(_typed(d, "model", dict, what, default={}))
         if kind not in PLUMBING_KINDS:
             # Stated in every model preset's settings (and so in the policy hash), default or not.

@@ -25,6 +25,8 @@ def _warn(console: Console, lines: list[str]) -> None:
 
 def print_comparison(console: Console, c: Comparison, html: Path) -> None:
     _warn(console, c.warnings())
+    for n in c.notes():
+        console.print(Text.assemble(("NOTE ", "bold"), n))
     table = Table(title=f"A = {c.label_a}   B = {c.label_b}")
     for h in ["suite", *fmt.SUMMARY_HEADERS]:
         table.add_column(h, justify="left" if h == "suite" else "right")
@@ -57,7 +59,7 @@ def print_sweep(console: Console, s: Sweep, html: Path) -> None:
         best = suite.best
         table = Table(title=f"{suite.suite_name}: IVRA minus baseline {suite.baseline.run} "
                             f"(detectable {fmt.detectable(suite.detectable)} pts)")
-        for h in ("layers", "setting", "episodes", "delta (pts)", "delta 95% CI", "McNemar p", "Holm p", ""):
+        for h in ("layers", "setting", "episodes", "delta (pts)", "delta 95% CI", "McNemar p", "Holm p", "best"):
             table.add_column(h, justify="left" if h in ("layers", "setting") else "right")
         for c in suite.cells:
             r = c.pair.pooled
