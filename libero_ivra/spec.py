@@ -318,6 +318,6 @@ def build_spec(
         ivra=ivra_cfg,
         tasks=tasks if tasks is not None else tuple(range(suite_p.n_tasks)),
         trials=trials if trials is not None else suite_p.trials,
-        max_steps=max_steps if max_steps is not None else (preset.protocol.max_steps or suite_p.max_steps),
+        max_steps=max_steps if max_steps is not None else preset.protocol.max_steps_for(suite_p),
         seed=seed,
     ))

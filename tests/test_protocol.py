@@ -120,7 +120,7 @@ def test_invalid_preset_is_a_user_error(tmp_path):
 
 @pytest.mark.parametrize("line, message", [('layouts = "every"', "layouts must be one of reference, first"),
                                            ('simulator = "robosuite-1.5.1"', "simulator must be one of"),
-                                           ('reference_loop = "lerobot"', "reference_loop must be one of")])
+                                           ('reference_loop = "octo"', "reference_loop must be one of")])
 def test_unknown_layout_or_simulator_is_a_user_error(tmp_path, line, message):
     bad = tmp_path / "bad.toml"
     bad.write_text('kind = "zero"\n[protocol]\nimage_size = 128\ncameras = ["agentview"]\nrotate_180 = false\n'

@@ -24,7 +24,7 @@ POSITIONS = ("P0", "P1", "P2", "P3", "P4", "output")
 #: robot ``robot0_eye_in_hand`` and ``robot0_robotview``); other views exist in some scenes only.
 CAMERAS = ("agentview", "galleryview", "robot0_eye_in_hand", "robot0_robotview")
 LAYOUTS = ("reference", "first")  # see libero_ivra/sim/layouts.py
-REFERENCE_LOOPS = ("openvla", "flower")
+REFERENCE_LOOPS = ("openvla", "flower", "lerobot")
 SIMULATORS = ("robosuite-1.4.1", "robosuite-1.4.0")  # see libero_ivra/sim/simulator.py
 #: How ``reference`` layouts are replayed (sim/resets.py): revision 2 counts LIBERO's scene loads,
 #: each of which adds one more set of property samplers that every later reset draws from; revision
@@ -151,6 +151,10 @@ class Protocol:
     state: tuple[str, ...] = ()
     #: The replay revision of ``reference`` layouts (``LAYOUT_REPLAY``; stored runs may hold an older one).
     layout_replay: int = LAYOUT_REPLAY
+    #: Step limits per benchmark (``(("libero_spatial", 280), ...)``) that replace the suite's, for
+    #: protocols whose limits differ from OpenVLA's per suite (LeRobot's LiberoEnv); a LIBERO-PRO
+    #: variant takes its base suite's. ``max_steps``, when set, wins over both.
+    suite_max_steps: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("layouts", self.layouts, LAYOUTS), ("reference_loop", self.reference_loop, REFERENCE_LOOPS),
@@ -174,6 +178,8 @@ class Protocol:
             **({"state": list(self.state)} if self.state else {}),
             # Reference layouts of another replay revision are other layouts: another protocol.
             **({"layout_replay": self.layout_replay} if self.layouts == "reference" else {}),
+            # Stated only when set, so protocols without it keep their hashes.
+            **({"suite_max_steps": {k: v for k, v in self.suite_max_steps}} if self.suite_max_steps else {}),
         }
 
     @classmethod
@@ -181,7 +187,14 @@ class Protocol:
         """The inverse of ``to_dict`` (a stored run's protocol; one stored before the layout and
         simulator settings existed ran as ``RECORDED_BEFORE_SETTINGS`` says)."""
         return cls(**{**RECORDED_BEFORE_SETTINGS, **d, "cameras": tuple(d["cameras"]), "wait_action": tuple(d["wait_action"]),
-                      "state": tuple(d.get("state", ()))})
+                      "state": tuple(d.get("state", ())),
+                      "suite_max_steps": tuple(sorted(d.get("suite_max_steps", {}).items()))})
+
+    def max_steps_for(self, suite: "Suite") -> int:
+        """The step limit of ``suite`` under this protocol: ``max_steps``, else the per-suite table, else the suite's."""
+        if self.max_steps:
+            return self.max_steps
+        return dict(self.suite_max_steps).get(suite.checkpoint_suite, suite.max_steps)
 
     @property
     def settings(self) -> dict[str, str]:
@@ -361,6 +374,10 @@ PRESET_KEYS = ("name", "kind", "protocol", "checkpoints", "ivra", "model")
 def _protocol(p: dict[str, Any], what: str) -> Protocol:
     """A preset's ``[protocol]`` table, every field type-checked (and its values by ``Protocol``)."""
     _check_keys(p, [f.name for f in fields(Protocol) if f.name != "layout_replay"], f"{what}: [protocol]")
+    suite_steps = _typed(p, "suite_max_steps", dict, what, default={})
+    for bench, steps in suite_steps.items():
+        if not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= MAX_STEPS:
+            raise UserError(f"{what}: suite_max_steps.{bench} must be an integer from 1 to {MAX_STEPS}, got {steps!r}")
     cameras = _typed(p, "cameras", list, what)
     if not cameras or any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
         raise UserError(f"{what}: cameras must be a non-empty list of {', '.join(CAMERAS)}, each at most once, "
@@ -387,6 +404,7 @@ def _protocol(p: dict[str, Any], what: str) -> Protocol:
             reference_loop=_typed(p, "reference_loop", str, what, default="openvla"),
             simulator=_typed(p, "simulator", str, what, default="robosuite-1.4.0"),
             state=tuple(state),
+            suite_max_steps=tuple(sorted(suite_steps.items())),
         )
     except ValueError as e:
         raise UserError(f"{what}: {e}") from None

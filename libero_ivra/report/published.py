@@ -5,7 +5,9 @@ OpenVLA, FLOWER and OpenVLA-OFT papers and the IVRA paper; a run on fewer tasks,
 is not comparable to them. OpenVLA-OFT: the per-suite checkpoints, paper Table I (arXiv
 2502.19645; average 97.1, moojink/openvla-oft LIBERO.md); the combined checkpoint's per-suite
 numbers were not read (its published average is 96.8), so ``oft_combined`` shows none. No IVRA
-result on OpenVLA-OFT is published.
+result on OpenVLA-OFT is published. SmolVLA: the SmolVLA paper's 0.45 B LIBERO numbers as quoted
+in huggingface/lerobot#3287 (average 87.3); users reproduce them lower (63/93/81/56 on lerobot 0.5.1,
+lerobot#3264); no IVRA result on SmolVLA is published.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ _TABLE: dict[tuple[str, bool], tuple[float, ...]] = {
     ("flower", True): (97.3, 99.9, 97.6, 94.9, 96.0),
     ("oft", False): (97.6, 98.4, 97.9, 94.5),
     ("oft_combined", False): (),
+    ("smolvla", False): (90.0, 96.0, 92.0, 71.0),
 }
 
 

@@ -25,6 +25,11 @@ workers, batch, resume or order).
   Assumed, not checkable without the reference's model: nothing else in that process draws from
   NumPy's global RNG (the policy samples with torch). ``n_eval`` is 50, every fixed initial
   state; the script's shipped config runs 20, which gives other layouts from task 1 on.
+- ``reference_loop = "lerobot"`` (``lerobot-eval`` at its default ``eval.batch_size`` = ``n_episodes``
+  = 50, ``lerobot@v0.4.4:src/lerobot/scripts/lerobot_eval.py:333-338``, ``envs/libero.py:236-320``):
+  trial k runs in env k of one vector env; that env was built (one scene load) and reset once by
+  ``_make_envs_task``, then ``env.seed(env_seed + k); reset()``: trial k is the first reset after
+  that seed, drawing with two scene loads. Assumed: the constructor's reset needed no placement retry.
 A replay counts LIBERO's scene loads: each appends one more set of open/close and turn-on/off
 samplers, so the k-th reset of a fresh env draws k + 1 sets (``resets.py``).
 Neither episode steps nor ``set_init_state`` draw from the RNG (``tests/test_layouts.py``).
@@ -41,6 +46,9 @@ from libero_ivra.presets import LAYOUT_REPLAY
 from libero_ivra.sim.resets import SceneResets
 
 FLOWER_N_EVAL = 50
+#: Scene loads of a LeRobot LIBERO env before an episode's reset: its construction and the reset
+#: ``LiberoEnv._make_envs_task`` makes right after it.
+LEROBOT_LOADS = 2
 
 
 def flower_stream_file(benchmark: str):
@@ -93,6 +101,8 @@ def place_rng(resets: SceneResets, protocol, benchmark: str, task_id: int, trial
         resets.seek(("seed", seed), lambda: resets.env.seed(seed), 0)
     elif protocol.reference_loop == "openvla":
         resets.seek(("seed", seed), lambda: resets.env.seed(seed), trial)
+    elif protocol.reference_loop == "lerobot":
+        resets.seek(("lerobot", seed + trial), lambda: resets.env.seed(seed + trial), 0, loads=LEROBOT_LOADS)
     else:
         resets.seek(("flower", benchmark, task_id), lambda: np.random.set_state(_flower_task_state(benchmark, task_id)),
                     trial)

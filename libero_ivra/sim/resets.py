@@ -71,19 +71,20 @@ class SceneResets:
         self._before: dict[int, tuple[tuple, int]] = {}  # reset index -> (RNG state, loads) before it
         self._next = 0  # the index of the next reset on the stream
 
-    def seek(self, stream: Hashable, start: Callable[[], None], n: int) -> None:
+    def seek(self, stream: Hashable, start: Callable[[], None], n: int, loads: int = 1) -> None:
         """Put the global RNG where a freshly built env's reset ``n`` (0-based) of ``stream`` finds it.
 
         ``start`` puts the RNG at the beginning of ``stream`` (its state right after the env's
         constructor in the reference loop); the resets before ``n`` are replayed from the nearest
         state already reached on that stream, so the result depends on ``(stream, n)`` alone.
+        ``loads``: the scene loads of the reference env at the stream's start (1: just built).
         """
         if stream != self._stream:
             self._stream, self._before = stream, {}
         reached = max((i for i in self._before if i <= n), default=None)
         if reached is None:
             start()
-            self._loads, reached = 1, 0
+            self._loads, reached = loads, 0
         else:
             state, self._loads = self._before[reached]
             np.random.set_state(state)
