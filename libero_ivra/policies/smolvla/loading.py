@@ -1,0 +1,79 @@
+"""Load a released SmolVLA checkpoint (a LeRobot folder or hub id) strictly, on the meta device.
+
+The folder holds LeRobot's files (``policies.lerobot``); the base VLM's config and tokenizer come
+from the ``vlm_model_name`` / ``tokenizer_name`` it names (a hub id, through the Hugging Face
+cache, or a folder next to the checkpoint). Every weight of the model must be in
+``model.safetensors`` and nothing else may be (the unused ``lm_head`` is the one known extra):
+LeRobot loads with ``strict=False`` and would leave random weights instead.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from libero_ivra.errors import UserError
+from libero_ivra.policies.device import resolve_device
+from libero_ivra.policies.lerobot import Processors, assign_strict, read_config, read_processors, read_weights
+from libero_ivra.policies.lerobot.vlm import resolve_base_vlm
+from libero_ivra.policies.meta_init import parameters_on_meta
+from libero_ivra.policies.smolvla.config import POLICY_TYPE, SmolVLAConfig, base_config
+from libero_ivra.policies.smolvla.modeling import SmolVLA
+
+log = logging.getLogger(__name__)
+
+PREFIX = "model."
+#: Saved by LeRobot, never used by inference.
+IGNORED = ("model.vlm_with_expert.vlm.lm_head.weight",)
+
+
+@dataclass
+class Loaded:
+    model: SmolVLA
+    processors: Processors
+    tokenizer: object  # a transformers tokenizer
+    folder: Path
+    base_vlm: Path
+
+
+def model_dtype(device: torch.device) -> torch.dtype:
+    """bfloat16 on CUDA, float32 elsewhere."""
+    return torch.bfloat16 if device.type == "cuda" else torch.float32
+
+
+def build_on_meta(cfg: SmolVLAConfig, vlm_config) -> SmolVLA:
+    with parameters_on_meta():
+        return SmolVLA(cfg, vlm_config)
+
+
+def load_tokenizer(folder: Path):
+    from transformers import AutoTokenizer
+
+    try:
+        return AutoTokenizer.from_pretrained(str(folder))
+    except (OSError, ValueError) as e:
+        raise UserError(f"the SmolVLA tokenizer in {folder} cannot be read: {str(e).splitlines()[0]}") from None
+
+
+def load_smolvla(folder: Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Loaded:
+    """SmolVLA from a checkpoint folder, on ``device`` in ``dtype`` (default: ``model_dtype``)."""
+    folder = Path(folder)
+    config_file = folder / "config.json"
+    cfg = SmolVLAConfig.from_dict(read_config(folder, POLICY_TYPE), str(config_file))
+    processors = read_processors(folder)  # before the weights: a missing file is found in milliseconds
+    base = resolve_base_vlm(cfg.vlm_model_name, folder)
+    vlm_config = base_config(base, cfg)
+    tok_name = processors.tokenizer.name if processors.tokenizer and processors.tokenizer.name else cfg.vlm_model_name
+    tokenizer = load_tokenizer(base if tok_name == cfg.vlm_model_name else resolve_base_vlm(tok_name, folder))
+    device = resolve_device(device)
+    with torch.device(device):
+        model = build_on_meta(cfg, vlm_config)
+    report = assign_strict(model, read_weights(folder), prefix=PREFIX, where=f"SmolVLA checkpoint {folder}",
+                           ignored=IGNORED, device=device)
+    model.to(dtype or model_dtype(device)).eval()
+    log.info("SmolVLA %s: %d tensors loaded, %d unused (%s)", folder, len(model.state_dict()), len(report.ignored),
+             ", ".join(report.ignored))
+    return Loaded(model, processors, tokenizer, folder, base)
