@@ -31,6 +31,9 @@ CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
     "openvla": ("*.json", "*.safetensors", "tokenizer.model"),
     "oft": ("*.json", "*.safetensors", "tokenizer.model", "*action_head*checkpoint*", "*proprio_projector*checkpoint*"),
     "flower": ("model.safetensors", "config.yaml", "config.json", "florence2_config.json", "tokenizer.json"),
+    # LeRobot's save: the policy config, weights and both processor pipelines with their normaliser
+    # files; the base VLM (config, tokenizer) is resolved from the vlm_model_name it names.
+    "smolvla": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors"),
 }
 MODEL_KINDS = tuple(CHECKPOINT_FILES)
 

@@ -44,6 +44,14 @@ def model_dtype(device: torch.device) -> torch.dtype:
     return torch.bfloat16 if device.type == "cuda" else torch.float32
 
 
+def cast(model: SmolVLA, dtype: torch.dtype) -> SmolVLA:
+    """``model`` in ``dtype``, except ``action_out_proj``: the reference casts the expert's output to
+    float32 before it (modeling_smolvla.py:900-903), so it stays float32 and so do the velocities."""
+    model.to(dtype)
+    model.action_out_proj.to(torch.float32)
+    return model
+
+
 def build_on_meta(cfg: SmolVLAConfig, vlm_config) -> SmolVLA:
     with parameters_on_meta():
         return SmolVLA(cfg, vlm_config)
@@ -73,7 +81,7 @@ def load_smolvla(folder: Path, device: str | torch.device = "cpu", dtype: torch.
         model = build_on_meta(cfg, vlm_config)
     report = assign_strict(model, read_weights(folder), prefix=PREFIX, where=f"SmolVLA checkpoint {folder}",
                            ignored=IGNORED, device=device)
-    model.to(dtype or model_dtype(device)).eval()
+    cast(model, dtype or model_dtype(device)).eval()
     log.info("SmolVLA %s: %d tensors loaded, %d unused (%s)", folder, len(model.state_dict()), len(report.ignored),
              ", ".join(report.ignored))
     return Loaded(model, processors, tokenizer, folder, base)

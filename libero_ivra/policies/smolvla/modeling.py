@@ -247,7 +247,7 @@ class SmolVLA(nn.Module):
         embs.append(scale_language_embedding(lang))
         pads.append(lang_masks)
         markers += [0] * lang.shape[1]
-        state_emb = self.state_proj(state)
+        state_emb = self.state_proj(state.to(self.state_proj.weight.dtype))
         state_emb = state_emb[:, None, :] if state_emb.dim() == 2 else state_emb
         embs.append(state_emb)
         pads.append(torch.ones(state_emb.shape[:2], dtype=torch.bool, device=state_emb.device))
@@ -292,7 +292,7 @@ class SmolVLA(nn.Module):
 
     def embed_suffix(self, x_t: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
         """Action tokens: ``mlp_out(silu(mlp_in([action_in_proj(x), time embedding])))`` (M :719-760)."""
-        action = self.action_in_proj(x_t)
+        action = self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype))
         emb = sinusoidal_time_embedding(time, action.shape[-1], self.config.min_period, self.config.max_period)
         emb = emb.type(action.dtype)[:, None, :].expand_as(action)
         return self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([action, emb], dim=2))))
@@ -346,11 +346,16 @@ class SmolVLA(nn.Module):
         out = self.expert_pass(self.embed_suffix(x_t, time), cache)
         return self.action_out_proj(out[:, -self.config.chunk_size:].to(torch.float32))
 
+    def sample_from_prefix(self, embs: torch.Tensor, pad: torch.Tensor, att: torch.Tensor, noise: torch.Tensor,
+                           hook: PrefixHook | None = None, steps: int | None = None) -> torch.Tensor:
+        """The prefix pass (with ``hook``), then ``steps`` Euler steps from ``noise``: the normalised padded chunk."""
+        cache = self.prefix_pass(embs, pad, att, hook=hook)
+        return euler_sample(lambda x, t: self.velocity(x, t, cache), noise, steps or self.config.num_steps)
+
     def sample_actions(self, images: list[torch.Tensor], lang_tokens: torch.Tensor, lang_masks: torch.Tensor,
                        state: torch.Tensor, noise: torch.Tensor, hook: PrefixHook | None = None) -> torch.Tensor:
         """Camera images in [0, 1], tokens, the normalised padded state ``[B, max_state_dim]`` and noise
         ``[B, chunk, max_action_dim]`` -> the normalised padded chunk at t = 0 (M :800-869)."""
         model_images, masks = self.prepare_images(images)
         embs, pad, att, _ = self.embed_prefix(model_images, masks, lang_tokens, lang_masks, state)
-        cache = self.prefix_pass(embs, pad, att, hook=hook)
-        return euler_sample(lambda x, t: self.velocity(x, t, cache), noise, self.config.num_steps)
+        return self.sample_from_prefix(embs, pad, att, noise, hook=hook)
