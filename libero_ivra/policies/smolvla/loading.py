@@ -81,7 +81,7 @@ def load_smolvla(folder: Path, device: str | torch.device = "cpu", dtype: torch.
         model = build_on_meta(cfg, vlm_config)
     report = assign_strict(model, read_weights(folder), prefix=PREFIX, where=f"SmolVLA checkpoint {folder}",
                            ignored=IGNORED, device=device)
-    cast(model, dtype or model_dtype(device)).eval()
+    cast(model, dtype or model_dtype(device)).eval().requires_grad_(False)
     log.info("SmolVLA %s: %d tensors loaded, %d unused (%s)", folder, len(model.state_dict()), len(report.ignored),
              ", ".join(report.ignored))
     return Loaded(model, processors, tokenizer, folder, base)

@@ -114,6 +114,7 @@ class SmolVLAPolicy(LeRobotChunkingPolicy):
                                    for b in range(len(slots))])
         return self.sample(frames, instructions, noise)
 
+    @torch.inference_mode()
     def sample(self, frames: Sequence[Frames], instructions: Sequence[str], noise: torch.Tensor) -> np.ndarray:
         """One model call: ``[B, n_action_steps, 7]`` env actions, float64."""
         model = self.model
