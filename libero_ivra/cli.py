@@ -265,7 +265,7 @@ def results(
 
 @app.command("make-tiny")
 def make_tiny(
-    model: str = typer.Argument(..., help="openvla or flower."),
+    model: str = typer.Argument(..., help="openvla, oft, flower or smolvla."),
     out: Path = typer.Argument(..., help="Folder to write the checkpoint into."),
     seed: int = typer.Option(0, help="Seed of the random weights."),
 ) -> None:
@@ -653,7 +653,7 @@ def show(
 @app.command()
 @_with(IVRA_OVERRIDES)
 def affinity(
-    model: str = typer.Option(..., help="openvla or flower (or a preset of either)."),
+    model: str = typer.Option(..., help="openvla, oft, flower or smolvla (or a preset of one)."),
     suite: str = typer.Option(..., help="Suite name."),
     task: int = typer.Option(0, help="Task id."),
     trial: int = typer.Option(0, help="Trial (initial-state index)."),

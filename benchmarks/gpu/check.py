@@ -16,7 +16,7 @@ phases still run).
   rendered by EGL on the GPU, with the plumbing policies of ``bench_runner.py``.
 - ``simulator``: env steps/s with 1, 4, 8 and 16 workers (one slot each) under the ``zero``
   policy, which reads no frame: the simulator's ceiling on this machine.
-- ``models``: each kind of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT) at its real shape with random weights, built on the
+- ``models``: each kind of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT, SmolVLA) at its real shape with random weights, built on the
   GPU in bf16: policy steps/s at batch 1 ``strict`` and batch 16 ``fast``, the fraction of
   action outputs that differ between the two on the same inputs, and IVRA's overhead.
 - ``flash_attention``: whether FlashAttention-2 imports (``strict`` uses it when it does).
@@ -268,6 +268,79 @@ def _oft_act(model, inputs, numerics: str, batch: int):
                           for i in range(0, len(ids), batch)]).numpy()
 
 
+def _smolvla_build(tiny: bool, device, dtype, samples: int):
+    """SmolVLA in the ``HuggingFaceVLA/smolvla_libero`` layout (32 VLM layers, expert 0.5; 557.6 M parameters
+    built, 604.9 M with LeRobot's unused lm_head) with random weights, or the tiny checkpoint; LIBERO frames
+    of the fixture, prompts of 6-20 random token ids (right-padded: the fast batch pads), noise seeded."""
+    import numpy as np
+    import torch
+
+    from libero_ivra.policies.lerobot import flip_180, image_tensor
+    from libero_ivra.policies.smolvla import SmolVLA, load_smolvla, make_tiny_checkpoint
+    from libero_ivra.policies.smolvla.layouts import HUGGINGFACEVLA_LIBERO, vlm_config_for
+    from libero_ivra.policies.smolvla.loading import cast
+
+    if tiny:
+        model = load_smolvla(make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="smolvla-tiny-"))), device=device,
+                             dtype=dtype).model
+    else:
+        torch.manual_seed(0)
+        with torch.device(device):
+            model = SmolVLA(HUGGINGFACEVLA_LIBERO, vlm_config_for(HUGGINGFACEVLA_LIBERO))
+        cast(model, dtype).eval().requires_grad_(False)
+    data = np.load(ROOT / "tests" / "fixtures" / "smolvla_tiny" / "inputs.npz")
+    cams = [flip_180(image_tensor(data[k])) for k in ("env_agentview_image_uint8", "env_eye_in_hand_image_uint8")]
+    images = [torch.cat([c[i % 3:i % 3 + 1] for i in range(samples)]).to(device) for c in cams]
+    g = torch.Generator().manual_seed(0)
+    vocab = model.vlm_config.text_config.vocab_size
+    lengths = [6 + (7 * i) % 15 for i in range(samples)]
+    tokens = torch.full((samples, max(lengths)), 2, dtype=torch.long)
+    mask = torch.zeros((samples, max(lengths)), dtype=torch.bool)
+    for i, n in enumerate(lengths):
+        tokens[i, :n] = torch.randint(3, vocab, (n,), generator=g)
+        mask[i, :n] = True
+    state = torch.randn(samples, 8, generator=g)
+    state = torch.nn.functional.pad(state, (0, model.config.max_state_dim - 8))
+    noise = torch.randn(samples, model.config.chunk_size, model.config.max_action_dim, generator=g)
+    model.check_ivra = None
+    return model, (images, tokens.to(device), mask.to(device), state.to(device), noise.to(device))
+
+
+def _smolvla_act(model, inputs, numerics: str, batch: int):
+    """Normalised chunks ``[samples, 50, 7]``: strict one sample per call (with its own prompt length), fast padded batches."""
+    import torch
+
+    from libero_ivra.policies.smolvla import ivra as smolvla_ivra
+
+    images, tokens, mask, state, noise = inputs
+    step = 1 if numerics == "strict" else batch
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(tokens), step):
+            rows = slice(i, i + step)
+            tok, msk = tokens[rows], mask[rows]
+            if step == 1:
+                tok, msk = tok[:, : int(msk.sum())], msk[:, : int(msk.sum())]
+            model_images, masks = model.prepare_images([c[rows] for c in images])
+            embs, pad, att, features = model.embed_prefix(model_images, masks, tok, msk, state[rows])
+            hook = None
+            if model.check_ivra is not None:
+                cfg = model.check_ivra
+                layers = smolvla_ivra.resolve_layers(cfg, len(model.vlm_with_expert.text_model.layers))
+                hook = smolvla_ivra.prefix_hook(cfg, layers, features, model.vlm_config.scale_factor, model.tokens_per_image)
+            out.append(model.sample_from_prefix(embs, pad, att, noise[rows], hook=hook)[:, :, :7].float().cpu())
+    return torch.cat(out).numpy()
+
+
+def _smolvla_ivra(model, enabled: bool) -> None:
+    from libero_ivra.presets import load_policy_preset
+
+    ivra = replace(load_policy_preset("smolvla").ivra, enabled=True)
+    if enabled and len(model.vlm_with_expert.text_model.layers) <= max(ivra.layers):
+        ivra = replace(ivra, layers=(len(model.vlm_with_expert.text_model.layers) // 2,))
+    model.check_ivra = ivra if enabled else None
+
+
 def _ivra_of(preset: str):
     def ivra(model, enabled: bool) -> None:
         from libero_ivra.presets import load_policy_preset
@@ -281,6 +354,7 @@ def _ivra_of(preset: str):
 MODEL_KINDS: dict[str, ModelKind] = {
     "openvla": ModelKind(build=_openvla_build, act=_openvla_act, ivra=_ivra_of("openvla")),
     "oft": ModelKind(build=_oft_build, act=_oft_act, ivra=_ivra_of("oft")),
+    "smolvla": ModelKind(build=_smolvla_build, act=_smolvla_act, ivra=_smolvla_ivra),
 }
 
 
