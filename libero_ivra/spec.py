@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError, shorten
-from libero_ivra.policies import locate_checkpoint
-from libero_ivra.policies.hub import Unavailable, is_hub_id, locate_weights
+from libero_ivra.checkpoints import locate_checkpoint
+from libero_ivra.hub import Unavailable, is_hub_id, locate_weights
 from libero_ivra.presets import MAX_STEPS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 log = logging.getLogger(__name__)
@@ -280,7 +280,7 @@ def build_spec(
 ) -> RunSpec:
     """Build and validate a run spec from names and command-line overrides.
 
-    Once the inputs are valid, the model's checkpoint is located (``policies.locate_checkpoint``:
+    Once the inputs are valid, the model's checkpoint is located (``checkpoints.locate_checkpoint``:
     a folder, or a hub id from the cache or fetched), before anything that depends on it, so a
     missing checkpoint is a command's first and only error; then FLOWER's ``<Flow>`` table.
 

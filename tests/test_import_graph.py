@@ -12,6 +12,8 @@ import pytest
 TORCH_FREE = [
     "libero_ivra.presets",
     "libero_ivra.spec",
+    "libero_ivra.checkpoints",
+    "libero_ivra.hub",
     "libero_ivra.store",
     "libero_ivra.stats",
     "libero_ivra.sim.libero_env",
@@ -41,3 +43,18 @@ def test_package_exposes_the_entry_points_lazily():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["libero_ivra.run.runner", "libero_ivra.policies"]
+
+
+def test_the_spec_does_not_import_the_policies():
+    """Locating a checkpoint is resource resolution, above the spec: no circle between spec and policies."""
+    code = "import sys, libero_ivra.spec; print('libero_ivra.policies' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
+
+
+def test_the_hub_has_one_module_under_both_names():
+    import libero_ivra.hub
+    import libero_ivra.policies.hub
+
+    assert libero_ivra.policies.hub is libero_ivra.hub

@@ -1,0 +1,41 @@
+"""Which files each model kind's checkpoints need, and where a checkpoint is.
+
+``locate_checkpoint(preset, suite, checkpoint)`` is the one place that turns a checkpoint value
+(the run's, else the preset's for the suite; a local folder or a hub id through the Hugging
+Face cache) into a folder, for every model kind and without importing model code: the run
+spec calls it before anything that depends on the checkpoint, ``policies.build_policy`` to load
+it. Resource resolution, above the spec: it imports neither the spec nor the policies.
+"""
+
+from __future__ import annotations
+
+from libero_ivra import hub
+from libero_ivra.errors import UserError
+from libero_ivra.presets import PLUMBING_KINDS, PolicyPreset, Suite
+
+#: The model kinds, each with the files its checkpoints need from the hub (no remote code; OpenVLA-OFT's
+#: two head files are pickles, read weights-only). Declared here, free of model code, so a checkpoint
+#: resolves before torch is imported.
+CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
+    "openvla": ("*.json", "*.safetensors", "tokenizer.model"),
+    "oft": ("*.json", "*.safetensors", "tokenizer.model", "*action_head*checkpoint*", "*proprio_projector*checkpoint*"),
+    "flower": ("model.safetensors", "config.yaml", "config.json", "florence2_config.json", "tokenizer.json"),
+    # LeRobot's save: the policy config, weights and both processor pipelines with their normaliser
+    # files; the base VLM (config, tokenizer) is resolved from the vlm_model_name it names.
+    "smolvla": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors"),
+}
+MODEL_KINDS = tuple(CHECKPOINT_FILES)
+
+
+def locate_checkpoint(preset: PolicyPreset, suite: Suite, checkpoint: str | None) -> hub.Checkpoint | None:
+    """The folder of the checkpoint a policy loads (``checkpoint``, else the preset's for ``suite``); None
+    for the plumbing policies, which load nothing. A hub id comes from the cache or is fetched."""
+    if preset.kind in PLUMBING_KINDS:
+        return None
+    if preset.kind not in CHECKPOINT_FILES:
+        raise UserError(f"model preset {preset.name!r} has unknown kind {preset.kind!r}")
+    source = checkpoint or preset.checkpoint_for(suite)
+    if not source:
+        raise UserError(f"there is no released {preset.name} checkpoint for {suite.checkpoint_suite}; "
+                        "pass --checkpoint")
+    return hub.resolve(source, CHECKPOINT_FILES[preset.kind])
