@@ -149,3 +149,16 @@ def test_a_damaged_checkpoint_is_one_line(tmp_path, damage, message):
     with pytest.raises(UserError, match=message) as e:
         load_smolvla(folder)
     assert "\n" not in str(e.value)
+
+
+def test_affinity_views_one_per_camera_on_the_token_grid(loaded, arrays):
+    from libero_ivra.policies.smolvla.affinity import affinity_views
+
+    inputs, _ = arrays
+    ivra = IVRAConfig(enabled=True, layers=(2,), lam=0.3, source="vision_last")
+    views = affinity_views(policy(loaded), env_frames(inputs, 0), "put the bowl on the plate", ivra)
+    assert [v.name for v in views] == ["agentview", "robot0_eye_in_hand"]
+    for v in views:
+        assert v.grid == 8 and v.encoder.shape == (64, 32) and v.llm_off.shape == v.llm_on.shape == (64, 64)
+        assert v.image.shape == (512, 512, 3) and v.image.dtype == np.uint8
+        assert np.abs(v.llm_on - v.llm_off).max() > 1e-4
