@@ -68,6 +68,8 @@ COMMANDS = {
                          "--out", str(t / "out")]),
     "nightly": (OFFLINE, "mbreuss/flower_libero_goal",
                 lambda t: ["nightly", "--config", _nightly_config(t), "--store", str(t / "out")]),
+    "run smolvla": (OFFLINE, "HuggingFaceVLA/smolvla_libero",
+                    lambda t: ["run", "--suite", "goal", "--model", "smolvla", "--out", str(t / "out")]),
     "affinity": (UNREACHABLE, "mbreuss/flower_libero_goal",
                  lambda t: ["affinity", "--model", "flower", "--suite", "goal", "--out", str(t / "out" / "fig.png")]),
 }

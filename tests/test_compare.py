@@ -119,6 +119,14 @@ def test_published_reference_columns(tmp_path):
     assert "published, not measured here" in md and "79.2%" in md and "81.2%" in md
 
 
+def test_published_rates_of_smolvla():
+    from libero_ivra.report.published import published_rate
+
+    assert [published_rate("smolvla", "smolvla", False, b) for b in ("libero_spatial", "libero_object", "libero_goal",
+                                                                     "libero_10", "libero_90")] == [90.0, 96.0, 92.0, 71.0, None]
+    assert published_rate("smolvla", "smolvla", True, "libero_goal") is None  # no IVRA result on SmolVLA is published
+
+
 def test_published_rates_of_openvla_oft():
     """Per-suite OFT checkpoints have published rates; the combined one (another checkpoint of the kind) has none."""
     from libero_ivra.report.published import published_rate

@@ -162,3 +162,18 @@ def test_affinity_views_one_per_camera_on_the_token_grid(loaded, arrays):
         assert v.grid == 8 and v.encoder.shape == (64, 32) and v.llm_off.shape == v.llm_on.shape == (64, 64)
         assert v.image.shape == (512, 512, 3) and v.image.dtype == np.uint8
         assert np.abs(v.llm_on - v.llm_off).max() > 1e-4
+
+
+def test_a_missing_base_vlm_config_is_one_line_through_the_cli(tmp_path, capsys):
+    from libero_ivra.cli import main
+
+    folder = tmp_path / "ckpt"
+    shutil.copytree(FIXTURE, folder)
+    config = json.loads((folder / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps({**config, "vlm_model_name": "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"}))
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--suite", "goal", "--model", "smolvla", "--checkpoint", str(folder), "--tasks", "0", "--trials", "1",
+              "--out", str(tmp_path / "out")])
+    assert e.value.code == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("error: base VLM 'HuggingFaceTB/SmolVLM2-500M-Video-Instruct' is not in the Hugging Face cache")

@@ -144,7 +144,7 @@ class Protocol:
     max_steps: int | None = None  # overrides the suite's max steps when set
     env_seed: int = 0  # the reference loop's seed: env.seed(0) (OpenVLA), seed_everything(0) (FLOWER)
     layouts: str = "reference"  # "reference": trial k gets the reference loop's layout; "first": trial 0's
-    reference_loop: str = "openvla"  # whose eval loop "reference" reproduces: "openvla" or "flower"
+    reference_loop: str = "openvla"  # whose eval loop "reference" reproduces: "openvla", "flower" or "lerobot"
     simulator: str = "robosuite-1.4.0"  # the robosuite the reference ran on
     #: Robot-state observations handed to the policy with the frames (read at the same step), by
     #: robosuite name, e.g. ``("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")``.
@@ -215,7 +215,7 @@ class PolicyPreset:
     """A model preset: protocol overrides, checkpoint per suite, IVRA defaults, model settings."""
 
     name: str
-    kind: str  # "zero", "random", "openvla", "flower"
+    kind: str  # "zero", "random", "openvla", "oft", "flower", "smolvla"
     protocol: Protocol
     checkpoints: dict[str, str] = field(default_factory=dict)
     ivra: IVRAConfig = field(default_factory=IVRAConfig)
