@@ -33,8 +33,7 @@ def fixture():
 
 
 @pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
+def model(torch_one_thread):
     return load_smolvla(FIXTURE).model
 
 
