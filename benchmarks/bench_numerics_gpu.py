@@ -37,7 +37,7 @@ import torch
 from libero_ivra.errors import UserError
 from libero_ivra.presets import load_policy_preset, load_suite
 from libero_ivra.policies.openvla import OpenVLA, make_tiny_checkpoint
-from libero_ivra.policies import hub
+from libero_ivra import hub
 from libero_ivra.policies.openvla import HUB_PATTERNS
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import numerics_attention

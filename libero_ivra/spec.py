@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from libero_ivra.errors import UserError, shorten
-from libero_ivra.policies import MODEL_KINDS, locate_checkpoint, takes_ivra
-from libero_ivra.policies.hub import Unavailable, is_hub_id, locate_weights
+from libero_ivra.checkpoints import MODEL_KINDS, locate_checkpoint, takes_ivra
+from libero_ivra.hub import Unavailable, is_hub_id, locate_weights
 from libero_ivra.presets import MAX_STEPS, PLUMBING_KINDS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 log = logging.getLogger(__name__)
@@ -308,7 +308,7 @@ def build_spec(
 ) -> RunSpec:
     """Build and validate a run spec from names and command-line overrides.
 
-    Once the inputs are valid, the model's checkpoint is located (``policies.locate_checkpoint``:
+    Once the inputs are valid, the model's checkpoint is located (``checkpoints.locate_checkpoint``:
     a folder, or a hub id from the cache or fetched), before anything that depends on it, so a
     missing checkpoint is a command's first and only error; then FLOWER's ``<Flow>`` table.
 
@@ -356,6 +356,6 @@ def build_spec(
         ivra=ivra_cfg,
         tasks=tasks if tasks is not None else tuple(range(suite_p.n_tasks)),
         trials=trials if trials is not None else suite_p.trials,
-        max_steps=max_steps if max_steps is not None else (preset.protocol.max_steps or suite_p.max_steps),
+        max_steps=max_steps if max_steps is not None else preset.protocol.max_steps_for(suite_p),
         seed=seed,
     ))

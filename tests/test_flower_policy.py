@@ -206,7 +206,7 @@ def test_spans_reach_the_spec_hash_and_the_report_text(checkpoint):
 
 def test_openvla_refuses_the_released_spans(tmp_path):
     from libero_ivra.policies.openvla import build_policy as build_openvla
-    from libero_ivra.policies.hub import Checkpoint
+    from libero_ivra.hub import Checkpoint
 
     openvla = load_policy_preset("openvla")
     ivra = dataclasses.replace(openvla.ivra, enabled=True, spans="released")

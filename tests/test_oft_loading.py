@@ -17,7 +17,7 @@ from safetensors.torch import load_file
 from libero_ivra.cli import main
 from libero_ivra.errors import UserError
 from libero_ivra.policies import build_policy
-from libero_ivra.policies.hub import Checkpoint
+from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.oft import HUB_PATTERNS, OFTPolicy, load_oft
 from libero_ivra.policies.oft import build_policy as build_oft
 from libero_ivra.presets import load_policy_preset, load_suite

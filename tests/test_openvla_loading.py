@@ -14,7 +14,7 @@ from safetensors.torch import load_file, save_file
 
 from libero_ivra.errors import UserError
 from libero_ivra.policies import build_policy as build_any_policy
-from libero_ivra.policies.hub import Checkpoint
+from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.openvla import OpenVLAPolicy, build_policy, load_openvla, make_tiny_checkpoint
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key, tokens_to_normalized
 from libero_ivra.policies.prismatic.config import text_config_effective

@@ -286,7 +286,7 @@ def test_a_silent_hub_is_one_line_within_the_deadline(tmp_path, close_after_requ
 @pytest.mark.parametrize("value", ["0", "abc", "nan", "٣"])
 def test_a_bad_hub_deadline_is_refused(monkeypatch, value):
     from libero_ivra.errors import UserError
-    from libero_ivra.policies.hub import hub_timeout_s
+    from libero_ivra.hub import hub_timeout_s
 
     monkeypatch.setenv("LIBERO_IVRA_HUB_TIMEOUT_S", value)
     with pytest.raises(UserError, match="LIBERO_IVRA_HUB_TIMEOUT_S must be a number of seconds from 0.1 to 3600"):

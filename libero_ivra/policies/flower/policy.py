@@ -17,8 +17,8 @@ from tokenizers import Tokenizer
 from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import ChunkingPolicy, Frames
-from libero_ivra.policies import hub
-from libero_ivra.policies.hub import Checkpoint
+from libero_ivra import hub
+from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.flower.config import PROMPT_TEMPLATE
 from libero_ivra.policies.flower.loading import load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER

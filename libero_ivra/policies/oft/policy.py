@@ -19,7 +19,7 @@ import torch
 from libero_ivra.errors import UserError
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import ChunkingPolicy, Frames
-from libero_ivra.policies.hub import Checkpoint
+from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.oft.actions import (
     PROPRIO_KEYS, normalize_proprio, proprio_state, suite_statistics, unnormalize_actions,
 )

@@ -16,7 +16,7 @@ import torch
 
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.policies.base import Frames, Policy
-from libero_ivra.policies.hub import Checkpoint
+from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.openvla.actions import check_bounds, postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
