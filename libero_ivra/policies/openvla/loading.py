@@ -12,7 +12,8 @@ from pathlib import Path
 import torch
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies import CHECKPOINT_FILES, hub
+from libero_ivra import hub
+from libero_ivra.checkpoints import CHECKPOINT_FILES
 from libero_ivra.policies.meta_init import check_materialised
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.prismatic.config import OpenVLAConfig
