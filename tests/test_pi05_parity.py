@@ -268,3 +268,60 @@ def test_rejects_wrong_bins(core, data, bins_of):
     ids = PromptTokenizer(stand_in_tokenizer(data))([build_prompt(str(inputs["s0_task"]), bins)])
     chunk = run_variant(core, data, prompt_ids=(ids[0][0], ids[1][0]))
     assert chunk_shift(chunk, data) >= VARIANT_FACTOR * TOL_CHUNK
+
+
+# -- the whole eval path, raw observation to env actions (all three samples) ---------------------------
+
+TOL_STATE_ENV = 2e-6      # spread 1.6e-7
+TOL_STATE_NORM = 5e-6     # spread 5.0e-7
+TOL_IMG = 8e-5            # spread 7.7e-6
+TOL_ACTIONS = 2e-5        # spread 1.6e-6 (chunk_unnorm, env_actions)
+
+
+@pytest.fixture(scope="module")
+def processor(data):
+    from libero_ivra.policies.lerobot.processors import read_processors
+    from libero_ivra.policies.pi05.processing import Pi05Processor
+
+    return Pi05Processor(read_config(FIXTURE), read_processors(FIXTURE), PromptTokenizer(stand_in_tokenizer(data)))
+
+
+@pytest.fixture(scope="module")
+def eval_path(core, data, processor):
+    from libero_ivra.policies.lerobot.observation import libero_state
+
+    inputs = data[0]
+    out = []
+    for s in range(3):
+        # The LeRobot protocol hands over frames already turned 180 degrees (LiberoProcessorStep's flip).
+        frames = {f"observation.images.{k}": np.ascontiguousarray(inputs[f"s{s}_pixels_{k}"][None, ::-1, ::-1])
+                  for k in ("image", "image2")}
+        state = libero_state(inputs[f"s{s}_robot0_eef_pos"][None], inputs[f"s{s}_robot0_eef_quat"][None],
+                             inputs[f"s{s}_robot0_gripper_qpos"][None])
+        batch = processor.inputs(frames, state, [str(inputs[f"s{s}_task"])])
+        with torch.inference_mode():
+            chunk = core.sample_actions(batch.images, batch.image_masks, batch.tokens, batch.token_mask,
+                                        torch.from_numpy(inputs[f"s{s}_noise"])[None])
+        out.append((state, batch, chunk, processor.actions(chunk)))
+    return out
+
+
+@pytest.mark.parametrize("s", [0, 1, 2])
+def test_eval_path_matches_the_reference(eval_path, data, s):
+    expected = data[1]
+    state, batch, chunk, actions = eval_path[s]
+    assert max_err(state[0], expected[f"s{s}_state_env"]) <= TOL_STATE_ENV
+    assert max_err(batch.state_norm[0], expected[f"s{s}_state_norm"]) <= TOL_STATE_NORM
+    assert batch.prompts[0] == str(expected[f"s{s}_prompt"])
+    assert np.array_equal(batch.tokens[0].numpy(), expected[f"s{s}_tokens"])
+    assert np.array_equal(batch.image_masks[0].numpy(), expected[f"s{s}_img_mask"])
+    images = batch.images[0].double()
+    assert max_err(images[:, :, ::14, ::14], expected[f"s{s}_img_pre_sub14"]) <= TOL_IMG
+    # per-slot sums over 3*224*224 values: the bound is the per-pixel one times the count
+    assert max_err(images.sum(dim=(1, 2, 3))[:, None], expected[f"s{s}_img_pre_sum"][:, None]) <= TOL_IMG * 3 * 224 * 224
+    if s == 0:
+        assert max_err(batch.images[0, :2], expected["s0_img_pre"]) <= TOL_IMG
+    assert max_err(chunk[0, :, :7], expected[f"s{s}_chunk_norm"]) <= TOL_CHUNK
+    assert max_err(actions[0], expected[f"s{s}_chunk_unnorm"]) <= TOL_ACTIONS
+    # n_action_steps = 10: the eval sends the chunk's first ten actions
+    assert max_err(actions[0, :10], expected[f"s{s}_env_actions"]) <= TOL_ACTIONS

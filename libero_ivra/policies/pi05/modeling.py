@@ -40,6 +40,8 @@ from transformers.models.gemma.modeling_gemma import (
 from transformers.models.paligemma.modeling_paligemma import PaliGemmaForConditionalGeneration
 from transformers.models.siglip.modeling_siglip import SiglipVisionModel
 
+from libero_ivra.policies.lerobot.masks import make_att_2d_masks, position_ids
+from libero_ivra.policies.lerobot.sampling import euler_sample, sinusoidal_time_embedding
 from libero_ivra.policies.pi05.config import GemmaShape, Pi05Config, Pi05Shape
 
 #: ``lerobot/utils/constants.py:79`` (OPENPI_ATTENTION_MASK_VALUE).
@@ -170,24 +172,6 @@ def attention_mask_4d(allowed: torch.Tensor, dtype: torch.dtype = torch.float32)
     return torch.where(allowed[:, None], torch.tensor(0.0, dtype=dtype), torch.tensor(MASK_VALUE, dtype=dtype))
 
 
-def make_att_2d_masks(pad_masks: torch.Tensor, att_masks: torch.Tensor) -> torch.Tensor:
-    """Block attention (``modeling_pi05.py:101-130``): token i sees j when cumsum(att)[j] <= cumsum(att)[i]
-    and both are valid; att 0 extends the block of the previous token, 1 starts a new one."""
-    cumsum = torch.cumsum(att_masks.long(), dim=1)
-    blocks = cumsum[:, None, :] <= cumsum[:, :, None]
-    return blocks & (pad_masks[:, None, :] & pad_masks[:, :, None])
-
-
-def sinusoidal_time_embedding(t: torch.Tensor, dim: int, min_period: float, max_period: float) -> torch.Tensor:
-    """sin ‖ cos of t at periods geometric in [min_period, max_period], computed in float64
-    (LeRobot's ``create_sinusoidal_pos_embedding``; float64 on CPU and CUDA alike), cast to t's dtype."""
-    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
-    period = min_period * (max_period / min_period) ** fraction
-    scaling = 1.0 / period * 2 * math.pi
-    angle = scaling[None, :] * t[:, None].to(torch.float64)
-    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=1).to(t.dtype)
-
-
 def _attend(attn: nn.Module, hidden: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, mask: torch.Tensor,
             past: tuple[torch.Tensor, torch.Tensor] | None = None):
     """Gemma self-attention with explicit K/V: returns (o_proj output, this pass's rotated (k, v))."""
@@ -265,7 +249,7 @@ class PI05Core(nn.Module):
         lm = self.vlm.language_model
         allowed = make_att_2d_masks(pad_mask, torch.zeros_like(pad_mask))
         mask = attention_mask_4d(allowed)
-        positions = torch.cumsum(pad_mask.long(), dim=1) - 1
+        positions = position_ids(pad_mask)
         x = embs.to(self.compute_dtype)
         cos, sin = lm.rotary_emb(x, positions)
         keys, values = [], []
@@ -285,15 +269,16 @@ class PI05Core(nn.Module):
 
     def time_condition(self, t: torch.Tensor) -> torch.Tensor:
         """adaRMS condition silu(time_mlp_out(silu(time_mlp_in(sinusoid(t))))) ``[B, width]``."""
+        # Float64 on every device (LeRobot's get_safe_dtype keeps float64 on CPU and CUDA), then t's dtype.
         emb = sinusoidal_time_embedding(t, self.action_in_proj.out_features, self.config.min_period,
-                                        self.config.max_period)
+                                        self.config.max_period).to(t.dtype)
         emb = emb.to(self.time_mlp_in.weight.dtype)
         return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))
 
-    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: PrefixCache, causal: bool = False,
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache: PrefixCache,
                  cond_out: list | None = None) -> torch.Tensor:
         """One expert-only pass over the action chunk ``x_t [B, 50, 32]`` at time ``t [B]`` -> v (float32).
-        The chunk sees every valid prefix token and (``causal=False``, the reference) all of itself."""
+        The chunk sees every valid prefix token and all of itself (markers ``[1, 0, ..., 0]``)."""
         expert = self.expert
         b, n = x_t.shape[:2]
         cond = self.time_condition(t)
@@ -303,12 +288,10 @@ class PI05Core(nn.Module):
         suffix_pad = torch.ones(b, n, dtype=torch.bool, device=x.device)
         att = torch.zeros(b, n, dtype=torch.long, device=x.device)
         att[:, 0] = 1
-        if causal:
-            att[:] = 1
         own = make_att_2d_masks(suffix_pad, att)
         prefix = cache.pad_mask[:, None, :].expand(b, n, cache.pad_mask.shape[1])
         mask = attention_mask_4d(torch.cat([prefix, own], dim=2))
-        positions = cache.pad_mask.long().sum(-1, keepdim=True) + torch.cumsum(suffix_pad.long(), dim=1) - 1
+        positions = cache.pad_mask.long().sum(-1, keepdim=True) + position_ids(suffix_pad)
         cos, sin = expert.rotary_emb(x, positions)
         for i, layer in enumerate(expert.layers):
             h, gate = layer.input_layernorm(x, cond)
@@ -321,8 +304,8 @@ class PI05Core(nn.Module):
         return self.action_out_proj(out.to(self.action_out_proj.weight.dtype)).float()
 
     def sample_actions(self, images, image_masks, tokens, token_mask, noise: torch.Tensor,
-                       hook: PrefixHook | None = None, steps: int | None = None, trace: dict | None = None,
-                       causal: bool = False) -> torch.Tensor:
+                       hook: PrefixHook | None = None, steps: int | None = None, trace: dict | None = None
+                       ) -> torch.Tensor:
         """Euler flow from t = 1 (noise ``[B, 50, 32]``) to 0 in ``num_inference_steps`` expert passes.
         t_k is the float32 of the Python value 1 + k·dt (dt = -1/N), x <- x + dt·v. Returns the
         padded normalised chunk ``[B, 50, 32]`` in float32."""
@@ -333,15 +316,14 @@ class PI05Core(nn.Module):
         if trace is not None:
             trace.update(siglip=features, prefix_embs=embs, prefix_pad_mask=pad, prefix_hidden=hidden,
                          v=[], time_cond=[])
-        dt = -1.0 / steps
-        x = noise.float()
-        for k in range(steps):
-            t = torch.full((x.shape[0],), 1.0 + k * dt, dtype=torch.float32, device=x.device)
-            v = self.velocity(x, t, cache, causal=causal, cond_out=trace["time_cond"] if trace is not None else None)
+
+        def field(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            v = self.velocity(x, t, cache, cond_out=trace["time_cond"] if trace is not None else None)
             if trace is not None:
                 trace["v"].append(v)
-            x = x + dt * v
-        return x
+            return v
+
+        return euler_sample(field, noise.float().to(embs.device), steps)
 
 
 class PI05Model(nn.Module):
