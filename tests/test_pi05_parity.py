@@ -27,7 +27,6 @@ from libero_ivra.errors import UserError
 from libero_ivra.policies.pi05 import modeling
 from libero_ivra.policies.pi05.config import read_config
 from libero_ivra.policies.pi05.loading import build_on_meta, count_parameters, load_model
-from libero_ivra.policies.pi05.modeling import PrefixCache
 from libero_ivra.policies.pi05.prompt import build_prompt, state_bins
 from libero_ivra.policies.pi05.tokenizer import PromptTokenizer
 
@@ -101,11 +100,11 @@ def test_strict_loading_names_the_first_bad_key(tmp_path):
     dropped = dict(tensors)
     dropped.pop("model.time_mlp_in.bias")
     save_file(dropped, tmp_path / "model.safetensors")
-    with pytest.raises(UserError, match=r"1 missing \(e\.g\. model\.time_mlp_in\.bias\)"):
+    with pytest.raises(UserError, match=r"lacks 1 weight\(s\) the model needs: model\.time_mlp_in\.bias$"):
         load_model(tmp_path)
     extra = dict(tensors, **{"model.extra.weight": torch.zeros(2)})
     save_file(extra, tmp_path / "model.safetensors")
-    with pytest.raises(UserError, match=r"1 unexpected \(e\.g\. model\.extra\.weight\)"):
+    with pytest.raises(UserError, match=r"holds 1 weight\(s\) this model does not have: model\.extra\.weight "):
         load_model(tmp_path)
 
 
@@ -204,7 +203,7 @@ def run_variant(core, data, *, images_scale=1.0, text_scale=1.0, masks=None, bli
         embs = torch.cat([embs[:, :n_img] * images_scale, embs[:, n_img:] * text_scale], dim=1)
         cache = core.prefix_pass(embs, pad)
         if blind:
-            cache = PrefixCache(cache.keys, cache.values, torch.zeros_like(cache.pad_mask))
+            cache = cache.blind()
         x = torch.from_numpy(data[0]["s0_noise"])[None]
         dt = -1.0 / steps
         for k in range(steps):

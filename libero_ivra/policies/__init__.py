@@ -31,6 +31,9 @@ CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
     "openvla": ("*.json", "*.safetensors", "tokenizer.model"),
     "oft": ("*.json", "*.safetensors", "tokenizer.model", "*action_head*checkpoint*", "*proprio_projector*checkpoint*"),
     "flower": ("model.safetensors", "config.yaml", "config.json", "florence2_config.json", "tokenizer.json"),
+    # LeRobot's π0.5 folder (config, weights, processor pipelines and their normaliser statistics); the
+    # PaliGemma tokenizer comes from its own gated repo unless a tokenizer.json sits beside the weights.
+    "pi05": ("*.json", "*.safetensors", "tokenizer.json"),
 }
 MODEL_KINDS = tuple(CHECKPOINT_FILES)
 

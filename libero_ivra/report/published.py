@@ -7,7 +7,9 @@ is not comparable to them. OpenVLA-OFT: the per-suite checkpoints, paper Table I
 numbers were not read (its published average is 96.8), so ``oft_combined`` shows none. No IVRA
 result on OpenVLA-OFT is published. SmolVLA: the SmolVLA paper's 0.45 B LIBERO numbers as quoted
 in huggingface/lerobot#3287 (average 87.3); users reproduce them lower (63/93/81/56 on lerobot 0.5.1,
-lerobot#3264); no IVRA result on SmolVLA is published.
+lerobot#3264); no IVRA result on SmolVLA is published. π0.5: LeRobot's docs for
+lerobot/pi05_libero_finetuned at n_action_steps 10 (libero.mdx:160-172; average 97.5); openpi's own
+pi05_libero reports 98.8/98.2/98.0/92.4; no IVRA result on π0.5 is published.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ _TABLE: dict[tuple[str, bool], tuple[float, ...]] = {
     ("oft", False): (97.6, 98.4, 97.9, 94.5),
     ("oft_combined", False): (),
     ("smolvla", False): (90.0, 96.0, 92.0, 71.0),
+    ("pi05", False): (97.0, 99.0, 98.0, 96.0),
 }
 
 

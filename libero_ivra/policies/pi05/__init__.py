@@ -2,6 +2,61 @@
 300M flow-matching action expert, from LeRobot's released checkpoints.
 
 ``config`` (no torch) reads LeRobot's ``config.json``; ``modeling`` is the network on transformers'
-native modules; ``loading`` builds it on the meta device and loads strictly; ``prompt`` builds the
-state-in-prompt text and its token ids exactly as LeRobot's preprocessor does.
+native modules; ``loading`` builds it on the meta device and loads strictly; ``prompt`` and
+``tokenizer`` build the state-in-prompt text and its ids; ``processing`` runs the LeRobot LIBERO
+path on the shared core (``policies.lerobot``); ``policy`` is the LIBERO policy; ``tiny`` writes
+tiny random checkpoints; ``affinity`` feeds the affinity figure.
 """
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from libero_ivra.errors import UserError
+
+if TYPE_CHECKING:
+    import torch
+
+    from libero_ivra.policies.hub import Checkpoint
+    from libero_ivra.policies.pi05.policy import Pi05Policy
+    from libero_ivra.presets import IVRAConfig, PolicyPreset, Suite
+
+#: Model settings of the preset (``[model]``) this package reads.
+MODEL_SETTINGS = ("n_action_steps", "numerics")
+
+
+def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig,
+                 device: torch.device) -> Pi05Policy:
+    """π0.5 for a suite from a resolved checkpoint folder: bfloat16 on CUDA (LeRobot's float32
+    exceptions kept), float32 elsewhere."""
+    import torch
+
+    from libero_ivra.policies.lerobot.processors import read_processors
+    from libero_ivra.policies.pi05.config import read_config
+    from libero_ivra.policies.pi05.loading import load_model
+    from libero_ivra.policies.pi05.policy import Pi05Policy
+    from libero_ivra.policies.pi05.processing import Pi05Processor
+    from libero_ivra.policies.pi05.tokenizer import load_tokenizer
+
+    unknown = sorted(set(preset.model) - set(MODEL_SETTINGS))
+    if unknown:
+        raise UserError(f"model preset {preset.name!r}: unknown π0.5 settings {', '.join(unknown)}")
+    folder = checkpoint.folder
+    config = read_config(folder)
+    processors = read_processors(folder)
+    settings = processors.tokenizer
+    if settings is not None and (settings.padding, settings.padding_side) != ("max_length", "right"):
+        raise UserError(f"π0.5 checkpoint {folder}: its tokenizer step pads {settings.padding}/{settings.padding_side}; "
+                        "LeRobot's π0.5 pads right to max_length")
+    tokenizer = load_tokenizer(folder, settings.max_length if settings else config.tokenizer_max_length)
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    model = load_model(folder, device=device, dtype=dtype, config=config)
+    return Pi05Policy(model, Pi05Processor(config, processors, tokenizer), preset.protocol,
+                      n_action_steps=int(preset.model.get("n_action_steps", config.n_action_steps)),
+                      numerics=preset.numerics, ivra=ivra)
+
+
+def make_tiny_checkpoint(directory, seed: int = 0):
+    from libero_ivra.policies.pi05.tiny import make_tiny_checkpoint as make
+
+    return make(directory, seed=seed)

@@ -2,8 +2,9 @@
 
 LeRobot loads with ``strict=False`` and prints the error (``modeling_pi05.py:1021, 1046-1047``), so
 a file that misses weights runs with random ones. Here every key of the model must be in the file
-and every key of the file in the model, with its shape; the one allowed absence is the VLM's
-``embed_tokens.weight``, tied to ``paligemma.lm_head.weight`` (the file's metadata records the tie).
+and every key of the file in the model, with its shape (``lerobot.checkpoint.assign_strict``); the one
+allowed absence is the VLM's ``embed_tokens.weight``, tied to ``paligemma.lm_head.weight`` (the
+file's metadata records the tie), which takes the LM head's values.
 """
 
 from __future__ import annotations
@@ -12,17 +13,17 @@ import logging
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError, safe_open
 
-from libero_ivra.errors import UserError
+from libero_ivra.policies.lerobot.checkpoint import assign_strict, read_weights
 from libero_ivra.policies.meta_init import check_materialised, parameters_on_meta
 from libero_ivra.policies.pi05.config import Pi05Config, read_config
-from libero_ivra.policies.pi05.modeling import FLOAT32_PARAMS, PI05Model, tie_embeddings
+from libero_ivra.policies.pi05.modeling import FLOAT32_PARAMS, PI05Model, tie_embeddings, untie_embeddings
 
 log = logging.getLogger(__name__)
 
 WEIGHTS = "model.safetensors"
 TIED_KEY = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
+LM_HEAD_KEY = "model.paligemma_with_expert.paligemma.lm_head.weight"
 
 
 def build_on_meta(config: Pi05Config) -> PI05Model:
@@ -38,35 +39,6 @@ def count_parameters(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def read_weights(folder: Path) -> dict[str, torch.Tensor]:
-    path = Path(folder) / WEIGHTS
-    if not path.is_file():
-        raise UserError(f"π0.5 checkpoint {folder} has no {WEIGHTS}")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            return {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError) as error:
-        raise UserError(f"π0.5 weights {path} are unreadable: {error}") from None
-
-
-def check_keys(model: PI05Model, tensors: dict[str, torch.Tensor], folder: Path) -> None:
-    """Refuse (one line) a file whose keys or shapes differ from the model's."""
-    own = {k: v for k, v in model.state_dict(keep_vars=True).items() if k != TIED_KEY}
-    missing = sorted(set(own) - set(tensors))
-    unexpected = sorted(set(tensors) - set(own))
-    if missing or unexpected:
-        parts = []
-        if missing:
-            parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
-        if unexpected:
-            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
-        raise UserError(f"π0.5 checkpoint {folder} does not match its config: weights " + ", ".join(parts))
-    for key, tensor in tensors.items():
-        if tuple(tensor.shape) != tuple(own[key].shape):
-            raise UserError(f"π0.5 checkpoint {folder}: {key} has shape {tuple(tensor.shape)}, the config gives "
-                            f"{tuple(own[key].shape)}")
-
-
 def model_dtype(name: str, dtype: torch.dtype) -> torch.dtype:
     """LeRobot's mixed precision: in bfloat16 the listed parameters stay float32."""
     if dtype == torch.float32 or any(part in name for part in FLOAT32_PARAMS):
@@ -77,15 +49,18 @@ def model_dtype(name: str, dtype: torch.dtype) -> torch.dtype:
 def load_model(folder: Path, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
                config: Pi05Config | None = None) -> PI05Model:
     """``PI05Model`` from a checkpoint folder, on ``device``, in ``dtype`` (float32, or bfloat16 with
-    LeRobot's float32 exceptions)."""
+    LeRobot's float32 exceptions). Keys and shapes are checked by the LeRobot core's strict loader."""
     folder = Path(folder)
     config = config or read_config(folder)
     tensors = read_weights(folder)
-    model = build_on_meta(config)
-    check_keys(model, tensors, folder)
-    model.load_state_dict(
-        {k: v.to(device=device, dtype=model_dtype(k, dtype)) for k, v in tensors.items()}, strict=False, assign=True
-    )
+    with parameters_on_meta():
+        model = PI05Model(config)
+    untie_embeddings(model)  # transformers ties them at build; the embedding gets the LM head's tensor, then is tied to it
+    for name, param in model.named_parameters():
+        param.data = param.data.to(model_dtype(name, dtype))
+    if LM_HEAD_KEY in tensors and TIED_KEY not in tensors:
+        tensors[TIED_KEY] = tensors[LM_HEAD_KEY]
+    assign_strict(model, tensors, prefix="", where=f"π0.5 checkpoint {folder}", device=device)
     tie_embeddings(model)
     model.to(device)  # buffers (rotary tables) built on the CPU
     check_materialised(model)

@@ -23,9 +23,8 @@ transformers its checkpoints were trained with does (pi05.md 4; openpi ``transfo
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -40,6 +39,7 @@ from transformers.models.gemma.modeling_gemma import (
 from transformers.models.paligemma.modeling_paligemma import PaliGemmaForConditionalGeneration
 from transformers.models.siglip.modeling_siglip import SiglipVisionModel
 
+from libero_ivra.ivra import IVRAInjector, affinity_weights
 from libero_ivra.policies.lerobot.masks import make_att_2d_masks, position_ids
 from libero_ivra.policies.lerobot.sampling import euler_sample, sinusoidal_time_embedding
 from libero_ivra.policies.pi05.config import GemmaShape, Pi05Config, Pi05Shape
@@ -57,11 +57,6 @@ FLOAT32_PARAMS = (
     "post_attention_layernorm",
     "model.norm",
 )
-
-#: A prefix-layer hook: ``(layer_index, hidden [B, L, D]) -> hidden``, called on the input of
-#: each VLM decoder layer during the prefix pass (IVRA uses it; None leaves the pass untouched).
-PrefixHook = Callable[[int, torch.Tensor], torch.Tensor]
-
 
 def gemma_config(shape: GemmaShape, vocab: int) -> GemmaConfig:
     config = GemmaConfig(
@@ -158,13 +153,31 @@ class PaliGemmaWithExpert(nn.Module):
         self.gemma_expert = ExpertLM(gemma_config(shape.expert, shape.vocab))
 
 
-@dataclass
 class PrefixCache:
-    """The prefix pass's result: per-layer rotated keys and values, and the prefix pad mask."""
+    """The prefix pass's per-layer rotated keys and values, and the prefix pad mask.
 
-    keys: list[torch.Tensor]
-    values: list[torch.Tensor]
-    pad_mask: torch.Tensor  # [B, P] bool
+    It is the ``cache`` transformers' ``GemmaAttention`` writes into during the prefix pass
+    (``update`` keeps this pass's K/V and returns them, as a fresh ``DynamicCache`` does); the
+    expert then reads it layer by layer and never writes into it.
+    """
+
+    def __init__(self, pad_mask: torch.Tensor):
+        self.keys: list[torch.Tensor] = []
+        self.values: list[torch.Tensor] = []
+        self.pad_mask = pad_mask  # [B, P] bool
+
+    def update(self, keys: torch.Tensor, values: torch.Tensor, layer_idx: int, *args, **kwargs):
+        if layer_idx != len(self.keys):
+            raise RuntimeError(f"prefix layers must run in order: got layer {layer_idx} after {len(self.keys)}")
+        self.keys.append(keys)
+        self.values.append(values)
+        return keys, values
+
+    def blind(self) -> PrefixCache:
+        """The same K/V with every prefix token masked (tests of what the prefix contributes)."""
+        other = PrefixCache(torch.zeros_like(self.pad_mask))
+        other.keys, other.values = self.keys, self.values
+        return other
 
 
 def attention_mask_4d(allowed: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -173,24 +186,21 @@ def attention_mask_4d(allowed: torch.Tensor, dtype: torch.dtype = torch.float32)
 
 
 def _attend(attn: nn.Module, hidden: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, mask: torch.Tensor,
-            past: tuple[torch.Tensor, torch.Tensor] | None = None):
-    """Gemma self-attention with explicit K/V: returns (o_proj output, this pass's rotated (k, v))."""
+            past: tuple[torch.Tensor, torch.Tensor]):
+    """The expert's Gemma self-attention, its keys and values after the prefix's: -> o_proj output."""
     b, n, _ = hidden.shape
     split = (b, n, -1, attn.head_dim)
     q = attn.q_proj(hidden).view(split).transpose(1, 2)
     k = attn.k_proj(hidden).view(split).transpose(1, 2)
     v = attn.v_proj(hidden).view(split).transpose(1, 2)
     q, k = apply_rotary_pos_emb(q, k, cos, sin)
-    own = (k, v)
-    if past is not None:
-        k = torch.cat([past[0], k], dim=2)
-        v = torch.cat([past[1], v], dim=2)
-    out, _ = eager_attention_forward(attn, q, k, v, mask.to(q.dtype) if q.dtype != mask.dtype else mask,
-                                     scaling=attn.scaling)
+    k = torch.cat([past[0], k], dim=2)
+    v = torch.cat([past[1], v], dim=2)
+    out, _ = eager_attention_forward(attn, q, k, v, mask, scaling=attn.scaling)
     out = out.reshape(b, n, -1)
     if out.dtype != attn.o_proj.weight.dtype:
         out = out.to(attn.o_proj.weight.dtype)
-    return attn.o_proj(out), own
+    return attn.o_proj(out)
 
 
 class PI05Core(nn.Module):
@@ -242,30 +252,35 @@ class PI05Core(nn.Module):
         pad = torch.cat([image_masks[:, :, None].expand(b, s, n).reshape(b, s * n), token_mask.bool()], dim=1)
         return embs, pad, features.view(b, s, n, -1)
 
-    def prefix_pass(self, embs: torch.Tensor, pad_mask: torch.Tensor, hook: PrefixHook | None = None,
-                    hidden_out: list | None = None) -> PrefixCache:
+    def prefix_pass(self, embs: torch.Tensor, pad_mask: torch.Tensor, hidden_out: list | None = None) -> PrefixCache:
         """Every VLM layer once over the prefix (bidirectional among valid tokens) -> K/V cache.
-        ``hidden_out`` collects each layer's output and, last, the final norm's (unused by π0.5)."""
+
+        The layers run as transformers' ``GemmaDecoderLayer`` modules (so ``ivra.IVRAInjector``'s
+        hooks on ``language_model.layers`` apply here, and only here: the flow steps never call
+        them). ``hidden_out`` collects each layer's output and, last, the final norm's (unused by π0.5).
+        """
         lm = self.vlm.language_model
         allowed = make_att_2d_masks(pad_mask, torch.zeros_like(pad_mask))
-        mask = attention_mask_4d(allowed)
+        mask = attention_mask_4d(allowed).to(embs.device)
         positions = position_ids(pad_mask)
         x = embs.to(self.compute_dtype)
         cos, sin = lm.rotary_emb(x, positions)
-        keys, values = [], []
-        for i, layer in enumerate(lm.layers):
-            if hook is not None:
-                x = hook(i, x)
-            attn_out, (k, v) = _attend(layer.self_attn, layer.input_layernorm(x), cos, sin, mask)
-            keys.append(k)
-            values.append(v)
-            x = x + attn_out
-            x = x + layer.mlp(layer.post_attention_layernorm(x))
+        cache = PrefixCache(pad_mask)
+        for layer in lm.layers:
+            x = layer(x, attention_mask=mask, position_ids=positions, cache=cache, position_embeddings=(cos, sin))
             if hidden_out is not None:
                 hidden_out.append(x)
         if hidden_out is not None:
             hidden_out.append(lm.norm(x))
-        return PrefixCache(keys, values, pad_mask)
+        return cache
+
+    def ivra_context(self, ivra: IVRAInjector | None, features: torch.Tensor, image_masks: torch.Tensor):
+        """IVRA on the visual tokens of the present cameras during the prefix pass (``ivra_spans``)."""
+        if ivra is None or not ivra.config.enabled:
+            return contextlib.nullcontext()
+        starts, views = ivra_spans(image_masks, self.config.shape.tokens_per_image)
+        weights = affinity_weights(features[:, views], clip_negative=ivra.config.clip_negative)
+        return ivra.visual_tokens(starts, weights)
 
     def time_condition(self, t: torch.Tensor) -> torch.Tensor:
         """adaRMS condition silu(time_mlp_out(silu(time_mlp_in(sinusoid(t))))) ``[B, width]``."""
@@ -290,12 +305,12 @@ class PI05Core(nn.Module):
         att[:, 0] = 1
         own = make_att_2d_masks(suffix_pad, att)
         prefix = cache.pad_mask[:, None, :].expand(b, n, cache.pad_mask.shape[1])
-        mask = attention_mask_4d(torch.cat([prefix, own], dim=2))
+        mask = attention_mask_4d(torch.cat([prefix, own], dim=2)).to(x.device)
         positions = cache.pad_mask.long().sum(-1, keepdim=True) + position_ids(suffix_pad)
         cos, sin = expert.rotary_emb(x, positions)
         for i, layer in enumerate(expert.layers):
             h, gate = layer.input_layernorm(x, cond)
-            attn_out, _ = _attend(layer.self_attn, h, cos, sin, mask, past=(cache.keys[i], cache.values[i]))
+            attn_out = _attend(layer.self_attn, h, cos, sin, mask, past=(cache.keys[i], cache.values[i]))
             x = x + attn_out * gate
             h, gate = layer.post_attention_layernorm(x, cond)
             x = x + layer.mlp(h.to(layer.mlp.up_proj.weight.dtype)) * gate
@@ -304,15 +319,16 @@ class PI05Core(nn.Module):
         return self.action_out_proj(out.to(self.action_out_proj.weight.dtype)).float()
 
     def sample_actions(self, images, image_masks, tokens, token_mask, noise: torch.Tensor,
-                       hook: PrefixHook | None = None, steps: int | None = None, trace: dict | None = None
-                       ) -> torch.Tensor:
+                       steps: int | None = None, trace: dict | None = None,
+                       ivra: IVRAInjector | None = None) -> torch.Tensor:
         """Euler flow from t = 1 (noise ``[B, 50, 32]``) to 0 in ``num_inference_steps`` expert passes.
         t_k is the float32 of the Python value 1 + k·dt (dt = -1/N), x <- x + dt·v. Returns the
         padded normalised chunk ``[B, 50, 32]`` in float32."""
         steps = self.config.num_inference_steps if steps is None else steps
         embs, pad, features = self.embed_prefix(images, image_masks, tokens, token_mask)
         hidden = [] if trace is not None else None
-        cache = self.prefix_pass(embs, pad, hook=hook, hidden_out=hidden)
+        with self.ivra_context(ivra, features, image_masks):
+            cache = self.prefix_pass(embs, pad, hidden_out=hidden)
         if trace is not None:
             trace.update(siglip=features, prefix_embs=embs, prefix_pad_mask=pad, prefix_hidden=hidden,
                          v=[], time_cond=[])
@@ -324,6 +340,18 @@ class PI05Core(nn.Module):
             return v
 
         return euler_sample(field, noise.float().to(embs.device), steps)
+
+
+def ivra_spans(image_masks: torch.Tensor, tokens_per_image: int) -> tuple[torch.Tensor, list[int]]:
+    """The image slots IVRA mixes and where their tokens start: ``([B, V] starts, slot indices)``.
+
+    Slot s occupies prefix rows ``[256 s, 256 (s + 1))``. Only slots whose mask is True in every
+    sample are mixed (the present cameras; LeRobot puts the empty ones after them), so empty
+    cameras, text, state and action tokens are untouched.
+    """
+    views = [s for s in range(image_masks.shape[1]) if bool(image_masks[:, s].all())]
+    starts = torch.tensor([s * tokens_per_image for s in views], dtype=torch.long)
+    return starts[None].expand(image_masks.shape[0], -1), views
 
 
 class PI05Model(nn.Module):
