@@ -26,13 +26,15 @@ def torch_one_thread():
 
 @pytest.fixture(scope="session")
 def tiny_checkpoints(tmp_path_factory):
-    """Tiny random checkpoints (seed 0) of every model kind, in ``<root>/openvla``, ``<root>/flower`` and ``<root>/oft``."""
-    from libero_ivra.policies import flower, oft, openvla
+    """Tiny random checkpoints (seed 0) of every model kind, in ``<root>/openvla``, ``<root>/flower``, ``<root>/oft``
+    and ``<root>/pi05``."""
+    from libero_ivra.policies import flower, oft, openvla, pi05
 
     root = tmp_path_factory.mktemp("tiny")
     openvla.make_tiny_checkpoint(root / "openvla", seed=0)
     flower.make_tiny_checkpoint(root / "flower", seed=0)
     oft.make_tiny_checkpoint(root / "oft", seed=0)
+    pi05.make_tiny_checkpoint(root / "pi05", seed=0)
     return root
 
 

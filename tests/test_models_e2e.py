@@ -24,8 +24,8 @@ def test_plumbing_policies_run_with_the_defaults(tmp_path, model):
         assert (ep.error, ep.steps) == (None, 3)
 
 
-# Chunking models run past their first chunk (FLOWER 10 actions, OpenVLA-OFT 8).
-@pytest.mark.parametrize("model, steps", [("openvla", 3), ("oft", 9), ("flower", 12)])
+# Chunking models run past their first chunk (FLOWER 10 actions, OpenVLA-OFT 8, π0.5 10).
+@pytest.mark.parametrize("model, steps", [("openvla", 3), ("oft", 9), ("flower", 12), ("pi05", 12)])
 def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, steps):
     ckpt, out = tmp_path / "ckpt", tmp_path / "out"
     main(["make-tiny", model, str(ckpt)])
@@ -39,7 +39,8 @@ def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, ste
         off, on = sorted(runs, key=lambda r: r.spec["policy"]["ivra"]["enabled"])
         assert off.protocol_hash == on.protocol_hash and off.policy_hash != on.policy_hash
         assert on.spec["policy"]["ivra"]["enabled"] and not off.spec["policy"]["ivra"]["enabled"]
-        assert on.spec["policy"]["ivra"]["spans"] == {"openvla": "patches", "oft": "patches", "flower": "released"}[model]
+        assert on.spec["policy"]["ivra"]["spans"] == {"openvla": "patches", "oft": "patches", "flower": "released",
+                                                        "pi05": "patches"}[model]
         if model == "flower":
             # The hub is offline in the tests: the <Flow> stand-in, recorded as such.
             assert {r.spec["policy"]["model_settings"]["flow_embedding_source"] for r in runs} == {"checkpoint"}
