@@ -68,6 +68,9 @@ COMMANDS = {
                          "--out", str(t / "out")]),
     "nightly": (OFFLINE, "mbreuss/flower_libero_goal",
                 lambda t: ["nightly", "--config", _nightly_config(t), "--store", str(t / "out")]),
+    "run pi05": (OFFLINE, "lerobot/pi05_libero_finetuned",
+                 lambda t: ["run", "--suite", "goal", "--model", "pi05", "--tasks", "0", "--trials", "1",
+                            "--out", str(t / "out")]),
     "affinity": (UNREACHABLE, "mbreuss/flower_libero_goal",
                  lambda t: ["affinity", "--model", "flower", "--suite", "goal", "--out", str(t / "out" / "fig.png")]),
 }
