@@ -32,6 +32,7 @@ from libero_ivra.policies.pi05.tokenizer import PromptTokenizer
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pi05_tiny"
 META = json.loads((FIXTURE / "fixture_meta.json").read_text())
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # as the fixture ran; faster on a shared machine
 
 # 10 x max|fp64-fp32| of the reference (fixture_meta.json fp64_vs_fp32), rounded up.
 TOL_SIGLIP = 2e-4         # spread 1.6e-5
@@ -191,17 +192,27 @@ def test_prompt_cleans_the_task():
 
 # -- wrong variants (README table; sample 0, max |Δ| of the normalised chunk) ---------------------------
 
+_PREFIX_CACHE: dict = {}
+
+
 def run_variant(core, data, *, images_scale=1.0, text_scale=1.0, masks=None, blind=False, time_fn=None,
                 steps=10, prompt_ids=None):
-    """The reference flow with one deviation, built from the model's own stages."""
+    """The reference flow with one deviation, built from the model's own stages. Variants that leave
+    the prefix as it is share one prefix pass (it is deterministic)."""
     slots, image_masks, ids, mask = model_inputs(data, prompt_ids=prompt_ids)
     if masks is not None:
         image_masks = masks
+    same_prefix = images_scale == 1.0 and text_scale == 1.0 and masks is None and prompt_ids is None
     with torch.inference_mode():
-        embs, pad, _ = core.embed_prefix(slots, image_masks, ids, mask)
-        n_img = slots.shape[1] * 256
-        embs = torch.cat([embs[:, :n_img] * images_scale, embs[:, n_img:] * text_scale], dim=1)
-        cache = core.prefix_pass(embs, pad)
+        if same_prefix and id(core) in _PREFIX_CACHE:
+            cache = _PREFIX_CACHE[id(core)]
+        else:
+            embs, pad, _ = core.embed_prefix(slots, image_masks, ids, mask)
+            n_img = slots.shape[1] * 256
+            embs = torch.cat([embs[:, :n_img] * images_scale, embs[:, n_img:] * text_scale], dim=1)
+            cache = core.prefix_pass(embs, pad)
+            if same_prefix:
+                _PREFIX_CACHE[id(core)] = cache
         if blind:
             cache = cache.blind()
         x = torch.from_numpy(data[0]["s0_noise"])[None]
