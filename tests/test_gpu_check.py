@@ -21,7 +21,7 @@ import make_kit  # noqa: E402
 
 
 def test_dry_run_models_and_a_failing_phase(tmp_path, monkeypatch, torch_one_thread):
-    """Cost: ~15 s (a tiny OpenVLA and a tiny OpenVLA-OFT on CPU)."""
+    """Cost: ~25 s (a tiny OpenVLA, OpenVLA-OFT and π0.5 on CPU)."""
     kit = tmp_path / "kit"
     (kit / "site").mkdir(parents=True)
     with tarfile.open(kit / "kit.tar.xz", "w:xz") as tar:
@@ -42,6 +42,8 @@ def test_dry_run_models_and_a_failing_phase(tmp_path, monkeypatch, torch_one_thr
     assert set(openvla["ivra_overhead"]) == {"strict batch 1", "fast batch 2"}
     oft = result["models"]["oft"]  # continuous chunks: how far fast moves them is measured too
     assert all(v > 0 for v in oft["policy_steps_per_s"].values()) and oft["max_abs_difference_fast_vs_strict"] >= 0
+    pi05 = result["models"]["pi05"]  # flow chunks: the same figures
+    assert all(v > 0 for v in pi05["policy_steps_per_s"].values()) and pi05["max_abs_difference_fast_vs_strict"] >= 0
     assert all("seconds" in result[p] and "rss_peak_mib" in result[p] for p in ("egl", "models"))
 
 

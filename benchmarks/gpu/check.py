@@ -16,7 +16,7 @@ phases still run).
   rendered by EGL on the GPU, with the plumbing policies of ``bench_runner.py``.
 - ``simulator``: env steps/s with 1, 4, 8 and 16 workers (one slot each) under the ``zero``
   policy, which reads no frame: the simulator's ceiling on this machine.
-- ``models``: each kind of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT) at its real shape with random weights, built on the
+- ``models``: each kind of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT, π0.5) at its real shape with random weights, built on the
   GPU in bf16: policy steps/s at batch 1 ``strict`` and batch 16 ``fast``, the fraction of
   action outputs that differ between the two on the same inputs, and IVRA's overhead.
 - ``flash_attention``: whether FlashAttention-2 imports (``strict`` uses it when it does).
@@ -277,10 +277,75 @@ def _ivra_of(preset: str):
     return ivra
 
 
+def _pi05_kind() -> ModelKind:
+    """π0.5 at its real shape (3.62 B parameters: SigLIP so400m, Gemma 2B, Gemma 300M expert) with random
+    weights in bf16 with LeRobot's float32 exceptions, or the ``make-tiny pi05`` checkpoint in float32.
+    Inputs: the pi05_tiny fixture's three LIBERO-like observations through the π0.5 processor (the tiny
+    checkpoint's word-level tokenizer stands in for PaliGemma's; prompts are padded to 200 either way);
+    acts return the normalised 50 x 7 chunks of fixed noise; IVRA is the preset's (Gemma layer 9)."""
+
+    def build(tiny: bool, device, dtype, samples: int):
+        import numpy as np
+        import torch
+
+        from libero_ivra.policies.lerobot.observation import libero_state
+        from libero_ivra.policies.lerobot.processors import read_processors
+        from libero_ivra.policies.pi05 import make_tiny_checkpoint
+        from libero_ivra.policies.pi05.config import SHAPE_FILE, read_config
+        from libero_ivra.policies.pi05.loading import load_model, model_dtype
+        from libero_ivra.policies.pi05.modeling import PI05Model, tie_embeddings
+        from libero_ivra.policies.pi05.processing import Pi05Processor
+        from libero_ivra.policies.pi05.tokenizer import load_tokenizer
+
+        folder = make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="pi05-tiny-")))
+        processor = Pi05Processor(read_config(folder), read_processors(folder), load_tokenizer(folder))
+        if tiny:
+            model = load_model(folder, device=device, dtype=dtype)
+        else:
+            (folder / SHAPE_FILE).unlink()  # config.json's variants: gemma_2b, gemma_300m, so400m
+            with torch.device(device):
+                model = PI05Model(read_config(folder))
+            tie_embeddings(model)
+            for name, param in model.named_parameters():
+                param.data = param.data.to(model_dtype(name, dtype))
+            model = model.eval().requires_grad_(False)
+        data = np.load(ROOT / "tests" / "fixtures" / "pi05_tiny" / "inputs.npz")
+        pick = [i % 3 for i in range(samples)]
+        frames = {f"observation.images.{k}": np.stack([data[f"s{i}_pixels_{k}"][::-1, ::-1] for i in pick])
+                  for k in ("image", "image2")}
+        state = libero_state(*(np.stack([data[f"s{i}_robot0_{k}"] for i in pick])
+                               for k in ("eef_pos", "eef_quat", "gripper_qpos")))
+        batch = processor.inputs(frames, state, [TEXTS[i % len(TEXTS)] for i in range(samples)])
+        noise = torch.randn(samples, 50, 32, generator=torch.Generator().manual_seed(0))
+        inputs = tuple(t.to(device) for t in (batch.images, batch.image_masks, batch.tokens, batch.token_mask, noise))
+        return model, inputs
+
+    def act(model, inputs, numerics: str, batch: int):
+        import torch
+
+        step = 1 if numerics == "strict" else batch
+        injector = getattr(model, "ivra_injector", None)
+        with torch.inference_mode():
+            return torch.cat([model.model.sample_actions(*(t[i:i + step] for t in inputs), ivra=injector)[..., :7]
+                              .float().cpu() for i in range(0, len(inputs[0]), step)]).numpy()
+
+    def ivra(model, enabled: bool) -> None:
+        from libero_ivra.ivra import IVRAInjector
+        from libero_ivra.presets import load_policy_preset
+
+        if getattr(model, "ivra_injector", None) is not None:
+            model.ivra_injector.remove()
+        model.ivra_injector = IVRAInjector(model.model.vlm.language_model.layers,
+                                           replace(load_policy_preset("pi05").ivra, enabled=True)) if enabled else None
+
+    return ModelKind(build=build, act=act, ivra=ivra)
+
+
 #: One entry per model kind.
 MODEL_KINDS: dict[str, ModelKind] = {
     "openvla": ModelKind(build=_openvla_build, act=_openvla_act, ivra=_ivra_of("openvla")),
     "oft": ModelKind(build=_oft_build, act=_oft_act, ivra=_ivra_of("oft")),
+    "pi05": _pi05_kind(),
 }
 
 
