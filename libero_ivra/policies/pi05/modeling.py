@@ -284,7 +284,7 @@ class PI05Core(nn.Module):
 
     def time_condition(self, t: torch.Tensor) -> torch.Tensor:
         """adaRMS condition silu(time_mlp_out(silu(time_mlp_in(sinusoid(t))))) ``[B, width]``."""
-        # Float64 on every device (LeRobot's get_safe_dtype keeps float64 on CPU and CUDA), then t's dtype.
+        # Float64 (LeRobot: get_safe_dtype(float64, device); float64 on CPU, the fixture's path), then t's dtype.
         emb = sinusoidal_time_embedding(t, self.action_in_proj.out_features, self.config.min_period,
                                         self.config.max_period).to(t.dtype)
         emb = emb.to(self.time_mlp_in.weight.dtype)
