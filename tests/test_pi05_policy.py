@@ -17,7 +17,7 @@ import torch
 from libero_ivra.affinity import capture_block
 from libero_ivra.errors import UserError
 from libero_ivra.ivra import IVRAInjector, affinity_weights, ivra_mix
-from libero_ivra.policies.hub import Checkpoint
+from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.lerobot.noise import chunk_noise
 from libero_ivra.presets import IVRAConfig, load_policy_preset
 from libero_ivra.spec import EpisodeKey, build_spec

@@ -17,7 +17,7 @@ from libero_ivra.errors import UserError
 if TYPE_CHECKING:
     import torch
 
-    from libero_ivra.policies.hub import Checkpoint
+    from libero_ivra.hub import Checkpoint
     from libero_ivra.policies.pi05.policy import Pi05Policy
     from libero_ivra.presets import IVRAConfig, PolicyPreset, Suite
 

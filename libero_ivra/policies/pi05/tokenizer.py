@@ -16,7 +16,7 @@ import numpy as np
 from tokenizers import Tokenizer
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies import hub
+from libero_ivra import hub
 
 TOKENIZER_REPO = "google/paligemma-3b-pt-224"
 TOKENIZER_FILE = "tokenizer.json"
