@@ -23,6 +23,10 @@ CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
     # LeRobot's save: the policy config, weights and both processor pipelines with their normaliser
     # files; the base VLM (config, tokenizer) is resolved from the vlm_model_name it names.
     "smolvla": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors"),
+    # LeRobot's π0.5 save, the same files; the gated PaliGemma tokenizer comes from its own repo unless
+    # a tokenizer.json sits beside the weights (tiny checkpoints, which also state their shape).
+    "pi05": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors",
+             "tokenizer.json", "libero_ivra_shape.json"),
 }
 MODEL_KINDS = tuple(CHECKPOINT_FILES)
 #: A preset may also name its own policy class by import path, ``module.path:ClassName`` (docs/policies.md).
