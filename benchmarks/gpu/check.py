@@ -15,7 +15,7 @@ that stopped it (the other phases still run), or why it was dropped.
 - ``episodes:<scene>`` for the kit's first scene: one full episode per protocol (OpenVLA:
   agentview 256, every frame read; FLOWER: agentview + wrist 224, read every 10 steps) through
   the runner, frames rendered by EGL on the GPU, with the plumbing policies of ``bench_runner.py``.
-- ``model:<kind>``, one phase per entry of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT, FLOWER), at the
+- ``model:<kind>``, one phase per entry of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT, FLOWER, SmolVLA, π0.5), at the
   real shape with random weights (``random_weights``: built on the meta device, drawn on the GPU)
   in the kind's GPU dtype: policy steps/s at batch 1 ``strict`` and batch 16 ``fast``, the
   fraction of actions that differ between the two on the same inputs, and IVRA's overhead.
@@ -455,6 +455,150 @@ def _flower_act(model, inputs, numerics: str, batch: int):
     return torch.cat(chunks).numpy()
 
 
+#: A LIBERO robot state of the kind the renders come with (eef position, an (x, y, z, w) quaternion, the
+#: two gripper fingers), varied per sample: the LeRobot kinds' state inputs.
+def _robot_state(samples: int):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    quat = rng.normal(size=(samples, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    return rng.normal(0.0, 0.1, (samples, 3)) + [0.0, 0.0, 1.0], quat, rng.uniform(-0.04, 0.04, (samples, 2))
+
+
+def _smolvla_build(tiny: bool, device, dtype, samples: int):
+    """SmolVLA in the ``HuggingFaceVLA/smolvla_libero`` layout (32 VLM layers, expert 0.5; 557.6 M parameters
+    built, 604.9 M with LeRobot's unused lm_head), its weights drawn on ``device`` in ``dtype`` with
+    LeRobot's float32 exceptions, or the ``make-tiny smolvla`` checkpoint. Inputs: the kit's two renders
+    turned as the LeRobot LIBERO step turns them (both cameras), prompts of 6-20 random token ids
+    (right-padded: the fast batch pads), the LIBERO state, fixed noise."""
+    import torch
+
+    from libero_ivra.policies.lerobot import flip_180, image_tensor
+    from libero_ivra.policies.lerobot.observation import libero_state
+    from libero_ivra.policies.smolvla import SmolVLA, load_smolvla, make_tiny_checkpoint
+    from libero_ivra.policies.smolvla.layouts import HUGGINGFACEVLA_LIBERO, vlm_config_for
+    from libero_ivra.policies.smolvla.loading import cast
+
+    if tiny:
+        model = load_smolvla(make_tiny_checkpoint(_scratch("smolvla-tiny-")), device=device, dtype=dtype).model
+    else:
+        torch.manual_seed(0)
+        with torch.device(device):
+            model = SmolVLA(HUGGINGFACEVLA_LIBERO, vlm_config_for(HUGGINGFACEVLA_LIBERO))
+        cast(model, dtype).eval().requires_grad_(False)
+    cams = [flip_180(image_tensor(frame[None])) for frame in FRAMES]
+    images = [torch.cat([cams[(i + v) % 2] for i in range(samples)]).to(device) for v in range(2)]
+    g = torch.Generator().manual_seed(0)
+    vocab = model.vlm_config.text_config.vocab_size
+    lengths = [6 + (7 * i) % 15 for i in range(samples)]
+    tokens = torch.full((samples, max(lengths)), 2, dtype=torch.long)
+    mask = torch.zeros((samples, max(lengths)), dtype=torch.bool)
+    for i, n in enumerate(lengths):
+        tokens[i, :n] = torch.randint(3, vocab, (n,), generator=g)
+        mask[i, :n] = True
+    state = torch.nn.functional.pad(libero_state(*_robot_state(samples)), (0, model.config.max_state_dim - 8))
+    noise = torch.randn(samples, model.config.chunk_size, model.config.max_action_dim, generator=g)
+    model.check_ivra = None
+    return model, (images, tokens.to(device), mask.to(device), state.to(device), noise.to(device))
+
+
+def _smolvla_act(model, inputs, numerics: str, batch: int):
+    """Normalised chunks ``[samples, 50, 7]``: strict one sample per call (its own prompt length), fast padded batches."""
+    import torch
+
+    from libero_ivra.policies.smolvla import ivra as smolvla_ivra
+
+    images, tokens, mask, state, noise = inputs
+    step = 1 if numerics == "strict" else batch
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(tokens), step):
+            rows = slice(i, i + step)
+            tok, msk = tokens[rows], mask[rows]
+            if step == 1:
+                tok, msk = tok[:, : int(msk.sum())], msk[:, : int(msk.sum())]
+            model_images, masks = model.prepare_images([c[rows] for c in images])
+            embs, pad, att, features = model.embed_prefix(model_images, masks, tok, msk, state[rows])
+            hook = None
+            if model.check_ivra is not None:
+                cfg = model.check_ivra
+                layers = smolvla_ivra.resolve_layers(cfg, len(model.vlm_with_expert.text_model.layers))
+                hook = smolvla_ivra.prefix_hook(cfg, layers, features, model.vlm_config.scale_factor, model.tokens_per_image)
+            out.append(model.sample_from_prefix(embs, pad, att, noise[rows], hook=hook)[:, :, :7].float().cpu())
+    return torch.cat(out).numpy()
+
+
+def _smolvla_ivra(model, enabled: bool) -> None:
+    """The preset's IVRA (layer 20 of 32); the tiny model's middle layer when it has fewer."""
+    from libero_ivra.presets import load_policy_preset
+
+    ivra = replace(load_policy_preset("smolvla").ivra, enabled=True)
+    if enabled and len(model.vlm_with_expert.text_model.layers) <= max(ivra.layers):
+        ivra = replace(ivra, layers=(len(model.vlm_with_expert.text_model.layers) // 2,))
+    model.check_ivra = ivra if enabled else None
+
+
+def _pi05_build(tiny: bool, device, dtype, samples: int):
+    """π0.5 at its real shape (3.62 B parameters: SigLIP so400m, Gemma 2B, Gemma 300M expert), its weights
+    drawn on ``device`` in ``dtype`` with LeRobot's float32 exceptions, or the ``make-tiny pi05`` checkpoint.
+    Inputs: the kit's two renders turned as the LeRobot LIBERO step turns them and the LIBERO state through
+    the π0.5 processor (the tiny checkpoint's word-level tokenizer stands in for PaliGemma's; prompts are
+    padded to 200 either way); fixed noise."""
+    import numpy as np
+    import torch
+
+    from libero_ivra.policies.lerobot.observation import libero_state
+    from libero_ivra.policies.lerobot.processors import read_processors
+    from libero_ivra.policies.pi05 import make_tiny_checkpoint
+    from libero_ivra.policies.pi05.config import SHAPE_FILE, read_config
+    from libero_ivra.policies.pi05.loading import load_model, model_dtype
+    from libero_ivra.policies.pi05.modeling import PI05Model, tie_embeddings
+    from libero_ivra.policies.pi05.processing import Pi05Processor
+    from libero_ivra.policies.pi05.tokenizer import load_tokenizer
+
+    folder = make_tiny_checkpoint(_scratch("pi05-tiny-"))
+    processor = Pi05Processor(read_config(folder), read_processors(folder), load_tokenizer(folder))
+    if tiny:
+        model = load_model(folder, device=device, dtype=dtype)
+    else:
+        (folder / SHAPE_FILE).unlink()  # config.json's variants: gemma_2b, gemma_300m, so400m
+        torch.manual_seed(0)
+        with torch.device(device):
+            model = PI05Model(read_config(folder))
+        tie_embeddings(model)
+        for name, param in model.named_parameters():
+            param.data = param.data.to(model_dtype(name, dtype))
+        model = model.eval().requires_grad_(False)
+    frames = {f"observation.images.{k}": np.stack([FRAMES[(i + v) % 2][::-1, ::-1] for i in range(samples)])
+              for v, k in enumerate(("image", "image2"))}
+    batch = processor.inputs(frames, libero_state(*_robot_state(samples)), [TEXTS[i % len(TEXTS)] for i in range(samples)])
+    noise = torch.randn(samples, 50, 32, generator=torch.Generator().manual_seed(0))
+    model.ivra_injector = None
+    return model, tuple(t.to(device) for t in (batch.images, batch.image_masks, batch.tokens, batch.token_mask, noise))
+
+
+def _pi05_act(model, inputs, numerics: str, batch: int):
+    """Normalised chunks ``[samples, 50, 7]``: strict one sample per call, fast batches of ``batch``."""
+    import torch
+
+    step = 1 if numerics == "strict" else batch
+    with torch.inference_mode():
+        return torch.cat([model.model.sample_actions(*(t[i:i + step] for t in inputs), ivra=model.ivra_injector)[..., :7]
+                          .float().cpu() for i in range(0, len(inputs[0]), step)]).numpy()
+
+
+def _pi05_ivra(model, enabled: bool) -> None:
+    """The preset's IVRA (Gemma prefix layer 9), through the injector."""
+    from libero_ivra.ivra import IVRAInjector
+    from libero_ivra.presets import load_policy_preset
+
+    if model.ivra_injector is not None:
+        model.ivra_injector.remove()
+    model.ivra_injector = IVRAInjector(model.model.vlm.language_model.layers,
+                                       replace(load_policy_preset("pi05").ivra, enabled=True)) if enabled else None
+
+
 def _ivra_of(preset: str):
     def ivra(model, enabled: bool) -> None:
         from libero_ivra.presets import load_policy_preset
@@ -471,6 +615,8 @@ MODEL_KINDS: dict[str, ModelKind] = {
     "oft": ModelKind(build=_oft_build, act=_oft_act, ivra=_ivra_of("oft"), estimate_s=35.0),
     "flower": ModelKind(build=_flower_build, act=_flower_act, ivra=_ivra_of("flower"), dtype="float32",
                         estimate_s=25.0),
+    "smolvla": ModelKind(build=_smolvla_build, act=_smolvla_act, ivra=_smolvla_ivra, estimate_s=30.0),
+    "pi05": ModelKind(build=_pi05_build, act=_pi05_act, ivra=_pi05_ivra, estimate_s=45.0),
 }
 
 
