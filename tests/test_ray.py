@@ -13,7 +13,6 @@ import json
 import os
 import signal
 import socket
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -22,7 +21,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from planted_stores import episode_records
+from planted_stores import episode_records, stored_episode_count
 
 from libero_ivra.cli import main
 from libero_ivra.policies.plumbing import SLOWDOWN_ENV
@@ -216,7 +215,7 @@ def test_a_node_removed_mid_run_costs_only_its_keys_in_flight_when_joining_a_loo
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 240
-        while not _stored(out) and proc.poll() is None and time.monotonic() < deadline:
+        while not stored_episode_count(out / STORE_NAME) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
         assert proc.poll() is None, proc.communicate()
         cluster.remove_node(slow)  # its raylet and its actor, with the key it holds
@@ -231,20 +230,6 @@ def test_a_node_removed_mid_run_costs_only_its_keys_in_flight_when_joining_a_loo
     assert episode_records(out, run) == quick_random_reference  # nothing missing, nothing twice
     assert fast.node_id in _node_counts(out) and "episodes per Ray node" in stdout
     _assert_loopback_only(listeners)
-
-
-def _stored(out: Path) -> int:
-    path = out / STORE_NAME
-    if not path.exists():
-        return 0
-    try:
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)
-        try:
-            return conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
-        finally:
-            conn.close()
-    except sqlite3.Error:
-        return 0
 
 
 @pytest.mark.parametrize("address, message", [
