@@ -81,15 +81,18 @@ COMMANDS = {
 @pytest.mark.parametrize("command", COMMANDS)
 def test_a_missing_checkpoint_is_the_first_and_only_line(tmp_path, command):
     hub, checkpoint, args = COMMANDS[command]
-    done = cli(tmp_path, hub, *args(tmp_path))
-    assert done.returncode == 2 and done.stdout == ""
+    argv = args(tmp_path)
+    done = cli(tmp_path, hub, *argv)
+    # A sweep says its grid size first, before it builds a spec (a large grid takes a while to build).
+    assert done.returncode == 2 and done.stdout == ("sweep: 1 grid point\n" if command == "sweep" else "")
     (line,) = done.stderr.splitlines()  # no hub client retries, no <Flow> fallback before it
     assert line.startswith(f"error: checkpoint {checkpoint!r} is not in the Hugging Face cache")
     if hub == OFFLINE:
         assert "and HF_HUB_OFFLINE is set; download it once online or pass a local folder" in line
     else:
         assert "and the Hugging Face hub (http://127.0.0.1:" in line and "cannot be reached" in line
-    kind = "openvla" if "openvla" in checkpoint else "flower"  # both ways out: a checkpoint, or a tiny one
+    kind = argv[argv.index("--model") + 1] if "--model" in argv else "flower"  # the nightly config runs FLOWER
+    # Both ways out: a checkpoint, or a tiny one.
     assert line.endswith(f"(--checkpoint DIR); without weights: libero-ivra make-tiny {kind} tiny/{kind}, "
                          f"then --checkpoint tiny/{kind}")
     assert not (tmp_path / "out").exists()  # nothing started, nothing written

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from planted_stores import report_dir
 
 from libero_ivra.cli import main
 from libero_ivra.store import STORE_NAME, Store
@@ -71,7 +72,7 @@ def test_a_changed_checkpoint_folder_is_not_resumed(tmp_path, capsys, hash_cache
         runs = store.runs()
     assert len(runs) == 2 and runs[1].fingerprint["checkpoint"]["digest"] != digest
     main(["compare", "--runs", runs[0].run, runs[1].run, "--out", str(out)])
-    report = (out / "report" / "report.md").read_text()
+    report = (report_dir(out) / "report.md").read_text()
     assert f"| checkpoint content | {digest} | {runs[1].fingerprint['checkpoint']['digest']} |" in report
 
 
@@ -532,7 +533,7 @@ def test_compare_runs_leaves_error_episodes_out_and_says_so(tmp_path, capsys):
     main(["compare", "--runs", a, b, "--out", str(tmp_path)])
     out = capsys.readouterr().out
     assert f"goal: 2 paired episodes left out: they ended with an error in {a} or {b}" in " ".join(out.split())
-    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    report = json.loads((report_dir(tmp_path) / "report.json").read_text())
     (suite,) = report["comparison"]["suites"] if "comparison" in report else report["suites"]
     assert suite["errors_left_out"] == 2 and suite["pooled"]["episodes"] == 18  # 2 tasks x 10 trials, trial 0 left out
 
