@@ -578,14 +578,30 @@ def plan(
 
 @app.command()
 def report(
-    folder: Path = typer.Argument(..., help="A report folder (holding report.json) or the folder above it."),
+    folder: Optional[Path] = typer.Argument(None, help="A report folder (holding report.json) or the folder "
+                                                       "above it."),
+    run: Optional[str] = typer.Option(None, "--run", help="Write the report of one stored run instead (a unique "
+                                                          "start of its name will do), to OUT/reports/RUN/."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite (with --run)."),
 ) -> None:
-    """Re-render a comparison, sweep or nightly report from the stored runs its report.json names.
+    """Re-render a comparison, sweep, run or nightly report from the stored runs its report.json names, or
+    write the report of one stored run with --run.
 
-    An output folder re-renders every comparison under OUT/reports/ (and the index page)."""
-    from libero_ivra.campaigns.reports import rerender
+    An output folder re-renders every report under OUT/reports/ (and the index page)."""
+    from libero_ivra.campaigns.reports import report_run, rerender
     from libero_ivra.report.writer import REPORTS_DIR, write_index
 
+    if run is not None:
+        from libero_ivra.store import store_path
+
+        if folder is not None:
+            raise UserError("give either a report FOLDER or --run RUN (with --out OUT), not both")
+        (name,) = _whole_run_names(store_path(out), [run])
+        html = report_run(store_path(out), name)
+        console.print(f"report: {html.parent}/report.{{md,json,html}}", highlight=False, markup=False, soft_wrap=True)
+        return
+    if folder is None:
+        raise UserError("report needs a report FOLDER (to re-render) or --run RUN (one stored run's report)")
     reports = folder / REPORTS_DIR
     if (folder / "report.json").exists():
         targets = [folder]

@@ -321,3 +321,34 @@ def test_a_unique_start_of_a_run_name_will_do(tmp_path, capsys):
     assert f"run: {b}" in text and "outcome: success" in text
     code, _, err = _cli(capsys, "show", "goal-random", "--task", "0", "--trial", "0", "--out", str(tmp_path))
     assert code == 2 and f"'goal-random' is the start of 2 run names ({a}, {b}): give more of it" in err
+
+
+def test_a_single_run_has_its_own_report_listed_on_the_index(tmp_path, capsys):
+    from planted_stores import PLANTED_CHECKPOINT, add_run, open_store, spec
+
+    store = open_store(tmp_path)  # 2 of 10 tasks, 10 of 50 trials, 20 of 300 steps; interrupted after 15 of 20
+    run = add_run(store, spec(model="openvla", checkpoint=PLANTED_CHECKPOINT), lambda k: k.task_id == 0 or k.trial < 2,
+                  name="goal-openvla-solo", stop_after=15)
+    store.close()
+    code, _, err = _cli(capsys, "report", "--out", str(tmp_path))
+    assert code == 2 and "report needs a report FOLDER" in err
+    terminal, _ = _ok(capsys, "report", "--run", "goal-openvla-s", "--out", str(tmp_path))
+    folder = tmp_path / "reports" / run
+    assert str(folder) in " ".join(terminal.split())
+    doc = json.loads((folder / "report.json").read_text())
+    assert doc["kind"] == "run" and doc["source"]["run"] == run and doc["runs"][run]["finished"] is False
+    assert [(t["task_id"], t["successes"], t["episodes"]) for t in doc["tasks"]] == [(0, 10, 10), (1, 2, 5)]
+    (suite,) = doc["suites"]
+    assert (suite["successes"], suite["episodes"]) == (12, 15)
+    assert suite["ci95"] == pytest.approx([0.5481, 0.9295], abs=1e-4)  # Wilson 95% for 12/15
+    assert doc["published_success"] == 79.2 and doc["published_comparable"] is False
+    md = (folder / "report.md").read_text()
+    assert f"> **NOTE** run {run} is unfinished: 15 of 20 episodes" in md
+    assert "not the full protocol (2 of 10 tasks, 10 of 50 trials, 20 of 300 steps)" in md
+    assert "| 80.0% (12) | 54.8-93.0 |" in md and "(79.2%, full protocol)" in md
+    html = (folder / "report.html").read_text()
+    assert "unfinished: 15 of 20 episodes" in html and "54.8-93.0" in html and "data:image/png;base64," in html
+    assert f'href="{run}/report.html"' in (tmp_path / "reports" / "index.html").read_text()
+    (folder / "report.md").unlink()
+    out, _ = _ok(capsys, "report", str(tmp_path))  # the output folder re-renders it with the comparisons
+    assert (folder / "report.md").read_text().startswith(f"# Run report: {run}") and "index.html" in out

@@ -1,4 +1,4 @@
-"""Rebuild report folders from the runs their ``report.json`` names."""
+"""Single-run reports, and rebuilding report folders from the runs their ``report.json`` names."""
 
 from __future__ import annotations
 
@@ -8,10 +8,32 @@ from pathlib import Path
 from libero_ivra.campaigns.nightly import build_report, write_night
 from libero_ivra.errors import UserError
 from libero_ivra.report.compare import compare
+from libero_ivra.report.single import run_report
 from libero_ivra.report.verdict import Thresholds
 from libero_ivra.report.sweep import sweep
-from libero_ivra.report.writer import NIGHTLY_FILES, REPORT_FILES, stored_at, write_comparison, write_sweep
+from libero_ivra.report.writer import (
+    NIGHTLY_FILES,
+    REPORT_FILES,
+    REPORTS_DIR,
+    stored_at,
+    write_comparison,
+    write_index,
+    write_run,
+    write_sweep,
+)
 from libero_ivra.store import Store
+
+
+def report_run(store_path: Path, run: str, report_dir: Path | None = None) -> Path:
+    """Write the report of one stored run (to ``OUT/reports/<run>/`` by default, listed on the index page);
+    returns the HTML path."""
+    with Store.open(store_path) as store:
+        report = run_report(store, run)
+    reports = store_path.parent / REPORTS_DIR
+    html = write_run(report_dir or reports / run, store_path, report)
+    if html.parent.parent == reports:
+        write_index(reports)
+    return html
 
 
 def rerender(report_dir: Path) -> list[Path]:
@@ -33,6 +55,12 @@ def rerender(report_dir: Path) -> list[Path]:
             with Store.open(store_path) as store:
                 comparison = compare(store, [tuple(p) for p in source["pairs"]], tuple(source["labels"]))
             write_comparison(report_dir, store_path, comparison)
+            return [report_dir / name for name in REPORT_FILES]
+        if kind == "run":
+            store_path = stored_at(source["store"], report_dir)
+            with Store.open(store_path) as store:
+                report = run_report(store, source["run"])
+            write_run(report_dir, store_path, report)
             return [report_dir / name for name in REPORT_FILES]
         if kind == "sweep":
             store_path = stored_at(source["store"], report_dir)

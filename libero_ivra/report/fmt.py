@@ -40,6 +40,15 @@ def published(x: float | None, comparable: bool = True) -> str:
     return f"{x:.1f}%" if comparable else f"({x:.1f}%, full protocol)"
 
 
+RATE_HEADERS = ["episodes", "success", "95% CI", "errors", "mean steps"]
+
+
+def rate_cells(r) -> list[str]:
+    """A single run's cells under ``RATE_HEADERS`` for a task or suite (``report.single.Rate``)."""
+    steps = "-" if r.mean_steps is None else f"{r.mean_steps:.1f}"
+    return [str(r.episodes), f"{pct(r.rate)} ({r.successes})", ci(r.ci), str(r.errors), steps]
+
+
 def full_protocol(pair: PairComparison) -> bool:
     """Whether both runs of a pair ran the full protocol that published rates were measured on."""
     return not (pair.a.departures or pair.b.departures)

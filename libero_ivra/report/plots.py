@@ -42,7 +42,8 @@ def _data_uri(fig: plt.Figure) -> str:
 
 
 def _whiskers(rate: float, ci: tuple[float, float]) -> tuple[list[float], list[float]]:
-    return [100 * (rate - ci[0])], [100 * (ci[1] - rate)]
+    # A rate of 0 or 1 sits on its interval's end, where float rounding can leave a whisker of -1e-15.
+    return [max(0.0, 100 * (rate - ci[0]))], [max(0.0, 100 * (ci[1] - rate))]
 
 
 def success_plot(groups: list[SuccessGroup], label_a: str, label_b: str, title: str) -> str:
@@ -70,6 +71,27 @@ def success_plot(groups: list[SuccessGroup], label_a: str, label_b: str, title: 
     ax.set_title(title, fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3)
+    return _data_uri(fig)
+
+
+def rate_plot(items: list[tuple[str, float, tuple[float, float]]], published: float | None, comparable: bool,
+              title: str) -> str:
+    """Bars of one run's success (fractions) per item with Wilson 95% whiskers; the published rate (percent)
+    as a dashed line, grey beside a run that departs from the full protocol."""
+    fig, ax = plt.subplots(figsize=(max(4.5, 0.5 * len(items) + 2), 3.4))
+    for i, (_, rate, interval) in enumerate(items):
+        lo, hi = _whiskers(rate, interval)
+        ax.bar(i, 100 * rate, 0.6, color=COLOR_B, yerr=[lo, hi], capsize=3)
+    if published is not None:
+        note = PUBLISHED_NOTE if comparable else f"{PUBLISHED_NOTE} (full protocol; not comparable here)"
+        ax.axhline(published, color="black" if comparable else PUBLISHED_GREY, linestyle="--", linewidth=1,
+                   alpha=1.0 if comparable else 0.6, label=note)
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15))
+    ax.set_xticks(range(len(items)), [name for name, _, _ in items], fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
     return _data_uri(fig)
 
 

@@ -26,9 +26,18 @@ from libero_ivra.report.compare import (
     PairComparison,
 )
 from libero_ivra.report.history import Series
-from libero_ivra.report.plots import HeatCell, SuccessGroup, delta_plot, heatmap, history_plot, success_plot
+from libero_ivra.report.plots import (
+    HeatCell,
+    SuccessGroup,
+    delta_plot,
+    heatmap,
+    history_plot,
+    rate_plot,
+    success_plot,
+)
 from libero_ivra.report.published import PUBLISHED_NOTE
 from libero_ivra.report.render_md import sweep_detectable, sweep_method
+from libero_ivra.report.single import RunReport
 from libero_ivra.report.sweep import MULTIPLE_COMPARISONS, SuiteSweep, Sweep
 from libero_ivra.report.verdict import NightlyReport
 
@@ -114,6 +123,25 @@ def _comparison(c: Comparison, link: VideoLink) -> dict[str, Any]:
 def comparison_html(c: Comparison, link: VideoLink) -> str:
     return _render("comparison.html", f"Paired comparison: {c.label_a} vs {c.label_b}", warnings=c.warnings(),
                    notes=c.notes(), comparison=_comparison(c, link))
+
+
+def run_html(r: RunReport, link: VideoLink) -> str:
+    info = r.info
+    suites = Table(["suite", *fmt.RATE_HEADERS, PUBLISHED_NOTE],
+                   [Row([s.suite, *fmt.rate_cells(s), fmt.published(info.published, r.full_protocol)])
+                    for s in r.suites])
+    tasks = Table(["suite", "task", "instruction", *fmt.RATE_HEADERS, "videos"],
+                  [Row([t.suite, str(t.task_id), t.instruction or "-", *fmt.rate_cells(t)],
+                       links=[Link(f"trial {trial}", link(v)) for trial, v in t.videos]) for t in r.tasks])
+    items = [(f"task {t.task_id}", t.rate or 0.0, t.ci) for t in r.tasks]
+    success = Figure(rate_plot(items, info.published, r.full_protocol, f"{info.run}: success per task"),
+                     "success per task", "Bars: measured success per task; whiskers: Wilson 95% intervals; dashed "
+                     f"line: the suite's rate, {PUBLISHED_NOTE}.")
+    return _render("run.html", f"Run report: {info.run}", warnings=r.warnings(), notes=r.notes(),
+                   intro=f"{info.policy_text} on {info.suite_name}. Success intervals: {RATE_INTERVAL}, 95%. "
+                         "Episodes that ended with an error count as failures.",
+                   success=success, suites=suites, tasks=tasks,
+                   runs=Table(["", info.run], [Row([n, v]) for n, v in fmt.run_rows(info)]))
 
 
 def nightly_html(r: NightlyReport, link: VideoLink) -> str:

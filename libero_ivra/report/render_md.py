@@ -14,6 +14,7 @@ from libero_ivra.report.compare import (
     PairComparison,
 )
 from libero_ivra.report.published import PUBLISHED_NOTE
+from libero_ivra.report.single import RunReport
 from libero_ivra.report.sweep import MULTIPLE_COMPARISONS, SuiteSweep, Sweep, SweepCell
 from libero_ivra.report.verdict import NightlyReport
 
@@ -84,6 +85,20 @@ def comparison_body(c: Comparison, heading: str = "##") -> list[str]:
 
 def comparison_markdown(c: Comparison) -> str:
     out = [f"# Paired comparison: {c.label_a} vs {c.label_b}", ""] + _warnings(c.warnings()) + _notes(c.notes()) + comparison_body(c)
+    return "\n".join(out)
+
+
+def run_markdown(r: RunReport) -> str:
+    info = r.info
+    out = [f"# Run report: {info.run}", ""] + _warnings(r.warnings()) + _notes(r.notes())
+    out += [f"{info.policy_text} on {info.suite_name}. Success intervals: {RATE_INTERVAL}, 95%. Episodes that "
+            "ended with an error count as failures.", "", "## Per suite", ""]
+    out += _table(["suite", *fmt.RATE_HEADERS, PUBLISHED_NOTE],
+                  [[s.suite, *fmt.rate_cells(s), fmt.published(info.published, r.full_protocol)] for s in r.suites])
+    out += ["## Per task", ""]
+    out += _table(["suite", "task", "instruction", *fmt.RATE_HEADERS],
+                  [[t.suite, str(t.task_id), t.instruction or "-", *fmt.rate_cells(t)] for t in r.tasks])
+    out += ["## Run", ""] + _table(["", info.run], [[n, v] for n, v in fmt.run_rows(info)])
     return "\n".join(out)
 
 

@@ -1,5 +1,5 @@
 """Report folders: ``report.md``, ``report.json`` and ``report.html`` (plus ``history.html`` for nightly),
-for paired comparisons, nightly runs and IVRA sweeps.
+for paired comparisons, single runs, nightly runs and IVRA sweeps.
 
 ``report.json`` records where its figures come from (the store and the run pairs), so the
 folder can be rebuilt from the stored episodes at any time (``campaigns.reports.rerender``). The
@@ -20,8 +20,9 @@ from urllib.parse import quote
 from libero_ivra.errors import UserError
 from libero_ivra.report.compare import Comparison
 from libero_ivra.report.history import Series
-from libero_ivra.report.render_html import VideoLink, comparison_html, history_html, nightly_html, sweep_html
-from libero_ivra.report.render_md import comparison_markdown, nightly_markdown, sweep_markdown
+from libero_ivra.report.render_html import VideoLink, comparison_html, history_html, nightly_html, run_html, sweep_html
+from libero_ivra.report.render_md import comparison_markdown, nightly_markdown, run_markdown, sweep_markdown
+from libero_ivra.report.single import RunReport
 from libero_ivra.report.sweep import Sweep
 from libero_ivra.report.verdict import NightlyReport
 
@@ -64,7 +65,8 @@ def _json(kind: str, source: dict[str, Any], body: dict[str, Any], warnings: lis
     return json.dumps(doc, indent=2, sort_keys=False) + "\n"
 
 
-#: Where ``compare`` writes under OUT: one folder per comparison, named after its pair, and an index page.
+#: Where ``compare`` and ``report --run`` write under OUT: one folder per comparison, named after its pair, one
+#: per single run, named after the run, and an index page listing them all.
 REPORTS_DIR = "reports"
 INDEX_FILE = "index.html"
 
@@ -83,7 +85,8 @@ def write_index(reports_dir: Path) -> Path:
             doc = json.loads((folder / "report.json").read_text(encoding="utf-8"))
         except (OSError, ValueError, UnicodeDecodeError):
             continue  # a folder being written, or another tool's: the index lists the reports it can read
-        pairs = doc.get("source", {}).get("pairs") or []
+        source = doc.get("source", {})
+        pairs = source.get("pairs") or ([[source["run"]]] if source.get("run") else [])
         warnings = doc.get("warnings") or []
         rows.append((float(doc.get("generated_at") or 0), folder.name, doc.get("kind", "?"),
                      "; ".join(" vs ".join(p) for p in pairs), len(warnings)))
@@ -111,6 +114,17 @@ def write_comparison(report_dir: Path, store_path: Path, comparison: Comparison)
         "report.md": comparison_markdown(comparison),
         "report.json": _json("compare", source, comparison.to_dict(), comparison.warnings()),
         "report.html": comparison_html(comparison, link),
+    })
+    return report_dir / "report.html"
+
+
+def write_run(report_dir: Path, store_path: Path, report: RunReport) -> Path:
+    """Write the three report files of one run; returns the HTML path."""
+    source = {"store": relative_store(store_path, report_dir), "run": report.info.run}
+    _write(report_dir, {
+        "report.md": run_markdown(report),
+        "report.json": _json("run", source, report.to_dict(), report.warnings()),
+        "report.html": run_html(report, _video_link(store_path.parent, report_dir)),
     })
     return report_dir / "report.html"
 
