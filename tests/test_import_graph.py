@@ -22,6 +22,8 @@ TORCH_FREE = [
     "libero_ivra.report.compare",
     "libero_ivra.report.writer",
     "libero_ivra.report.tables",
+    "libero_ivra.report.single",
+    "libero_ivra.campaigns.reports",
     "libero_ivra.report.sweep",
     "libero_ivra.campaigns.sweep",
     "libero_ivra.planning",
@@ -34,6 +36,17 @@ def test_layer_does_not_import_torch(module):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", f"{module} pulls in {done.stdout.strip()}"
+
+
+def test_task_instructions_load_no_torch_and_no_init_states():
+    """The tables' instructions come from the task list (and a _lan variant's BDDL), never the init-state files."""
+    code = ("import sys, libero.libero.benchmark as b; from libero_ivra.sim.benchmarks import task_instructions; "
+            "b.Benchmark.get_task_init_states = lambda *a: (_ for _ in ()).throw(AssertionError('init states')); "
+            "print(len(task_instructions('libero_goal')), len(task_instructions('libero_10_lan')), "
+            "sorted(m for m in ('torch', 'transformers', 'timm') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[-2] == "10 10 []", done.stdout
 
 
 def test_package_exposes_the_entry_points_lazily():

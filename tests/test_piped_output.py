@@ -55,6 +55,7 @@ def test_run_and_results_print_the_per_task_table_whole(store):
         headers = [line for line in text.splitlines() if "mean steps" in line]
         assert len(headers) == len(runs)
         assert all([h.strip() for h in line.strip("┃ ").split("┃")] ==
-                   ["suite", "task", "success", "rate", "95% CI", "errors", "mean steps"] for line in headers)
+                   ["suite", "task", "instruction", "success", "rate", "95% CI", "errors", "mean steps"]
+                   for line in headers)
         assert text.count("│ libero_spatial_object │") == 3 * len(runs)  # tasks 0 and 1, and the suite's row
     assert f"{a}  (random)" in results and f"{b}  (random + IVRA" in results

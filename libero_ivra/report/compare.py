@@ -19,6 +19,7 @@ from libero_ivra.fingerprint import FieldChange, fingerprint_changes
 from libero_ivra.report.drift import drift_warnings, frame_mismatches
 from libero_ivra.report.published import published_rate
 from libero_ivra.presets import IVRAConfig
+from libero_ivra.sim.benchmarks import task_instruction
 from libero_ivra.spec import EpisodeKey, policy_text
 from libero_ivra.stats import (
     PairedTable,
@@ -204,6 +205,7 @@ class TaskResult:
     task_id: int
     result: PairedResult
     videos: list[tuple[int, str | None, str | None]] = field(default_factory=list)  # (trial, video A, video B)
+    instruction: str = ""  # the task's language instruction, whole ("" when the benchmark is unknown)
 
 
 @dataclass(frozen=True)
@@ -255,7 +257,7 @@ class PairComparison:
             "published_a": self.a.published, "published_b": self.b.published,
             "fingerprint_changes": [{"field": c.field, "a": c.before, "b": c.after} for c in self.fingerprint_changes],
             "first_frame_mismatches": [[k.suite, k.task_id, k.trial] for k in self.frame_mismatches],
-            "tasks": [{"suite": t.suite, "task_id": t.task_id, **t.result.to_dict(),
+            "tasks": [{"suite": t.suite, "task_id": t.task_id, "instruction": t.instruction, **t.result.to_dict(),
                        "videos": [{"trial": i, "a": va, "b": vb} for i, va, vb in t.videos]} for t in self.tasks],
         }
 
@@ -347,7 +349,7 @@ def compare_runs(store: Store, run_a: str, run_b: str, exclude_errors: bool = Tr
         table = PairedTable.from_outcomes((by_a[k].success, by_b[k].success) for k in keys)
         videos = [(k.trial, by_a[k].video_path, by_b[k].video_path) for k in keys
                   if by_a[k].video_path or by_b[k].video_path]
-        tasks.append(TaskResult(suite, task_id, PairedResult.of(table), videos))
+        tasks.append(TaskResult(suite, task_id, PairedResult.of(table), videos, task_instruction(suite, task_id)))
     pooled = sum((t.result.table for t in tasks), PairedTable(0, 0, 0, 0))
     return PairComparison(
         a=RunInfo.of(row_a, eps_a), b=RunInfo.of(row_b, eps_b), tasks=tasks, pooled=PairedResult.of(pooled),

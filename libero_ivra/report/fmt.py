@@ -16,6 +16,19 @@ def ci(interval: tuple[float, float]) -> str:
     return f"{100 * interval[0]:.1f}-{100 * interval[1]:.1f}"
 
 
+INSTRUCTION_WIDTH = 40  # characters of a task instruction the tables show
+
+
+def short(text: str, width: int = INSTRUCTION_WIDTH) -> str:
+    """A task instruction cut to at most ``width`` characters, ``...`` marking the cut; ``-`` when unknown.
+
+    Three dots, not the ellipsis character: that one is rich's mark of a cell it had to cut (which
+    piped output must never show, tests/test_piped_output.py)."""
+    if not text:
+        return "-"
+    return text if len(text) <= width else text[:width - 3].rstrip() + "..."
+
+
 def pts(x: float) -> str:
     return f"{100 * x:+.1f}"
 

@@ -89,14 +89,14 @@ def _runs_table(pair: PairComparison, label_a: str, label_b: str) -> Table:
 def _pair_section(pair: PairComparison, label_a: str, label_b: str, link: VideoLink) -> dict[str, Any]:
     tasks = fmt.sorted_tasks(pair)
     items = [(f"task {t.task_id}", t.result.table.delta, t.result.delta_ci) for t in tasks]
-    rows = [Row([str(t.task_id), *fmt.result_cells(t.result)],
+    rows = [Row([str(t.task_id), fmt.short(t.instruction), *fmt.result_cells(t.result)],
                 links=[Link(f"{side}{trial}", link(v)) for trial, va, vb in t.videos
                        for side, v in (("A", va), ("B", vb)) if v]) for t in tasks]
     return {
         "suite_name": pair.suite_name,
         "deltas": Figure(delta_plot(items, label_a, label_b), f"{pair.suite_name} per-task deltas",
                          f"{label_b} minus {label_a} per task, largest gain first; whiskers: paired 95% interval."),
-        "tasks": Table(["task", *fmt.RESULT_HEADERS, "videos"], rows),
+        "tasks": Table(["task", "instruction", *fmt.RESULT_HEADERS, "videos"], rows),
         "only_a": pair.only_a, "only_b": pair.only_b,
         "runs": _runs_table(pair, label_a, label_b),
     }
@@ -131,7 +131,7 @@ def run_html(r: RunReport, link: VideoLink) -> str:
                    [Row([s.suite, *fmt.rate_cells(s), fmt.published(info.published, r.full_protocol)])
                     for s in r.suites])
     tasks = Table(["suite", "task", "instruction", *fmt.RATE_HEADERS, "videos"],
-                  [Row([t.suite, str(t.task_id), t.instruction or "-", *fmt.rate_cells(t)],
+                  [Row([t.suite, str(t.task_id), fmt.short(t.instruction), *fmt.rate_cells(t)],
                        links=[Link(f"trial {trial}", link(v)) for trial, v in t.videos]) for t in r.tasks])
     items = [(f"task {t.task_id}", t.rate or 0.0, t.ci) for t in r.tasks]
     success = Figure(rate_plot(items, info.published, r.full_protocol, f"{info.run}: success per task"),

@@ -60,9 +60,9 @@ def _summary(comparison: Comparison) -> list[str]:
 
 
 def _tasks(pair: PairComparison, heading: str) -> list[str]:
-    rows = [[str(t.task_id), *fmt.result_cells(t.result)] for t in fmt.sorted_tasks(pair)]
+    rows = [[str(t.task_id), fmt.short(t.instruction), *fmt.result_cells(t.result)] for t in fmt.sorted_tasks(pair)]
     out = [f"{heading} {pair.suite_name}: per task, by delta", ""]
-    out += _table(["task", *fmt.RESULT_HEADERS], rows)
+    out += _table(["task", "instruction", *fmt.RESULT_HEADERS], rows)
     if pair.only_a or pair.only_b:
         out += [f"Left out (not in both runs): {pair.only_a} episodes of A, {pair.only_b} of B.", ""]
     return out
@@ -97,7 +97,7 @@ def run_markdown(r: RunReport) -> str:
                   [[s.suite, *fmt.rate_cells(s), fmt.published(info.published, r.full_protocol)] for s in r.suites])
     out += ["## Per task", ""]
     out += _table(["suite", "task", "instruction", *fmt.RATE_HEADERS],
-                  [[t.suite, str(t.task_id), t.instruction or "-", *fmt.rate_cells(t)] for t in r.tasks])
+                  [[t.suite, str(t.task_id), fmt.short(t.instruction), *fmt.rate_cells(t)] for t in r.tasks])
     out += ["## Run", ""] + _table(["", info.run], [[n, v] for n, v in fmt.run_rows(info)])
     return "\n".join(out)
 
@@ -119,8 +119,9 @@ def nightly_markdown(r: NightlyReport) -> str:
         out += ["## Per task against the baseline (A = baseline, B = tonight)", ""]
         for c in details:
             out += [f"### {c.label}", ""] + _table(
-                ["task", *fmt.RESULT_HEADERS],
-                [[str(t.task_id), *fmt.result_cells(t.result)] for t in fmt.sorted_tasks(c.comparison)])
+                ["task", "instruction", *fmt.RESULT_HEADERS],
+                [[str(t.task_id), fmt.short(t.instruction), *fmt.result_cells(t.result)]
+                 for t in fmt.sorted_tasks(c.comparison)])
             out += _runs(c.comparison, "baseline", "tonight")
     return "\n".join(out)
 

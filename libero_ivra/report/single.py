@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from libero_ivra.report.compare import RATE_INTERVAL, RunInfo
+from libero_ivra.sim.benchmarks import task_instruction
 from libero_ivra.stats import wilson_interval
 from libero_ivra.store import EpisodeRow, Store
 
@@ -26,7 +27,7 @@ class Rate:
     successes: int
     errors: int
     mean_steps: float | None
-    instruction: str = ""
+    instruction: str = ""  # the task's language instruction, whole ("" for a suite row or an unknown benchmark)
     videos: list[tuple[int, str]] = field(default_factory=list)  # (trial, stored video path)
 
     @property
@@ -87,8 +88,8 @@ class RunReport:
                 "notes": self.notes()}
 
 
-def run_report(store: Store, run: str, instructions: dict[int, str] | None = None) -> RunReport:
-    """The report of one stored run; ``instructions`` maps task ids to (shortened) language instructions."""
+def run_report(store: Store, run: str) -> RunReport:
+    """The report of one stored run."""
     row = store.get_run(run)
     episodes = store.episodes(run)
     by_suite: dict[str, list[EpisodeRow]] = defaultdict(list)
@@ -96,9 +97,8 @@ def run_report(store: Store, run: str, instructions: dict[int, str] | None = Non
     for e in sorted(episodes, key=lambda e: e.key):
         by_suite[e.suite].append(e)
         by_task[(e.suite, e.task_id)].append(e)
-    names = instructions or {}
     return RunReport(
         info=RunInfo.of(row, episodes),
-        tasks=[_rate(s, t, rows, names.get(t, "")) for (s, t), rows in sorted(by_task.items())],
+        tasks=[_rate(s, t, rows, task_instruction(s, t)) for (s, t), rows in sorted(by_task.items())],
         suites=[_rate(s, None, rows) for s, rows in sorted(by_suite.items())],
     )

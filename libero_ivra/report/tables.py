@@ -8,8 +8,11 @@ from typing import Any
 
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from libero_ivra.report.compare import protocol_departures
+from libero_ivra.report.fmt import short
+from libero_ivra.sim.benchmarks import task_instruction
 from libero_ivra.spec import RunSpec
 from libero_ivra.stats import wilson_interval
 from libero_ivra.store import EpisodeRow, Store
@@ -54,7 +57,8 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
         "settings": meta.stored_spec.protocol.settings,
         "settings_text": meta.stored_spec.protocol.settings_text,
         "suites": {suite: _summarise(rs) for suite, rs in sorted(by_suite.items())},
-        "tasks": [{"suite": s, "task_id": t, **_summarise(rs)} for (s, t), rs in sorted(by_task.items())],
+        "tasks": [{"suite": s, "task_id": t, "instruction": task_instruction(s, t), **_summarise(rs)}
+                  for (s, t), rs in sorted(by_task.items())],
         "nodes": node_counts(store, run),
         "episodes": [{"suite": r.suite, "task_id": r.task_id, "trial": r.trial, "success": r.success, "steps": r.steps,
                       "wall_s": r.wall_s, "error": r.error, "seed": r.seed, "video": r.video_path}
@@ -87,16 +91,17 @@ def _task_table(summary: dict[str, Any]) -> Table:
     if summary["departures"]:
         caption += f"; not the full protocol: {', '.join(summary['departures'])}"
     table = Table(title=title, caption=caption)
-    for col, justify in (("suite", "left"), ("task", "right"), ("success", "right"), ("rate", "right"),
-                         ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
+    for col, justify in (("suite", "left"), ("task", "right"), ("instruction", "left"), ("success", "right"),
+                         ("rate", "right"), ("95% CI", "right"), ("errors", "right"), ("mean steps", "right")):
         table.add_column(col, justify=justify)
     for t in summary["tasks"]:
         lo, hi = t["ci95"]
-        table.add_row(t["suite"], str(t["task_id"]), f"{t['successes']}/{t['episodes']}", _pct(t["success_rate"]),
-                      f"{100 * lo:.1f}-{100 * hi:.1f}", str(t["errors"]), f"{t['mean_steps']:.1f}")
+        table.add_row(t["suite"], str(t["task_id"]), Text(short(t["instruction"])), f"{t['successes']}/{t['episodes']}",
+                      _pct(t["success_rate"]), f"{100 * lo:.1f}-{100 * hi:.1f}", str(t["errors"]),
+                      f"{t['mean_steps']:.1f}")
     for suite, s in summary["suites"].items():
         lo, hi = s["ci95"]
-        table.add_row(f"[bold]{suite}[/]", "all", f"{s['successes']}/{s['episodes']}", _pct(s["success_rate"]),
+        table.add_row(f"[bold]{suite}[/]", "all", "", f"{s['successes']}/{s['episodes']}", _pct(s["success_rate"]),
                       f"{100 * lo:.1f}-{100 * hi:.1f}", str(s["errors"]), f"{s['mean_steps']:.1f}", end_section=True)
     return table
 
