@@ -532,9 +532,11 @@ def sweep(
 
 @app.command()
 def plan(
-    effect: float = typer.Option(..., help="Paired difference to detect, in points (e.g. 1.0)."),
+    effect: float = typer.Option(..., help="Paired difference to detect, in points (e.g. 1.0); under 0.1 reads "
+                                           "as a fraction and is refused."),
     discordance: Optional[float] = typer.Option(
-        None, help="Rate of discordant pairs (episodes where A and B disagree), e.g. 0.08."),
+        None, help="Discordant pairs (episodes where A and B disagree), in points: percent of the paired "
+                   "episodes, e.g. 8; under 1 reads as a fraction and is refused."),
     from_runs: Optional[tuple[str, str]] = typer.Option(
         None, "--from", help="Measure the discordance on two stored runs A B instead."),
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite (with --from)."),
@@ -544,13 +546,16 @@ def plan(
     power: float = typer.Option(0.8, help="Power to reach."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
-    """How many paired episodes an exact McNemar test needs to detect an effect, in LIBERO terms."""
-    from libero_ivra.planning import make_plan
+    """How many paired episodes an exact McNemar test needs to detect an effect, in LIBERO terms.
+
+    Both --effect and --discordance are in percentage points of the paired episodes."""
+    from libero_ivra.planning import check_given_points, make_plan
     from libero_ivra.presets import STANDARD_SUITES
     from libero_ivra.report.terminal import print_plan
 
     if (discordance is None) == (from_runs is None):
-        raise UserError("give either --discordance RATE or --from RUN_A RUN_B")
+        raise UserError("give either --discordance POINTS or --from RUN_A RUN_B")
+    check_given_points(effect, discordance)
     suites = list(_parse_names(suite, "--suite") or STANDARD_SUITES)
     source = "given"
     if from_runs is not None:
@@ -565,7 +570,7 @@ def plan(
         if discordant == 0:
             raise UserError(f"runs {from_runs[0]!r} and {from_runs[1]!r} never disagree on their {pooled.n} shared "
                             "episodes: give --discordance instead")
-        discordance = discordant / pooled.n
+        discordance = 100 * discordant / pooled.n
         source = f"{discordant} of {pooled.n} shared episodes of {from_runs[0]} and {from_runs[1]}"
         if suite is None:
             suites = [pair.suite_name]

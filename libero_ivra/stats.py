@@ -272,8 +272,8 @@ def mcnemar_sample_size(effect: float, discordance: float, alpha: float = 0.05, 
         raise UserError("the effect to detect must not be 0")
     if not 0.0 < power < 1.0:
         raise UserError(f"the power must lie in (0, 1), got {power}")
-    too_many = UserError(f"detecting {100 * abs(effect):g} points at discordance {discordance:g} needs more than "
-                         f"{MAX_PLANNED_EPISODES} paired episodes; plan for a larger effect")
+    too_many = UserError(f"detecting {100 * abs(effect):g} points at discordance {100 * discordance:g} points needs "
+                         f"more than {MAX_PLANNED_EPISODES} paired episodes; plan for a larger effect")
     if _connor_sample_size(abs(effect), discordance, alpha, power, two_sided) > MAX_PLANNED_EPISODES:
         raise too_many  # the scan below would only confirm it, slowly
     q = (discordance + abs(effect)) / (2 * discordance)

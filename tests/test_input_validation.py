@@ -194,7 +194,7 @@ SMALL = ["--model", "zero", "--tasks", "0", "--trials", "1", "--max-steps", "1"]
     (["sweep", "--suite", "goal", *SMALL, "--ivra-lambda", "0.1,,0.3"], "--ivra-lambda has an empty entry"),
     (["sweep", "--suite", "goal", *SMALL, "--ivra-lambda", "nan"], "--ivra-lambda must be a comma-separated"),
     (["compare", "--suite", "goal,goal", *SMALL], "--suite lists 'goal' more than once"),
-    (["plan", "--effect", "nan", "--discordance", "0.08"], "the effect must be a finite number of points, got nan"),
+    (["plan", "--effect", "nan", "--discordance", "8"], "the effect must be a finite number of points, got nan"),
 ])
 def test_bad_campaign_values_are_one_line(tmp_path, capsys, args, message):
     code, err = _cli(capsys, *args, "--out", str(tmp_path / "out"))

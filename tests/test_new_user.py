@@ -111,7 +111,7 @@ def test_libero_suite_names_are_accepted_everywhere(tmp_path, capsys, monkeypatc
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     code, _, err = _cli(capsys, *args, "--out", str(tmp_path))
     assert code == 2 and "unknown suite" not in err and "--checkpoint" in err and "make-tiny openvla" in err, err
-    out, _ = _ok(capsys, "plan", "--effect", "5", "--discordance", "0.1", "--suite", "libero_spatial")
+    out, _ = _ok(capsys, "plan", "--effect", "5", "--discordance", "10", "--suite", "libero_spatial")
     assert "spatial" in out
 
 

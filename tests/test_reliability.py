@@ -372,9 +372,9 @@ def test_a_mistyped_checkpoint_config_is_one_line(tmp_path, tiny_checkpoints, fi
         read_config(ckpt)
 
 
-@pytest.mark.parametrize("extra", [("--effect", "1e-300"), ("--effect", "1", "--alpha", "1e-300")])
+@pytest.mark.parametrize("extra", [("--effect", "0.1"), ("--effect", "1", "--alpha", "1e-300")])
 def test_plan_with_vanishing_numbers_is_one_line(capsys, extra):
-    code, _, err = _cli(capsys, "plan", "--discordance", "0.2", "--suite", "goal", *extra)
+    code, _, err = _cli(capsys, "plan", "--discordance", "20", "--suite", "goal", *extra)
     assert code == 2 and "paired episodes; plan for a larger effect" in err and len(err.strip().splitlines()) == 1
 
 

@@ -72,7 +72,7 @@ def print_sweep(console: Console, s: Sweep, html: Path) -> None:
 def print_plan(console: Console, plan: Plan) -> None:
     console.print(f"{plan.episodes} paired episodes detect a difference of {100 * plan.effect:.1f} points with "
                   f"{100 * plan.achieved_power:.1f}% power (two-sided exact McNemar, alpha {plan.alpha:g}), at "
-                  f"discordance {plan.discordance:.4g} ({plan.discordance_source}): about "
+                  f"discordance {100 * plan.discordance:.4g} points ({plan.discordance_source}): about "
                   f"{plan.discordant_pairs:.0f} discordant pairs expected.", highlight=False)
     for s in plan.suites:
         console.print(f"  {s.text()}", highlight=False, style="" if s.fits else "yellow")
