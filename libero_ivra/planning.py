@@ -1,9 +1,9 @@
 """Sample-size planning for paired A/B runs: how many episodes an exact McNemar test needs.
 
 The plan takes the effect to detect and the rate of discordant pairs (given, or measured on two
-stored runs), both in percentage points of the paired episodes, and the test's alpha and power, and says what the episode count means in
-LIBERO terms: each task has 50 fixed initial states, so a suite holds at most tasks x 50 paired
-episodes.
+stored runs), both in percentage points of the paired episodes, and the test's alpha and power,
+and says what the episode count means in LIBERO terms: each task has 50 fixed initial states, so
+a suite holds at most tasks x 50 paired episodes.
 """
 
 from __future__ import annotations
@@ -86,7 +86,8 @@ def check_given_points(effect_points: float, discordance_points: float | None) -
     if discordance_points is not None and 0 < discordance_points < MIN_GIVEN_DISCORDANCE_POINTS:
         raise UserError(f"--discordance is in points (percent of paired episodes where A and B disagree), and "
                         f"{discordance_points:g} reads as a fraction: give --discordance {100 * discordance_points:g} "
-                        f"for {100 * discordance_points:g}% (a discordance under {MIN_GIVEN_DISCORDANCE_POINTS:g} point "
+                        f"for {100 * discordance_points:g}% (a discordance under "
+                        f"{MIN_GIVEN_DISCORDANCE_POINTS:g} point "
                         "is refused)")
 
 

@@ -66,7 +66,8 @@ def test_plan_from_stored_runs(tmp_path, capsys):
     (["--effect", "x", "--discordance", "10"], "Invalid value for '--effect'"),
     # A fraction where points are asked for: refused with the value in points, never silently reread.
     (["--effect", "1", "--discordance", "0.08"], "--discordance is in points (percent of paired episodes where A "
-                                                 "and B disagree), and 0.08 reads as a fraction: give --discordance 8 for 8%"),
+                                                 "and B disagree), and 0.08 reads as a fraction: give "
+                                                 "--discordance 8 for 8%"),
     (["--effect", "0.01", "--discordance", "8"], "--effect is in points, and 0.01 reads as a fraction: give --effect 1 "
                                                  "for that"),
 ])
