@@ -20,7 +20,6 @@ fits a run spec and its hash.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import re
 from collections.abc import Sequence
@@ -28,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from libero_ivra.errors import UserError
+from libero_ivra.options import seconds_from_env
 
 log = logging.getLogger(__name__)
 
@@ -43,15 +43,7 @@ _TIMEOUT_RANGE_S = (0.1, 3600.0)
 
 def hub_timeout_s() -> float:
     """Seconds a hub request may take to connect and between reads: ``$LIBERO_IVRA_HUB_TIMEOUT_S``, checked."""
-    text = os.environ.get(TIMEOUT_ENV, "").strip()
-    try:
-        value = float(text) if text and text.isascii() else (_TIMEOUT_S if not text else math.nan)
-    except ValueError:
-        value = math.nan
-    low, high = _TIMEOUT_RANGE_S
-    if not low <= value <= high:  # also refuses nan and inf
-        raise UserError(f"{TIMEOUT_ENV} must be a number of seconds from {low:g} to {high:g}, got {text!r}")
-    return value
+    return seconds_from_env(TIMEOUT_ENV, _TIMEOUT_S, *_TIMEOUT_RANGE_S)
 
 
 def _set_deadlines() -> None:

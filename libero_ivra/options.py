@@ -8,11 +8,27 @@ them from the command line through campaigns, ``execute`` and the Ray actors.
 
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass
 
 from libero_ivra.errors import UserError
 
 BACKENDS = ("local", "ray")
+
+
+def seconds_from_env(name: str, default: float, low: float, high: float) -> float:
+    """``$name`` as seconds in ``[low, high]`` (ASCII digits only), ``default`` when unset; else a UserError."""
+    text = os.environ.get(name, "").strip()
+    if not text:
+        return default
+    try:
+        value = float(text) if text.isascii() else math.nan  # float() reads other scripts' digits ('٣' as 3)
+    except ValueError:
+        value = math.nan
+    if not low <= value <= high:  # also refuses nan and inf
+        raise UserError(f"{name} must be a number of seconds from {low:g} to {high:g}, got {text!r}")
+    return value
 
 
 def parse_workers(value: str | int) -> int | None:

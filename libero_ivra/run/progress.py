@@ -10,7 +10,6 @@ run resumes).
 
 from __future__ import annotations
 
-import os
 import time
 from collections import Counter
 from pathlib import Path
@@ -22,6 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Column
 
 from libero_ivra.errors import UserError, shorten
+from libero_ivra.options import seconds_from_env
 from libero_ivra.store import EpisodeRecord
 
 SUMMARY_ENV = "LIBERO_IVRA_SUMMARY_S"
@@ -31,17 +31,8 @@ NUMBERS_WIDTH = 66
 
 
 def summary_interval_s() -> float:
-    """Seconds between summary lines in a log (``$LIBERO_IVRA_SUMMARY_S``, default 300)."""
-    text = os.environ.get(SUMMARY_ENV, "").strip()
-    if not text:
-        return DEFAULT_SUMMARY_S
-    try:
-        value = float(text)
-    except ValueError:
-        value = -1.0
-    if not value >= 0 or value == float("inf"):
-        raise UserError(f"${SUMMARY_ENV} must be a number of seconds, 0 or more, got {text!r}")
-    return value
+    """Seconds between summary lines in a log (``$LIBERO_IVRA_SUMMARY_S``, default 300, at most a day)."""
+    return seconds_from_env(SUMMARY_ENV, DEFAULT_SUMMARY_S, 0.0, 86400.0)
 
 
 def episode_line(run: str, rec: EpisodeRecord) -> str:

@@ -23,7 +23,6 @@ frees the shared frame block the parent can no longer free, and exits without a 
 
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import os
 import signal
@@ -36,7 +35,7 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 
 from libero_ivra.errors import UserError
-from libero_ivra.options import check_layout
+from libero_ivra.options import check_layout, seconds_from_env
 from libero_ivra.presets import Protocol
 from libero_ivra.run.pool import StartResult, StepResult
 from libero_ivra.spec import EpisodeKey
@@ -54,15 +53,7 @@ _START_FACTOR = 10
 
 def step_deadline_s() -> float:
     """Seconds a worker may take per slot to answer a step: ``$LIBERO_IVRA_WORKER_TIMEOUT_S``, checked."""
-    text = os.environ.get(TIMEOUT_ENV, "").strip()
-    try:
-        step = (float(text) if text.isascii() else math.nan) if text else _STEP_TIMEOUT_S  # ASCII digits only
-    except ValueError:
-        step = math.nan
-    low, high = _TIMEOUT_RANGE_S
-    if not low <= step <= high:  # also refuses nan and inf
-        raise UserError(f"{TIMEOUT_ENV} must be a number of seconds from {low:g} to {high:g}, got {text!r}")
-    return step
+    return seconds_from_env(TIMEOUT_ENV, _STEP_TIMEOUT_S, *_TIMEOUT_RANGE_S)
 
 
 def call_deadline_s(op: str, n_slots: int) -> float:
