@@ -121,12 +121,7 @@ KEYS = [EpisodeKey("libero_goal", 0, t) for t in range(4)]
 def _drive(actors: list[FakeActor], n: int, keys=KEYS):
     ray, made, committed = FakeRay(), iter(actors), []
     driver = ray_backend._Driver(ray, lambda: next(made), list(keys), 7, committed.append, Path("/nonexistent"))
-    try:
-        driver.run(n)
-    except BaseException:
-        driver.stop(clean=False)
-        raise
-    driver.stop(clean=True)
+    driver.drive(n)
     return committed, ray
 
 

@@ -445,12 +445,7 @@ def run_pulled(
     driver = _Driver(ray, lambda: remote.remote(spec, per_actor_options, video_folder, len(keys)),
                      keys, spec.seed, commit, out)
     with _interrupts_through_ray():
-        try:
-            driver.run(n)
-        except BaseException:
-            driver.stop(clean=False)
-            raise
-        driver.stop(clean=True)
+        driver.drive(n)
 
 
 class _Driver:
@@ -471,6 +466,15 @@ class _Driver:
         self._all_lost_at: float | None = None
 
     # -- the loop --------------------------------------------------------------------------
+
+    def drive(self, n: int) -> None:
+        """``run(n)``, then let the actors go: closed cleanly when every key is done, killed otherwise."""
+        try:
+            self.run(n)
+        except BaseException:
+            self.stop(clean=False)
+            raise
+        self.stop(clean=True)
 
     def run(self, n: int) -> None:
         for _ in range(n):
