@@ -121,7 +121,7 @@ def test_interrupted_nightly_writes_no_report(tmp_path, monkeypatch, capsys):
             raise Stopped(signal.SIGINT, "1 episode of run x stored in y, rerun to resume")
         return finished(run_spec, out)
 
-    monkeypatch.setattr(cli._Executor, "_run", run)
+    monkeypatch.setattr(cli.Executor, "_run", run)
     code, err = _cli(capsys, "nightly", "--config", str(config), "--store", str(store_dir))
     assert code == 130 and err.startswith("interrupted: ")
     assert not (store_dir / "report").exists() and not (store_dir / "nights.json").exists()

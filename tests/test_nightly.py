@@ -121,7 +121,7 @@ def test_cli_nightly_exit_codes_baselines_and_history(tmp_path, monkeypatch, cap
     store = tmp_path / "store"
     outcomes = {"now": lambda k: k.trial < 8}
     planted = fake_executor(lambda k: outcomes["now"](k))
-    monkeypatch.setattr(cli._Executor, "_run", lambda _executor, spec, out: planted(spec, out))
+    monkeypatch.setattr(cli.Executor, "_run", lambda _executor, spec, out: planted(spec, out))
 
     def nightly() -> int:
         with pytest.raises(SystemExit) as exc:
