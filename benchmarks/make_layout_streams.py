@@ -16,9 +16,16 @@ import numpy as np
 
 from libero_ivra.presets import load_policy_preset
 from libero_ivra.sim.layouts import flower_stream
+from libero_ivra.sim.libero_env import LiberoTaskEnv, task_infos
 from libero_ivra.sim.rendering import configure_headless
 
 OUT = Path(__file__).resolve().parent.parent / "libero_ivra" / "sim" / "layout_streams"
+
+
+def task_envs(benchmark: str, protocol):
+    """A builder of each task's env, in suite order (the stream builds each when it reaches it)."""
+    for info in task_infos(benchmark):
+        yield lambda task_id=info.task_id: LiberoTaskEnv(benchmark, task_id, protocol)
 
 
 def main(benchmarks: list[str]) -> None:
@@ -27,7 +34,7 @@ def main(benchmarks: list[str]) -> None:
     OUT.mkdir(exist_ok=True)
     for benchmark in benchmarks:
         t0 = time.perf_counter()
-        np.savez_compressed(OUT / f"flower_{benchmark}.npz", **flower_stream(benchmark, protocol))
+        np.savez_compressed(OUT / f"flower_{benchmark}.npz", **flower_stream(protocol, task_envs(benchmark, protocol)))
         print(f"{benchmark}: {time.perf_counter() - t0:.0f} s", flush=True)
 
 

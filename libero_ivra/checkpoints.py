@@ -1,4 +1,4 @@
-"""Which files each model kind's checkpoints need, and where a checkpoint is.
+"""Where a checkpoint is (the files each kind needs are in the kind registry, ``libero_ivra.kinds``).
 
 ``locate_checkpoint(preset, suite, checkpoint)`` is the one place that turns a checkpoint value
 (the run's, else the preset's for the suite; a local folder or a hub id through the Hugging
@@ -11,52 +11,8 @@ from __future__ import annotations
 
 from libero_ivra import hub
 from libero_ivra.errors import UserError
-from libero_ivra.presets import PLUMBING_KINDS, PolicyPreset, Suite
-
-#: The model kinds, each with the files its checkpoints need from the hub (no remote code; OpenVLA-OFT's
-#: two head files are pickles, read weights-only). Declared here, free of model code, so a checkpoint
-#: resolves before torch is imported.
-CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
-    "openvla": ("*.json", "*.safetensors", "tokenizer.model"),
-    "oft": ("*.json", "*.safetensors", "tokenizer.model", "*action_head*checkpoint*", "*proprio_projector*checkpoint*"),
-    "flower": ("model.safetensors", "config.yaml", "config.json", "florence2_config.json", "tokenizer.json"),
-    # LeRobot's save: the policy config, weights and both processor pipelines with their normaliser
-    # files; the base VLM (config, tokenizer) is resolved from the vlm_model_name it names.
-    "smolvla": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors"),
-    # LeRobot's π0.5 save, the same files; the gated PaliGemma tokenizer comes from its own repo unless
-    # a tokenizer.json sits beside the weights (tiny checkpoints, which also state their shape).
-    "pi05": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors",
-             "tokenizer.json", "libero_ivra_shape.json"),
-}
-MODEL_KINDS = tuple(CHECKPOINT_FILES)
-#: A preset may also name its own policy class by import path, ``module.path:ClassName`` (docs/policies.md).
-IMPORT_PATH_FORM = "module.path:ClassName"
-
-
-def kind_names() -> tuple[str, ...]:
-    """Every built-in kind a preset may name: the models, then the plumbing policies."""
-    return MODEL_KINDS + PLUMBING_KINDS
-
-
-def is_import_path(kind: str) -> bool:
-    """Whether ``kind`` names a policy class by import path (``module.path:ClassName``)."""
-    module, sep, name = kind.partition(":")
-    return bool(sep) and all(p.isidentifier() for p in module.split(".")) and name.isidentifier()
-
-
-def check_kind(kind: str, what: str) -> str:
-    """``kind`` if it is a built-in kind or an import path, else a UserError listing the valid ones."""
-    if kind in kind_names() or is_import_path(kind):
-        return kind
-    raise UserError(f"{what}: unknown kind {kind!r}; valid: {', '.join(kind_names())}, or {IMPORT_PATH_FORM}")
-
-
-def takes_ivra(kind: str) -> bool | None:
-    """Whether a kind can apply IVRA: True for the models, False for the plumbing policies, None for a
-    class named by import path (its ``applies_ivra`` attribute says, once it is imported)."""
-    if kind in PLUMBING_KINDS:
-        return False
-    return None if is_import_path(kind) else True
+from libero_ivra.kinds import CHECKPOINT_FILES, PLUMBING_KINDS, check_kind, is_import_path
+from libero_ivra.presets import PolicyPreset, Suite
 
 
 def locate_checkpoint(preset: PolicyPreset, suite: Suite, checkpoint: str | None) -> hub.Checkpoint | None:

@@ -20,9 +20,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from libero_ivra.checkpoints import locate_checkpoint
 from libero_ivra.errors import UserError, shorten
-from libero_ivra.checkpoints import MODEL_KINDS, locate_checkpoint, takes_ivra
 from libero_ivra.hub import Unavailable, is_hub_id, locate_weights
+from libero_ivra.kinds import MODEL_KINDS, takes_ivra
 from libero_ivra.presets import MAX_STEPS, PLUMBING_KINDS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 log = logging.getLogger(__name__)

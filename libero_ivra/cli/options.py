@@ -182,7 +182,7 @@ def listed(names: tuple[str, ...] | list[str], last: str = ", ") -> str:
 
 def _registry() -> tuple[list[str], tuple[str, ...]]:
     """The shipped policy presets and the model kinds, read from the registry so help texts never go stale."""
-    from libero_ivra.policies import MODEL_KINDS
+    from libero_ivra.kinds import MODEL_KINDS
     from libero_ivra.presets import policy_names
 
     return policy_names(), MODEL_KINDS

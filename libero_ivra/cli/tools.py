@@ -21,7 +21,7 @@ def make_tiny(
     """Write a tiny random checkpoint in the official layout (for tests and demos; not a real model)."""
     import importlib
 
-    from libero_ivra.policies import MODEL_KINDS
+    from libero_ivra.kinds import MODEL_KINDS
 
     if model not in MODEL_KINDS:
         raise UserError(f"make-tiny knows {', '.join(MODEL_KINDS)}, got {model!r}")

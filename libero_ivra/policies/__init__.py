@@ -14,13 +14,12 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-from libero_ivra.checkpoints import (
-    CHECKPOINT_FILES, IMPORT_PATH_FORM, MODEL_KINDS, check_kind, is_import_path, kind_names, locate_checkpoint, takes_ivra,
-)
+from libero_ivra.checkpoints import locate_checkpoint
 from libero_ivra.errors import UserError
+from libero_ivra.kinds import (CHECKPOINT_FILES, IMPORT_PATH_FORM, MODEL_KINDS, PLUMBING_KINDS, check_kind, is_import_path,
+                               kind_names, takes_ivra)
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies.base import Policy
-from libero_ivra.presets import PLUMBING_KINDS
 
 __all__ = ["CHECKPOINT_FILES", "IMPORT_PATH_FORM", "MODEL_KINDS", "Policy", "build_policy", "check_kind", "is_import_path",
            "kind_names", "locate_checkpoint", "policy_class", "takes_ivra"]

@@ -108,14 +108,15 @@ def place_rng(resets: SceneResets, protocol, benchmark: str, task_id: int, trial
                     trial)
 
 
-def flower_stream(benchmark: str, protocol, n_eval: int = FLOWER_N_EVAL) -> dict[str, np.ndarray]:
-    """Replay flower_eval_libero.py's RNG stream over a suite: the state after each task env's constructor."""
-    from libero_ivra.sim.libero_env import LiberoTaskEnv, task_infos
+def flower_stream(protocol, task_envs, n_eval: int = FLOWER_N_EVAL) -> dict[str, np.ndarray]:
+    """Replay flower_eval_libero.py's RNG stream over a suite: the state after each task env's constructor.
 
+    ``task_envs`` yields, in suite order, a builder of each task's env (whose constructor resets
+    once): the caller builds the envs, so the layouts stand below the env module."""
     states = []
     np.random.seed(protocol.env_seed)  # seed_everything(0)
-    for info in task_infos(benchmark):
-        env = LiberoTaskEnv(benchmark, info.task_id, protocol)  # its constructor resets once
+    for build in task_envs:
+        env = build()  # its constructor resets once
         try:
             states.append(np.random.get_state())
             env.replay_resets(n_eval)

@@ -25,7 +25,7 @@ from tokenizers.processors import RobertaProcessing
 
 from libero_ivra.errors import UserError
 from libero_ivra import hub
-from libero_ivra.checkpoints import CHECKPOINT_FILES
+from libero_ivra.kinds import CHECKPOINT_FILES
 from libero_ivra.policies.device import resolve_device
 from libero_ivra.policies.flower import keymap
 from libero_ivra.policies.flower.config import PROMPT_MAX_TOKENS, FlowerConfig, flower_config, read_hydra_config

@@ -29,7 +29,7 @@ from torch import nn
 
 from libero_ivra.errors import UserError, shorten
 from libero_ivra import hub
-from libero_ivra.checkpoints import CHECKPOINT_FILES
+from libero_ivra.kinds import CHECKPOINT_FILES
 from libero_ivra.policies.meta_init import assign_tensors, check_materialised
 from libero_ivra.policies.oft.modeling import OpenVLAOFT
 from libero_ivra.policies.prismatic.loading import build_on_meta, load_weights, read_config, read_json, weight_files

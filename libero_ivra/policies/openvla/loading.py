@@ -13,7 +13,7 @@ import torch
 
 from libero_ivra.errors import UserError
 from libero_ivra import hub
-from libero_ivra.checkpoints import CHECKPOINT_FILES
+from libero_ivra.kinds import CHECKPOINT_FILES
 from libero_ivra.policies.meta_init import check_materialised
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.prismatic.config import OpenVLAConfig
