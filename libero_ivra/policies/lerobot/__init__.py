@@ -1,9 +1,14 @@
-"""The LeRobot core every LeRobot policy shares (SmolVLA here, π0.5 next), as ``prismatic/``
+"""The LeRobot core every LeRobot policy shares (SmolVLA, π0.5, X-VLA next), as ``prismatic/``
 serves OpenVLA and OpenVLA-OFT. It depends on torch and safetensors, never on the ``lerobot``
 package (whose pins conflict with the project's). Facts: ``lerobot@v0.4.4``.
 
 Stable API (model packages import these names from the submodules or from here):
 
+``config``: ``LeRobotConfig``, the fields LeRobot's VLA configs share (features, ``chunk_size``,
+    ``n_action_steps``, ``max_state_dim`` / ``max_action_dim``, ``empty_cameras``, ``min_period`` /
+    ``max_period``, ``tokenizer_max_length``); a kind's config subclasses it with its own fields, and
+    ``Kind.from_dict(raw, source, **derived)`` reads every field with its declared type, then ``problems()``.
+    ``STATE_KEY``, ``ACTION_KEY``, ``EMPTY_CAMERA_PREFIX``: LeRobot's feature keys.
 ``checkpoint``: LeRobot's checkpoint folder.
     ``read_config(folder, policy_type) -> dict``: ``config.json``, its ``type`` checked.
     ``read_weights(folder) -> dict[str, Tensor]``, ``weight_shapes(folder)``: ``model.safetensors``.
@@ -28,6 +33,7 @@ LeRobot's LIBERO protocol is the preset side: ``presets/policies/smolvla.toml`` 
 "lerobot"``); a new LeRobot policy copies its ``[protocol]`` table.
 """
 
+from libero_ivra.policies.lerobot.config import ACTION_KEY, EMPTY_CAMERA_PREFIX, STATE_KEY, LeRobotConfig
 from libero_ivra.policies.lerobot.checkpoint import Assigned, assign_strict, read_config, read_weights, weight_shapes
 from libero_ivra.policies.lerobot.images import resize_with_pad
 from libero_ivra.policies.lerobot.masks import make_att_2d_masks, position_ids
@@ -38,7 +44,7 @@ from libero_ivra.policies.lerobot.processors import Processors, TokenizerSetting
 from libero_ivra.policies.lerobot.sampling import euler_sample, sinusoidal_time_embedding, time_grid
 
 __all__ = [
-    "MODES", "STATE_KEYS", "Assigned", "Feature", "Normalizer", "Processors", "TokenizerSettings", "assign_strict",
+    "ACTION_KEY", "EMPTY_CAMERA_PREFIX", "MODES", "STATE_KEY", "STATE_KEYS", "LeRobotConfig", "Assigned", "Feature", "Normalizer", "Processors", "TokenizerSettings", "assign_strict",
     "chunk_noise", "chunk_seed", "euler_sample", "flip_180", "image_tensor", "libero_state", "make_att_2d_masks",
     "position_ids", "quat_to_axis_angle", "read_config", "read_processors", "read_weights", "resize_with_pad",
     "sinusoidal_time_embedding", "time_grid", "weight_shapes",

@@ -16,12 +16,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies.lerobot.config import LeRobotConfig
 
 CONFIG_FILE = "config.json"
 SHAPE_FILE = "libero_ivra_shape.json"
-#: LeRobot's LIBERO input keys (env processor output); image slots follow config order.
-STATE_KEY = "observation.state"
-IMAGE_PREFIX = "observation.images."
 
 
 @dataclass(frozen=True)
@@ -74,35 +72,30 @@ class Pi05Shape:
                    vision=SiglipShape(**data["vision"]), vocab=int(data["vocab"]))
 
 
-@dataclass(frozen=True)
-class Pi05Config:
-    """The fields of LeRobot's ``PI05Config`` that inference reads (configuration_pi05.py)."""
+@dataclass(frozen=True, kw_only=True)
+class Pi05Config(LeRobotConfig):
+    """The fields of LeRobot's ``PI05Config`` that inference reads (configuration_pi05.py), beyond the
+    common ones; ``image_keys`` are the present cameras and the ``empty_cameras`` slots follow them
+    (configuration_pi05.py:118-126)."""
 
     shape: Pi05Shape
-    image_keys: tuple[str, ...]  # present cameras, config order (observation.images.*)
-    empty_cameras: int
-    state_dim: int
-    action_dim: int
-    chunk_size: int = 50
-    n_action_steps: int = 50
-    max_state_dim: int = 32
-    max_action_dim: int = 32
-    num_inference_steps: int = 10
-    min_period: float = 4e-3
-    max_period: float = 4.0
-    image_resolution: tuple[int, int] = (224, 224)
     tokenizer_max_length: int = 200
+    num_inference_steps: int = 10
+    image_resolution: tuple[int, int] = (224, 224)
     state_norm: str = "QUANTILES"
     action_norm: str = "QUANTILES"
     dtype: str = "float32"
 
     @property
-    def n_image_slots(self) -> int:
-        return len(self.image_keys) + self.empty_cameras
-
-    @property
     def prefix_len(self) -> int:
         return self.n_image_slots * self.shape.tokens_per_image + self.tokenizer_max_length
+
+    def problems(self) -> list[str]:
+        problems = super().problems()
+        side = self.shape.vision.image
+        if self.image_resolution != (side, side):
+            problems.append(f"image_resolution {list(self.image_resolution)} differs from SigLIP's {side}")
+        return problems
 
 
 def read_config(folder: Path) -> Pi05Config:
@@ -114,36 +107,13 @@ def read_config(folder: Path) -> Pi05Config:
         raise UserError(f"π0.5 checkpoint {folder} has no {CONFIG_FILE}") from None
     except (OSError, ValueError) as error:
         raise UserError(f"π0.5 checkpoint config {path} is unreadable: {error}") from None
-    if raw.get("type") != "pi05":
-        raise UserError(f"{path} is a LeRobot {raw.get('type')!r} checkpoint, not 'pi05'") from None
-    shape = _shape(folder, raw)
-    inputs = raw.get("input_features") or {}
-    # Empty-camera slots are written into input_features by LeRobot's config (``empty_camera_i``,
-    # configuration_pi05.py:118-126); they are the `empty_cameras` slots, placed after the present ones.
-    images = tuple(k for k, v in inputs.items() if v.get("type") == "VISUAL" and not _is_empty_camera(k))
-    state = inputs.get(STATE_KEY)
-    action = (raw.get("output_features") or {}).get("action")
-    if state is None or action is None or not images:
-        raise UserError(f"{path} lacks {STATE_KEY}, an image input or the action output")
+    if not isinstance(raw, dict) or raw.get("type") != "pi05":
+        found = raw.get("type") if isinstance(raw, dict) else None
+        raise UserError(f"{path} is a LeRobot {found!r} checkpoint, not 'pi05'") from None
     mapping = raw.get("normalization_mapping") or {}
-    res = tuple(raw.get("image_resolution", (224, 224)))
-    if res != (shape.vision.image, shape.vision.image):
-        raise UserError(f"{path}: image_resolution {list(res)} differs from SigLIP's {shape.vision.image}")
-    return Pi05Config(
-        shape=shape, image_keys=images, empty_cameras=int(raw.get("empty_cameras", 0)),
-        state_dim=int(state["shape"][0]), action_dim=int(action["shape"][0]),
-        chunk_size=int(raw.get("chunk_size", 50)), n_action_steps=int(raw.get("n_action_steps", 50)),
-        max_state_dim=int(raw.get("max_state_dim", 32)), max_action_dim=int(raw.get("max_action_dim", 32)),
-        num_inference_steps=int(raw.get("num_inference_steps", 10)),
-        min_period=float(raw.get("min_period", 4e-3)), max_period=float(raw.get("max_period", 4.0)),
-        image_resolution=res, tokenizer_max_length=int(raw.get("tokenizer_max_length", 200)),
-        state_norm=str(mapping.get("STATE", "QUANTILES")), action_norm=str(mapping.get("ACTION", "QUANTILES")),
-        dtype=str(raw.get("dtype", "float32")),
-    )
-
-
-def _is_empty_camera(key: str) -> bool:
-    return key.startswith(IMAGE_PREFIX + "empty_camera_")
+    return Pi05Config.from_dict(raw, str(path), shape=_shape(folder, raw),
+                                state_norm=str(mapping.get("STATE", "QUANTILES")),
+                                action_norm=str(mapping.get("ACTION", "QUANTILES")))
 
 
 def _shape(folder: Path, raw: dict) -> Pi05Shape:

@@ -21,14 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from libero_ivra.policies.lerobot.config import ACTION_KEY, STATE_KEY
 from libero_ivra.policies.lerobot.images import resize_with_pad
 from libero_ivra.policies.lerobot.observation import image_tensor
 from libero_ivra.policies.lerobot.processors import Processors
-from libero_ivra.policies.pi05.config import STATE_KEY, Pi05Config
+from libero_ivra.policies.pi05.config import Pi05Config
 from libero_ivra.policies.pi05.prompt import build_prompt, state_bins
 from libero_ivra.policies.pi05.tokenizer import PromptTokenizer
-
-ACTION_KEY = "action"
 
 
 @dataclass

@@ -2,7 +2,8 @@
 ``SmolVLMConfig``, as inference reads them.
 
 Defaults are ``lerobot@v0.4.4:src/lerobot/policies/smolvla/configuration_smolvla.py:31-110``; a
-``config.json`` written by LeRobot states every field. What inference cannot honour is refused
+``config.json`` written by LeRobot states every field. The fields LeRobot's VLA configs share,
+and their reading, are ``policies.lerobot.config``. What inference cannot honour is refused
 with one line (``prefix_length`` > 0, ``add_image_special_tokens``, an unknown attention mode),
 never ignored.
 """
@@ -11,15 +12,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies.lerobot.config import LeRobotConfig
 
 POLICY_TYPE = "smolvla"
 #: LeRobot's LIBERO camera mapping (``envs/libero.py:138-143``): robosuite camera -> policy image key.
 CAMERA_KEYS = {"agentview": "observation.images.image", "robot0_eye_in_hand": "observation.images.image2"}
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
 
 
 def get_intermediate_size(hidden_dim: int, ffn_dim_multiplier: int = 4, multiple_of: int = 256) -> int:
@@ -29,20 +28,11 @@ def get_intermediate_size(hidden_dim: int, ffn_dim_multiplier: int = 4, multiple
     return multiple_of * ((hidden_dim + multiple_of - 1) // multiple_of)
 
 
-@dataclass(frozen=True)
-class SmolVLAConfig:
-    """The fields of LeRobot's ``SmolVLAConfig`` that inference reads."""
+@dataclass(frozen=True, kw_only=True)
+class SmolVLAConfig(LeRobotConfig):
+    """The fields of LeRobot's ``SmolVLAConfig`` that inference reads, beyond the common ones."""
 
-    image_keys: tuple[str, ...]  # VISUAL input features, in config order
-    state_dim: int
-    action_dim: int
-    chunk_size: int = 50
-    n_action_steps: int = 50
-    max_state_dim: int = 32
-    max_action_dim: int = 32
     resize_imgs_with_padding: tuple[int, int] | None = (512, 512)
-    empty_cameras: int = 0
-    tokenizer_max_length: int = 48
     num_steps: int = 10
     use_cache: bool = True
     vlm_model_name: str = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"
@@ -52,46 +42,17 @@ class SmolVLAConfig:
     num_vlm_layers: int = 16
     self_attn_every_n_layers: int = 2
     expert_width_multiplier: float = 0.75
-    min_period: float = 4e-3
-    max_period: float = 4.0
     add_image_special_tokens: bool = False
 
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str) -> "SmolVLAConfig":
-        try:
-            inputs = d.get("input_features", {})
-            outputs = d.get("output_features", {})
-            image_keys = tuple(k for k, f in inputs.items() if f["type"] == "VISUAL")
-            state = [f for f in inputs.values() if f["type"] == "STATE"]
-            action = [f for f in outputs.values() if f["type"] == "ACTION"]
-            if len(state) != 1 or len(action) != 1:
-                raise ValueError("needs one STATE input and one ACTION output feature")
-            fields = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("image_keys", "state_dim", "action_dim")}
-            if fields.get("resize_imgs_with_padding") is not None:
-                fields["resize_imgs_with_padding"] = tuple(int(x) for x in fields["resize_imgs_with_padding"])
-            cfg = cls(image_keys=image_keys, state_dim=int(state[0]["shape"][0]), action_dim=int(action[0]["shape"][0]),
-                      **fields)
-        except (KeyError, TypeError, ValueError, IndexError) as e:
-            raise UserError(f"{source}: not a SmolVLA config LeRobot wrote ({type(e).__name__}: {e})") from None
-        cfg.check(source)
-        return cfg
-
-    def check(self, source: str) -> None:
-        problems = []
+    def problems(self) -> list[str]:
+        problems = super().problems()
         if self.prefix_length > 0:
             problems.append(f"prefix_length {self.prefix_length} (prefix padding) is not implemented")
         if self.add_image_special_tokens:
             problems.append("add_image_special_tokens = true is not implemented")
         if self.attention_mode not in ("cross_attn", "self_attn"):
             problems.append(f"attention_mode {self.attention_mode!r} is unknown")
-        if not self.image_keys:
-            problems.append("no VISUAL input feature")
-        if not 1 <= self.n_action_steps <= self.chunk_size:
-            problems.append(f"n_action_steps {self.n_action_steps} must lie in 1..chunk_size {self.chunk_size}")
-        if self.state_dim > self.max_state_dim or self.action_dim > self.max_action_dim:
-            problems.append("state or action wider than max_state_dim / max_action_dim")
-        if problems:
-            raise UserError(f"{source}: {'; '.join(problems)}")
+        return problems
 
     def is_cross_attention_layer(self, layer: int) -> bool:
         """Odd layers (``self_attn_every_n_layers`` 2) attend to the prefix only (smolvlm_with_expert.py:474-483)."""

@@ -23,9 +23,10 @@ from libero_ivra.frames import Frames
 from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.lerobot import STATE_KEYS, image_tensor, libero_state
+from libero_ivra.policies.lerobot.config import ACTION_KEY, STATE_KEY
 from libero_ivra.policies.lerobot.policy import LeRobotChunkingPolicy
 from libero_ivra.policies.smolvla import ivra as smolvla_ivra
-from libero_ivra.policies.smolvla.config import ACTION_KEY, CAMERA_KEYS, STATE_KEY
+from libero_ivra.policies.smolvla.config import CAMERA_KEYS
 from libero_ivra.policies.smolvla.loading import Loaded, load_smolvla
 
 #: Model settings of the preset (``[model]``) this package reads.
