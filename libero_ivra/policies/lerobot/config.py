@@ -17,7 +17,7 @@ import math
 import types
 import typing
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Self
 
 from libero_ivra.errors import UserError
@@ -30,6 +30,17 @@ IMAGE_PREFIX = "observation.images."
 EMPTY_CAMERA_PREFIX = IMAGE_PREFIX + "empty_camera_"
 #: Fields taken from the features, never read by name.
 FEATURE_FIELDS = ("image_keys", "state_dim", "action_dim")
+#: Our bound on ``chunk_size`` (LeRobot sets none): a chunk longer than LIBERO's longest episode
+#: (520 steps, libero_10) is never executed, and ``chunk_size = 1e9`` would allocate 128 GB of noise.
+MAX_CHUNK = 1000
+#: Our bound on step counts and token lengths, far above any released checkpoint's (10 steps, 200 tokens).
+MAX_COUNT = 10_000
+
+
+def limited(default: Any, *, at_least: float | None = None, above: float | None = None,
+            at_most: float | None = None) -> Any:
+    """A dataclass field whose value (or each value of a tuple) must lie in the given range."""
+    return field(default=default, metadata={"at_least": at_least, "above": above, "at_most": at_most})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -39,14 +50,14 @@ class LeRobotConfig:
     image_keys: tuple[str, ...]  # the present cameras (VISUAL inputs but the empty slots), config order
     state_dim: int
     action_dim: int
-    empty_cameras: int = 0
-    chunk_size: int = 50
-    n_action_steps: int = 50
-    max_state_dim: int = 32
-    max_action_dim: int = 32
-    min_period: float = 4e-3
-    max_period: float = 4.0
-    tokenizer_max_length: int = 48
+    empty_cameras: int = limited(0, at_least=0, at_most=MAX_COUNT)
+    chunk_size: int = limited(50, at_least=1, at_most=MAX_CHUNK)
+    n_action_steps: int = limited(50, at_least=1, at_most=MAX_CHUNK)
+    max_state_dim: int = limited(32, at_least=1, at_most=MAX_COUNT)
+    max_action_dim: int = limited(32, at_least=1, at_most=MAX_COUNT)
+    min_period: float = limited(4e-3, above=0)
+    max_period: float = limited(4.0, above=0)
+    tokenizer_max_length: int = limited(48, at_least=1, at_most=MAX_COUNT)
 
     @property
     def n_image_slots(self) -> int:
@@ -59,15 +70,28 @@ class LeRobotConfig:
         hints = typing.get_type_hints(cls)
         values = {f.name: read_value(raw[f.name], hints[f.name], f"{source}: {f.name}")
                   for f in fields(cls) if f.name in raw and f.name not in given and f.name not in FEATURE_FIELDS}
-        config = cls(**read_features(raw, source), **values, **given)
-        problems = config.problems()
+        return cls(**read_features(raw, source), **values, **given).checked(source)
+
+    def with_settings(self, settings: Mapping[str, Any], source: str) -> Self:
+        """This config with some fields set by the user (a preset's ``[model]`` table), read and checked
+        as the file's own: a 0 is refused, never replaced by the checkpoint's value."""
+        hints = typing.get_type_hints(type(self))
+        values = {name: read_value(value, hints[name], f"{source}: {name}") for name, value in settings.items()}
+        return replace(self, **values).checked(source)
+
+    def checked(self, source: str) -> Self:
+        problems = self.problems()
         if problems:
             raise UserError(f"{source}: {'; '.join(problems)}")
-        return config
+        return self
 
     def problems(self) -> list[str]:
         """What makes this config unusable, each a short phrase (a kind extends the list)."""
-        problems = []
+        problems = [problem for f in fields(self) if (problem := _out_of_range(f, getattr(self, f.name)))]
+        if self.state_dim < 1 or self.action_dim < 1:
+            problems.append("the state and action features need a width of at least 1")
+        if self.max_period <= self.min_period:
+            problems.append(f"max_period {self.max_period} must exceed min_period {self.min_period}")
         if not 1 <= self.n_action_steps <= self.chunk_size:
             problems.append(f"n_action_steps {self.n_action_steps} must lie in 1..chunk_size {self.chunk_size}")
         if self.state_dim > self.max_state_dim or self.action_dim > self.max_action_dim:
@@ -110,6 +134,23 @@ def read_value(value: Any, hint: Any, where: str) -> Any:
 
 
 _NAMES = {int: "an integer", float: "a finite number", bool: "true or false", str: "a string"}
+
+
+def _out_of_range(f: Any, value: Any) -> str | None:
+    """A phrase naming the field when its value (or a value of its tuple) lies outside its range."""
+    limits = {k: v for k, v in f.metadata.items() if k in ("at_least", "above", "at_most") and v is not None}
+    if not limits:
+        return None
+    values = value if isinstance(value, tuple) else (value,)
+    for v in values:
+        if v is None:
+            continue
+        if (v < limits.get("at_least", v) or v > limits.get("at_most", v)
+                or ("above" in limits and v <= limits["above"])):
+            low = f"> {limits['above']}" if "above" in limits else f">= {limits.get('at_least')}"
+            high = f" and <= {limits['at_most']}" if "at_most" in limits else ""
+            return f"{f.name} {value!r} must be {low}{high}"
+    return None
 
 
 def _type(feature: Any) -> Any:

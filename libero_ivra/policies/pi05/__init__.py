@@ -43,6 +43,8 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
         raise UserError(f"model preset {preset.name!r}: unknown π0.5 settings {', '.join(unknown)}")
     folder = checkpoint.folder
     config = read_config(folder)
+    chosen = config.with_settings({k: v for k, v in preset.model.items() if k == "n_action_steps"},
+                                  f"model preset {preset.name!r}")
     processors = read_processors(folder)
     settings = processors.tokenizer
     if settings is not None and (settings.padding, settings.padding_side) != ("max_length", "right"):
@@ -52,7 +54,7 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     model = load_model(folder, device=device, dtype=dtype, config=config)
     return Pi05Policy(model, Pi05Processor(config, processors, tokenizer), preset.protocol,
-                      n_action_steps=int(preset.model.get("n_action_steps", config.n_action_steps)),
+                      n_action_steps=chosen.n_action_steps,
                       numerics=preset.numerics, ivra=ivra)
 
 

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies.lerobot.config import LeRobotConfig
+from libero_ivra.policies.lerobot.config import MAX_COUNT, LeRobotConfig, limited
 
 CONFIG_FILE = "config.json"
 SHAPE_FILE = "libero_ivra_shape.json"
@@ -79,9 +79,9 @@ class Pi05Config(LeRobotConfig):
     (configuration_pi05.py:118-126)."""
 
     shape: Pi05Shape
-    tokenizer_max_length: int = 200
-    num_inference_steps: int = 10
-    image_resolution: tuple[int, int] = (224, 224)
+    tokenizer_max_length: int = limited(200, at_least=1, at_most=MAX_COUNT)
+    num_inference_steps: int = limited(10, at_least=1, at_most=MAX_COUNT)
+    image_resolution: tuple[int, int] = limited((224, 224), at_least=1, at_most=MAX_COUNT)
     state_norm: str = "QUANTILES"
     action_norm: str = "QUANTILES"
     dtype: str = "float32"

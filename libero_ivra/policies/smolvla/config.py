@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies.lerobot.config import LeRobotConfig
+from libero_ivra.policies.lerobot.config import MAX_COUNT, LeRobotConfig, limited
 
 POLICY_TYPE = "smolvla"
 #: LeRobot's LIBERO camera mapping (``envs/libero.py:138-143``): robosuite camera -> policy image key.
@@ -32,8 +32,8 @@ def get_intermediate_size(hidden_dim: int, ffn_dim_multiplier: int = 4, multiple
 class SmolVLAConfig(LeRobotConfig):
     """The fields of LeRobot's ``SmolVLAConfig`` that inference reads, beyond the common ones."""
 
-    resize_imgs_with_padding: tuple[int, int] | None = (512, 512)
-    num_steps: int = 10
+    resize_imgs_with_padding: tuple[int, int] | None = limited((512, 512), at_least=1, at_most=MAX_COUNT)
+    num_steps: int = limited(10, at_least=1, at_most=MAX_COUNT)
     use_cache: bool = True
     vlm_model_name: str = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"
     attention_mode: str = "cross_attn"
@@ -41,7 +41,7 @@ class SmolVLAConfig(LeRobotConfig):
     num_expert_layers: int = -1
     num_vlm_layers: int = 16
     self_attn_every_n_layers: int = 2
-    expert_width_multiplier: float = 0.75
+    expert_width_multiplier: float = limited(0.75, above=0, at_most=MAX_COUNT)
     add_image_special_tokens: bool = False
 
     def problems(self) -> list[str]:

@@ -64,10 +64,10 @@ class SmolVLAPolicy(LeRobotChunkingPolicy):
         self.image_size = protocol.image_size
         self.state_keys = tuple(protocol.state)
         self.numerics = numerics
-        self.n_action_steps = int(n_action_steps or cfg.n_action_steps)
+        self.n_action_steps = cfg.n_action_steps if n_action_steps is None else n_action_steps
         if not 1 <= self.n_action_steps <= cfg.chunk_size:
             raise UserError(f"n_action_steps must lie in 1..{cfg.chunk_size}, got {self.n_action_steps}")
-        self.num_steps = int(num_steps or cfg.num_steps)
+        self.num_steps = cfg.num_steps if num_steps is None else num_steps
         if self.num_steps < 1:
             raise UserError(f"num_steps must be at least 1, got {self.num_steps}")
         self.noise_shape = (cfg.chunk_size, cfg.max_action_dim)
@@ -144,5 +144,7 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
     if unknown:
         raise UserError(f"model preset {preset.name!r}: unknown SmolVLA settings {', '.join(unknown)}")
     loaded = load_smolvla(checkpoint.folder, device=device)
+    steps = {k: v for k, v in preset.model.items() if k in ("n_action_steps", "num_steps")}
+    settings = loaded.model.config.with_settings(steps, f"model preset {preset.name!r}")
     return SmolVLAPolicy(loaded, preset.protocol, numerics=preset.numerics, ivra=ivra,
-                         n_action_steps=preset.model.get("n_action_steps"), num_steps=preset.model.get("num_steps"))
+                         n_action_steps=settings.n_action_steps, num_steps=settings.num_steps)

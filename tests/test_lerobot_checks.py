@@ -1,0 +1,101 @@
+"""LeRobot checkpoints (SmolVLA, π0.5) are checked when loaded: every config field the model reads, and
+the normaliser statistics, with one line and exit 2 before any episode."""
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from libero_ivra.errors import UserError
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+def _copy(kind: str, tmp_path: Path) -> Path:
+    folder = tmp_path / kind
+    shutil.copytree(FIXTURES / f"{kind}_tiny", folder, ignore=shutil.ignore_patterns("*.npz", "*.md", "fixture_meta.json"))
+    return folder
+
+
+def _edit_config(folder: Path, **fields) -> None:
+    config = json.loads((folder / "config.json").read_text())
+    config.update(fields)
+    (folder / "config.json").write_text(json.dumps(config))
+
+
+def _read_config(kind: str, folder: Path):
+    """The config as each kind's loader reads it (``load_smolvla`` / ``build_policy`` start with it)."""
+    if kind == "pi05":
+        from libero_ivra.policies.pi05.config import read_config
+
+        return read_config(folder)
+    from libero_ivra.policies.lerobot import read_config
+    from libero_ivra.policies.smolvla.config import SmolVLAConfig
+
+    return SmolVLAConfig.from_dict(read_config(folder, "smolvla"), str(folder / "config.json"))
+
+
+# -- issue 35 point 6: mistyped or out-of-range config fields --------------------------------------
+
+@pytest.mark.parametrize("kind, field, value, message", [
+    ("smolvla", "chunk_size", "50", "chunk_size is '50', not an integer"),
+    ("smolvla", "n_action_steps", "10", "n_action_steps is '10', not an integer"),
+    ("smolvla", "empty_cameras", "x", "empty_cameras is 'x', not an integer"),
+    ("pi05", "empty_cameras", "x", "empty_cameras is 'x', not an integer"),
+    ("pi05", "num_inference_steps", 0, "num_inference_steps 0 must be >= 1"),
+    ("pi05", "num_inference_steps", -1, "num_inference_steps -1 must be >= 1"),
+    ("pi05", "min_period", 0, "min_period 0.0 must be > 0"),
+    ("smolvla", "min_period", 0, "min_period 0.0 must be > 0"),
+    ("smolvla", "chunk_size", 1e9, "chunk_size is 1000000000.0, not an integer"),
+    ("pi05", "chunk_size", 10**9, "chunk_size 1000000000 must be >= 1 and <= 1000"),
+    ("smolvla", "num_steps", 2.5, "num_steps is 2.5, not an integer"),
+    ("smolvla", "use_cache", 1, "use_cache is 1, not true or false"),
+    ("smolvla", "resize_imgs_with_padding", [512], "resize_imgs_with_padding is [512], not a list of 2 values"),
+    ("pi05", "image_resolution", [224, "224"], "image_resolution[1] is '224', not an integer"),
+    ("smolvla", "max_period", 0.001, "max_period 0.001 must exceed min_period 0.004"),
+])
+def test_a_mistyped_lerobot_config_field_is_one_line(tmp_path, kind, field, value, message):
+    folder = _copy(kind, tmp_path)
+    _edit_config(folder, **{field: value})
+    with pytest.raises(UserError, match=re.escape(message)) as error:
+        _read_config(kind, folder)
+    assert str(folder / "config.json") in str(error.value) and "\n" not in str(error.value)
+
+
+def test_both_kinds_read_their_fixture_config_as_written():
+    smolvla, pi05 = _read_config("smolvla", FIXTURES / "smolvla_tiny"), _read_config("pi05", FIXTURES / "pi05_tiny")
+    assert (smolvla.chunk_size, smolvla.n_action_steps, smolvla.num_steps) == (50, 10, 10)
+    assert smolvla.resize_imgs_with_padding == (512, 512) and smolvla.tokenizer_max_length == 48
+    assert pi05.image_keys == ("observation.images.image", "observation.images.image2") and pi05.empty_cameras == 1
+    assert pi05.tokenizer_max_length == 200 and pi05.num_inference_steps == 10
+
+
+def _build(kind: str, folder: Path, **model):
+    """The policy of a kind's preset (with ``model`` settings added) on ``folder``, on the CPU."""
+    import dataclasses
+
+    import torch
+
+    from libero_ivra.hub import Checkpoint
+    from libero_ivra.policies import pi05, smolvla
+    from libero_ivra.presets import IVRAConfig, load_policy_preset, load_suite
+
+    preset = load_policy_preset(kind)
+    preset = dataclasses.replace(preset, model={**preset.model, **model})
+    module = pi05 if kind == "pi05" else smolvla
+    return module.build_policy(preset, suite=load_suite("goal"), checkpoint=Checkpoint(folder, True),
+                               ivra=IVRAConfig(), device=torch.device("cpu"))
+
+
+@pytest.mark.parametrize("kind, setting, value, message", [
+    ("smolvla", "n_action_steps", 0, "n_action_steps 0 must be >= 1"),
+    ("smolvla", "num_steps", 0, "num_steps 0 must be >= 1"),
+    ("smolvla", "n_action_steps", "10", "n_action_steps is '10', not an integer"),
+    ("pi05", "n_action_steps", 0, "n_action_steps 0 must be >= 1"),
+    ("pi05", "n_action_steps", 51, "n_action_steps 51 must lie in 1..chunk_size 50"),
+])
+def test_a_preset_step_count_is_read_as_the_config_field(kind, setting, value, message, torch_one_thread):
+    with pytest.raises(UserError, match=re.escape(f"model preset {kind!r}: {message}")):
+        _build(kind, FIXTURES / f"{kind}_tiny", **{setting: value})
