@@ -1,9 +1,9 @@
-"""The GPU check (benchmarks/gpu/) before a GPU is lent: what a device call copies fits 64 MiB
-(the slimmed tree plus the committed kit record), slimming hides test data and restoring brings
-it back, the model phases run here at tiny shapes, the budget drops and stops phases, a failing
-phase is recorded while the others run, and a kit's layout lets the packages find their assets.
-The full dry run (``make_kit.py``, then ``check.py --dry-run``: every phase) takes minutes on
-this CPU and is run by hand (docs/scale.md)."""
+"""The GPU check (benchmarks/gpu/) on this CPU: without a kit it runs on this environment; for a GPU
+machine without LIBERO, the slimmed tree plus the committed kit record stay within the copy's
+64 MiB, slimming hides test data and restoring brings it back, and a kit's layout lets the
+packages find their assets; the model phases run here at tiny shapes, a time limit drops and
+stops phases, and a failing phase is recorded while the others run. The full dry run
+(``check.py --dry-run``: every phase) takes minutes on this CPU and is run by hand (docs/gpu.md)."""
 
 from __future__ import annotations
 
@@ -25,9 +25,9 @@ import checkout  # noqa: E402
 import make_kit  # noqa: E402
 
 
-def test_what_a_device_call_copies_fits_and_counts_no_test_data():
-    """The slimmed tree plus the last full kit (its committed record) fit a device call's 64 MiB, the
-    kit holds libero_goal and libero_spatial task 0, and no test fixture is counted, however many
+def test_the_copy_for_a_gpu_machine_stays_small_and_counts_no_test_data():
+    """The slimmed tree plus the last full kit (its committed record) stay within the copy's 64 MiB,
+    the kit holds libero_goal and libero_spatial task 0, and no test fixture is counted, however many
     there are. Fails when code or a new folder outgrows the copy: then rebuild the kit (make_kit.py)
     or hide more (checkout.HIDDEN)."""
     record = json.loads(checkout.KIT_RECORD.read_text())
@@ -35,8 +35,8 @@ def test_what_a_device_call_copies_fits_and_counts_no_test_data():
     assert files and not [f for f in files if f.relative_to(checkout.ROOT).as_posix().startswith(("tests/", "docs/"))]
     tree = checkout.copied_bytes(checkout.ROOT, checkout.HIDDEN)
     total = tree + record["copy"]["kit_bytes"]
-    assert total <= checkout.DEVICE_LIMIT, (
-        f"a device call would copy {total / checkout.MIB:.1f} MiB: tree {tree / checkout.MIB:.1f} + kit "
+    assert total <= checkout.COPY_LIMIT, (
+        f"the copy would be {total / checkout.MIB:.1f} MiB: tree {tree / checkout.MIB:.1f} + kit "
         f"{record['copy']['kit_bytes'] / checkout.MIB:.1f}, over 64 MiB")
     assert {"libero_goal", "libero_spatial"} <= {task for task, _ in record["tasks"]}
     assert all(entry["why"] for entry in record["left_out"])
@@ -71,6 +71,18 @@ def test_slim_hides_test_data_and_restore_brings_every_file_back(tmp_path):
     with pytest.raises(checkout.CheckoutError, match="uncommitted"):
         checkout.slim(root, kit=tmp_path / "no-kit")
     assert not checkout.is_slim(root) and (root / "tests" / "fixtures" / "big.bin").exists()
+
+
+def test_without_a_kit_the_check_runs_on_this_environment(tmp_path, monkeypatch):
+    """No --kit: the scenes are task 0 of every standard suite, the frames the fixture's, no time limit."""
+    monkeypatch.setattr(check, "FRAMES", [])
+    out = tmp_path / "gpu-check.json"
+    assert check.main(["--dry-run", "--out", str(out), "--phases", "machine"]) == 0
+    machine = json.loads(out.read_text())["machine"]
+    assert machine["kit"]["source"] == "this environment" and machine["time_limit_s"] is None
+    assert [t for t, _ in machine["kit"]["tasks"]] == ["libero_goal", "libero_spatial", "libero_object", "libero_10",
+                                                       "libero_90"]
+    assert [f.shape for f in check.FRAMES] == [(256, 256, 3)] * 2
 
 
 def _kit(tmp_path: Path, wheels: dict | None = None) -> Path:
@@ -142,7 +154,7 @@ def test_random_weights_fill_every_parameter_and_refuse_shared_ones():
         check.random_weights(Shared, "cpu", torch.float32)
 
 
-def test_budget_drops_what_does_not_fit_and_stops_what_overruns():
+def test_time_limit_drops_what_does_not_fit_and_stops_what_overruns():
     """Phases run in order; one planned over what is left is dropped and a cheaper one after it still
     runs; one still running at the deadline is stopped, and every phase after it is dropped."""
     ran = []
@@ -162,7 +174,7 @@ def test_budget_drops_what_does_not_fit_and_stops_what_overruns():
     assert time.monotonic() - t0 < 2.0
     assert ran == ["a", "b"] and saves == [1, 2, 3, 4, 5]
     assert "dropped" in results["big"] and "dropped" in results["c"]
-    assert results["slow"]["ok"] is False and "budget ended" in results["slow"]["error"]
+    assert results["slow"]["ok"] is False and "time limit was reached" in results["slow"]["error"]
 
 
 def test_kit_layout_keeps_the_traced_assets_where_libero_finds_them(tmp_path):
