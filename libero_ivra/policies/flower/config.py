@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies.florence2.sizes import FLORENCE2_LARGE_TEXT, FLORENCE2_LARGE_VISION, native_vision
 
 #: ``generate_policy_prompt(..., robot_name="Franka Panda", action_space="Delta End-Effector",
 #: num_arms="1", prompt_style="minimal")`` (FVC flower/models/utils.py); note the two spaces.
@@ -34,30 +35,6 @@ REFERENCE_IMAGE_SIZE = 112
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
-#: Florence-2-large (flower.md 1.1); DaViT keys are in transformers' native naming.
-FLORENCE2_LARGE_VISION: dict[str, Any] = {
-    "embed_dim": [256, 512, 1024, 2048],
-    "num_heads": [8, 16, 32, 64],
-    "num_groups": [8, 16, 32, 64],
-    "depths": [1, 1, 9, 1],
-    "patch_size": [7, 3, 3, 3],
-    "patch_stride": [4, 2, 2, 2],
-    "patch_padding": [3, 1, 1, 1],
-    "patch_prenorm": [False, True, True, True],
-    "window_size": 12,
-    "mlp_ratio": 4.0,
-    "projection_dim": 1024,
-    "max_position_embeddings": 50,
-    "max_temporal_embeddings": 100,
-}
-FLORENCE2_LARGE_TEXT: dict[str, Any] = {
-    "d_model": 1024,
-    "encoder_layers": 12,
-    "encoder_attention_heads": 16,
-    "encoder_ffn_dim": 4096,
-    "activation_function": "gelu",
-    "scale_embedding": False,
-}
 KNOWN_VLMS = {"microsoft/Florence-2-large": (FLORENCE2_LARGE_VISION, FLORENCE2_LARGE_TEXT)}
 
 #: Head flags this implementation reproduces (FVC conf/model/flower.yaml); other values are refused.
@@ -214,25 +191,7 @@ def florence_sizes(folder: Path, vlm_path: str) -> tuple[dict[str, Any], dict[st
     if path.is_file():
         raw = json.loads(path.read_text(encoding="utf-8"))
         v, t = raw["vision_config"], raw["text_config"]
-        vision = {
-            "embed_dim": list(v.get("embed_dim", v.get("dim_embed"))),
-            "num_heads": list(v["num_heads"]),
-            "num_groups": list(v["num_groups"]),
-            "depths": list(v["depths"]),
-            "patch_size": list(v["patch_size"]),
-            "patch_stride": list(v["patch_stride"]),
-            "patch_padding": list(v["patch_padding"]),
-            "patch_prenorm": list(v["patch_prenorm"]),
-            "window_size": int(v["window_size"]),
-            "mlp_ratio": float(v.get("mlp_ratio", 4.0)),
-            "projection_dim": int(v.get("projection_dim", raw.get("projection_dim"))),
-            "max_position_embeddings": int(
-                v.get("max_position_embeddings", (v.get("image_pos_embed") or {}).get("max_pos_embeddings", 50))
-            ),
-            "max_temporal_embeddings": int(
-                v.get("max_temporal_embeddings", (v.get("visual_temporal_embedding") or {}).get("max_temporal_embeddings", 100))
-            ),
-        }
+        vision = native_vision(v, raw.get("projection_dim"))
         text = {k: t[k] for k in FLORENCE2_LARGE_TEXT if k in t}
         return vision, text
     if vlm_path in KNOWN_VLMS:

@@ -13,12 +13,9 @@ prefix is stripped too):
 The shared embedding may be stored twice (``shared`` and the encoder's ``embed_tokens``); the
 two copies must be equal.
 
-DaViT renames follow transformers' ``convert_florence2_original_pytorch_to_hf.py``
-(``convs.i.proj`` -> ``convs.i.conv``, ``conv1.fn.dw`` -> ``conv1``, ``window_attn.norm`` ->
-``norm1``, ``*.fn.qkv`` -> ``*.qkv``, ``ffn.norm`` -> ``norm2``, ``ffn.fn.net.fc1`` -> ``ffn.fc1``);
-``image_projection`` is a plain ``[in, out]`` matrix used as ``x @ W`` and is transposed into
-the projector's Linear. The same table, read backwards, writes tiny checkpoints in any of the
-three namings (tiny.py).
+The Florence-2 renames (DaViT, projector, encoder, the tied embedding) are florence2/keymap.py's,
+shared with X-VLA. The same table, read backwards, writes tiny checkpoints in any of the three
+namings (tiny.py).
 """
 
 from __future__ import annotations
@@ -30,40 +27,13 @@ from dataclasses import dataclass, field
 import torch
 
 from libero_ivra.errors import UserError
+from libero_ivra.policies.florence2 import keymap as florence2_keymap
 
 NAMINGS = ("module", "hub", "legacy")
 
-_V = "vlm.vision_tower.blocks.{s}.{b}"
-_P = "vlm.multi_modal_projector"
-
-
-def _davit_rules() -> list[tuple[str, str]]:
-    rules = [
-        ("vlm.vision_tower.convs.{i}.proj.{p}", "vlm.vision_tower.convs.{i}.conv.{p}"),
-        ("vlm.vision_tower.convs.{i}.norm.{p}", "vlm.vision_tower.convs.{i}.norm.{p}"),
-    ]
-    for block, attn in (("spatial_block", "window_attn"), ("channel_block", "channel_attn")):
-        r, n = f"{_V}.{block}", f"{_V}.{block}"
-        rules += [
-            (f"{r}.conv1.fn.dw.{{p}}", f"{n}.conv1.{{p}}"),
-            (f"{r}.{attn}.norm.{{p}}", f"{n}.norm1.{{p}}"),
-            (f"{r}.{attn}.fn.{{lin}}.{{p}}", f"{n}.{attn}.{{lin}}.{{p}}"),
-            (f"{r}.conv2.fn.dw.{{p}}", f"{n}.conv2.{{p}}"),
-            (f"{r}.ffn.norm.{{p}}", f"{n}.norm2.{{p}}"),
-            (f"{r}.ffn.fn.net.{{fc}}.{{p}}", f"{n}.ffn.{{fc}}.{{p}}"),
-        ]
-    return rules
-
-
-#: (released template, native template); ``{x}`` matches one dotted component, ``{rest}`` the tail.
+#: (released template, native template): Florence-2's (florence2/keymap.py), then FLOWER's head.
 RULES: list[tuple[str, str]] = [
-    *_davit_rules(),
-    ("vlm.image_projection", f"{_P}.image_projection.weight"),
-    ("vlm.image_proj_norm.{p}", f"{_P}.image_proj_norm.{{p}}"),
-    ("vlm.image_pos_embed.{table}.weight", f"{_P}.image_position_embed.{{table}}.weight"),
-    ("vlm.visual_temporal_embed.pos_idx_to_embed", f"{_P}.visual_temporal_embed.pos_idx_to_embed"),
-    ("vlm.language_model.model.shared.weight", "vlm.encoder.embed_tokens.weight"),
-    ("vlm.language_model.model.encoder.{rest}", "vlm.encoder.{rest}"),
+    *florence2_keymap.RULES,
     ("dit.{i}.{rest}", "head.blocks.{i}.{rest}"),
     ("cond_norm.weight", "head.cond_norm.weight"),
     ("cond_linear.weight", "head.cond_linear.weight"),
@@ -75,19 +45,17 @@ RULES: list[tuple[str, str]] = [
 ]
 
 #: Released tensors that must be transposed into the native layout (and back).
-TRANSPOSED = {"vlm.image_projection"}
+TRANSPOSED = florence2_keymap.TRANSPOSED
 
 #: Released keys stored twice: the alias is dropped when its canonical key is present.
-ALIASES = {"vlm.language_model.model.encoder.embed_tokens.weight": "vlm.language_model.model.shared.weight"}
+ALIASES = florence2_keymap.ALIASES
 
 #: Released keys that the LIBERO forward never reads (flower.md 2.1, fixture README): the LM
 #: bias kept after ``lm_head`` is deleted, the other two action types (LIBERO is ``eef_delta``),
 #: the unused action-space embedder, and a ``prompt_embeds`` that the released model would not
 #: restore either (it is a plain attribute; see ``FLOWER.flow_embedding``).
 IGNORED = [
-    r"vlm\.language_model\.final_logits_bias",
-    r"vlm\.language_model\.(model\.decoder|lm_head)\..+",
-    r"vlm\.vision_tower\.(norms|head)\..+",
+    *florence2_keymap.IGNORED,
     r"(adaln|action_encoders|action_decoders|proprio_encoders)\.(joint_single|bimanual_nav)(\..+)?",
     r"action_space_embedder\..+",
     r"prompt_embeds",
@@ -106,28 +74,8 @@ SPELLINGS: dict[str, list[tuple[str, str]]] = {
     "legacy": [_ENCODER, (".mlp.fc1.", ".mlp.c_fc1."), (".mlp.fc2.", ".mlp.c_fc2."), (".mlp.proj.", ".mlp.c_proj.")],
 }
 _NORMALISE = sorted({pair for pairs in SPELLINGS.values() for pair in pairs})
-
-
-def _pattern(template: str) -> re.Pattern[str]:
-    out, pos = [], 0
-    for m in re.finditer(r"\{(\w+)\}", template):
-        out.append(re.escape(template[pos : m.start()]))
-        out.append(f"(?P<{m.group(1)}>.+)" if m.group(1) == "rest" else f"(?P<{m.group(1)}>[^.]+)")
-        pos = m.end()
-    out.append(re.escape(template[pos:]))
-    return re.compile("".join(out) + r"\Z")
-
-
-_FORWARD = [(_pattern(r), n) for r, n in RULES]
-_BACKWARD = [(_pattern(n), r) for r, n in RULES]
-
-
-def _apply(rules: list[tuple[re.Pattern[str], str]], key: str) -> str | None:
-    for pattern, target in rules:
-        m = pattern.match(key)
-        if m:
-            return target.format(**m.groupdict())
-    return None
+_FORWARD, _BACKWARD = florence2_keymap.compile_rules(RULES)
+_apply = florence2_keymap.apply_rules
 
 
 def normalise_released(key: str) -> str:

@@ -22,12 +22,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from libero_ivra.ivra import IVRAConfig, IVRAInjector, affinity_weights
+from libero_ivra.policies.florence2.encoder import Florence2Encoder
 from libero_ivra.policies.flower.config import FlowerConfig
 from libero_ivra.policies.flower.flow_head import FlowHead
 from libero_ivra.policies.flower.sampling import euler_sample
-from libero_ivra.policies.flower.vlm import FlowerVLM
 
-#: Affinity sources for IVRA (see ``FlowerVLM.capture_vision``); "" means the default.
+#: Affinity sources for IVRA (see ``Florence2Encoder.capture_vision``); "" means the default.
 IVRA_SOURCES = ("davit_keys", "davit_output")
 
 
@@ -102,7 +102,7 @@ class FLOWER(nn.Module):
     def __init__(self, config: FlowerConfig) -> None:
         super().__init__()
         self.config = config
-        self.vlm = FlowerVLM(config)
+        self.vlm = Florence2Encoder(config.vision, config.text)
         self.head = FlowHead(config)
         self.register_buffer("flow_embedding", torch.zeros(config.context_dim))
         self.ivra = IVRAConfig()

@@ -1,13 +1,16 @@
-"""FLOWER's VLM: Florence-2's DaViT tower, multimodal projector and BART encoder (no decoder).
+"""Florence-2's DaViT tower, multimodal projector and BART encoder (no decoder), as FLOWER and
+X-VLA run them.
 
-Built from transformers' native Florence-2 modules. FLOWER deletes Florence-2's decoder and LM
-head (FVC flower/models/flower.py ``_setup_vlm``); here they are never built.
+Built from transformers' native Florence-2 modules. Both delete Florence-2's decoder and LM head
+(FVC flower/models/flower.py ``_setup_vlm``; X-VLA ``modeling_xvla.py:78-88``); here they are
+never built.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from typing import Any
 
 import torch
 from torch import nn
@@ -15,14 +18,13 @@ from transformers import BartConfig, Florence2Config, Florence2VisionConfig
 from transformers.models.bart.modeling_bart import BartEncoder
 from transformers.models.florence2.modeling_florence2 import Florence2MultiModalProjector, Florence2VisionBackbone
 
-from libero_ivra.policies.flower.config import FlowerConfig
 
 
-def florence2_config(cfg: FlowerConfig) -> Florence2Config:
-    """The native ``Florence2Config`` for the vision tower, projector and encoder."""
-    vision = Florence2VisionConfig(**cfg.vision, drop_path_rate=0.0)
+def florence2_config(vision_sizes: Mapping[str, Any], text_sizes: Mapping[str, Any]) -> Florence2Config:
+    """The native ``Florence2Config`` for the vision tower, projector and encoder (inference: no dropout)."""
+    vision = Florence2VisionConfig(**vision_sizes, drop_path_rate=0.0)
     text = BartConfig(
-        **cfg.text,
+        **text_sizes,
         decoder_layers=0,
         dropout=0.0,
         attention_dropout=0.0,
@@ -34,8 +36,8 @@ def florence2_config(cfg: FlowerConfig) -> Florence2Config:
     return Florence2Config(vision_config=vision, text_config=text)
 
 
-class FlowerVLM(nn.Module):
-    """Florence-2 cut down to what FLOWER runs.
+class Florence2Encoder(nn.Module):
+    """Florence-2 cut down to what FLOWER and X-VLA run.
 
     ``encode_images``: per image ``1 + g*g`` tokens, the spatially pooled token first, then the
     patches in row-major order (``Florence2MultiModalProjector``; flower.md 5).
@@ -44,9 +46,9 @@ class FlowerVLM(nn.Module):
     ``encoder.embed_tokens`` is the shared token embedding (scale 1.0).
     """
 
-    def __init__(self, cfg: FlowerConfig) -> None:
+    def __init__(self, vision_sizes: Mapping[str, Any], text_sizes: Mapping[str, Any]) -> None:
         super().__init__()
-        config = florence2_config(cfg)
+        config = florence2_config(vision_sizes, text_sizes)
         self.vision_tower = Florence2VisionBackbone(config.vision_config)
         self.multi_modal_projector = Florence2MultiModalProjector(config)
         self.encoder = BartEncoder(config.text_config)
@@ -83,7 +85,7 @@ class FlowerVLM(nn.Module):
                 captured.append(out.flatten(2).transpose(1, 2).float())
 
         else:
-            raise ValueError(f"unknown FLOWER IVRA source {source!r}; use davit_keys or davit_output")
+            raise ValueError(f"unknown Florence-2 IVRA source {source!r}; use davit_keys or davit_output")
         handle = module.register_forward_hook(hook)
         try:
             yield captured
