@@ -1,0 +1,8 @@
+"""X-VLA (Zheng et al., ICLR 2026) on transformers' native Florence-2, as LeRobot's ``xvla`` policy
+runs it on LIBERO, with IVRA.
+
+``XVLA`` is the model, ``load_xvla`` builds it from a LeRobot checkpoint (folder or hub id),
+``XVLAPolicy`` serves LIBERO env slots, ``build_policy`` is the entry point that
+``libero_ivra.policies.build_policy`` calls, and ``make_tiny_checkpoint`` writes a tiny random
+checkpoint in LeRobot's layout.
+"""
