@@ -19,31 +19,16 @@ from pathlib import Path
 import torch
 import yaml
 from safetensors.torch import save_file
-from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+from tokenizers import Tokenizer
 from torch import nn
 
+from libero_ivra.policies.florence2 import tiny as florence2_tiny
+from libero_ivra.policies.florence2.tiny import LIBERO_TEXTS, TINY_TEXT, TINY_VISION
 from libero_ivra.policies.flower import keymap
-from libero_ivra.policies.flower.config import (
-    CLIP_MEAN,
-    CLIP_STD,
-    FLORENCE2_LARGE_TEXT,
-    FLORENCE2_LARGE_VISION,
-    PROMPT_TEMPLATE,
-    FlowerConfig,
-)
+from libero_ivra.policies.flower.config import CLIP_MEAN, CLIP_STD, PROMPT_TEMPLATE, FlowerConfig
 from libero_ivra.policies.flower.flow_head import rope_tables
 from libero_ivra.policies.flower.modeling import FLOWER
 
-# Florence-2-large's layout at tiny widths (every structural setting kept).
-TINY_VISION = {
-    **FLORENCE2_LARGE_VISION,
-    "embed_dim": [16, 32, 48, 64],
-    "num_heads": [1, 2, 3, 4],
-    "num_groups": [1, 2, 3, 4],
-    "depths": [1, 1, 1, 1],
-    "projection_dim": 32,
-}
-TINY_TEXT = {**FLORENCE2_LARGE_TEXT, "d_model": 32, "encoder_attention_heads": 2, "encoder_ffn_dim": 64}
 TINY_HEAD = {"dit_dim": 48, "n_heads": 2, "n_layers": 2}
 TINY_IMAGE_SIZE = 112
 MAX_POSITIONS = 256
@@ -52,64 +37,16 @@ OTHER_ACTION_TYPES = {"joint_single": 8, "bimanual_nav": 16}
 #: RoPE wavelength of the flow blocks that come from pretraining (blocks 0-11 of the released 18).
 PRETRAINED_ROPE_THETA = 1000.0
 
-_CORPUS = [
-    "open the middle drawer of the cabinet",
-    "put the bowl on the plate",
-    "pick up the black bowl next to the ramekin and place it on the plate",
-    "turn on the stove and put the moka pot on it",
-    "put both the alphabet soup and the tomato sauce in the basket",
-    "push the plate to the front of the stove",
-    "put the cream cheese in the bowl",
-    "put the wine bottle on top of the cabinet",
-]
-_SPECIALS = ["<s>", "<pad>", "</s>", "<unk>", "<mask>"]
 
-
-def make_tokenizer(vocab_size: int = 360) -> Tokenizer:
-    """A byte-level BPE in the BART layout (specials 0-4, ``<s> ... </s>``), trained on LIBERO text."""
-    tok = Tokenizer(models.BPE(unk_token=None))
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(
-        vocab_size=vocab_size,
-        special_tokens=_SPECIALS,
-        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
-        show_progress=False,
-    )
-    tok.train_from_iterator([PROMPT_TEMPLATE.format(instruction=s) for s in _CORPUS] + _CORPUS, trainer=trainer)
-    tok.post_processor = processors.RobertaProcessing(("</s>", 2), ("<s>", 0), add_prefix_space=False)
-    return tok
+def make_tokenizer() -> Tokenizer:
+    """The BART-layout tokenizer trained on FLOWER's prompts and their instructions."""
+    return florence2_tiny.make_tokenizer([PROMPT_TEMPLATE.format(instruction=s) for s in LIBERO_TEXTS] + list(LIBERO_TEXTS))
 
 
 def tiny_config(vocab_rows: int) -> FlowerConfig:
     text = dict(TINY_TEXT, vocab_size=vocab_rows, max_position_embeddings=MAX_POSITIONS, pad_token_id=1,
                 bos_token_id=0, eos_token_id=2)
     return FlowerConfig(vision=dict(TINY_VISION), text=text, **TINY_HEAD)
-
-
-def _randomize(model: nn.Module, gen: torch.Generator) -> None:
-    """Stand-in "pretrained" weights: norms near 1, matrices at 1/sqrt(fan_in), embeddings N(0, 0.5).
-
-    The shared adaLN controller is zero-initialised in the released code; here it is random so
-    that the global adaLN path matters.
-    """
-
-    def normal(p: torch.Tensor, std: float, mean: float = 0.0) -> None:
-        p.copy_(torch.randn(p.shape, generator=gen) * std + mean)
-
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, (nn.LayerNorm, nn.RMSNorm)):
-                normal(module.weight, 0.1, 1.0)
-                if getattr(module, "bias", None) is not None:
-                    normal(module.bias, 0.05)
-            elif isinstance(module, (nn.Linear, nn.Conv2d)):
-                fan_in = module.weight[0].numel()
-                normal(module.weight, 1.0 / math.sqrt(fan_in))
-                if module.bias is not None:
-                    normal(module.bias, 0.05)
-            elif isinstance(module, nn.Embedding):
-                normal(module.weight, 0.5)
 
 
 def _unused_released_tensors(cfg: FlowerConfig, vocab_rows: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
@@ -181,7 +118,7 @@ def make_tiny_checkpoint(directory: str | Path, seed: int = 0, naming: str = "hu
     cfg = tiny_config(vocab_rows)
     gen = torch.Generator().manual_seed(seed)
     model = FLOWER(cfg)
-    _randomize(model, gen)
+    florence2_tiny.randomize(model, gen)  # the shared adaLN controller random too, so the global adaLN path matters
     attn = model.head.blocks[0].self_attn
     cos, sin = rope_tables(attn.head_dim, cfg.query_seq_len, PRETRAINED_ROPE_THETA)
     attn.cos.copy_(cos)
