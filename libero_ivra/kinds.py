@@ -23,6 +23,9 @@ CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
     # a tokenizer.json sits beside the weights (tiny checkpoints, which also state their shape).
     "pi05": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors",
              "tokenizer.json", "libero_ivra_shape.json"),
+    # LeRobot's X-VLA save, the same files (Florence-2's sizes are in config.json); the BART tokenizer
+    # comes from the tokenizer_name it names (facebook/bart-large, or a folder beside the weights).
+    "xvla": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors"),
 }
 MODEL_KINDS = tuple(CHECKPOINT_FILES)
 #: A preset may also name its own policy class by import path, ``module.path:ClassName`` (docs/policies.md).

@@ -31,8 +31,16 @@ RECORDED_BEFORE_SETTINGS = {"layouts": "first", "reference_loop": "openvla", "si
                             "layout_replay": 1}
 #: Robot-state observations a protocol can hand a policy (robosuite's proprioception observables
 #: of the Panda, by their observation names; every LIBERO scene has them).
+#: ``controller_ee_ori_mat`` is no observable: the arm controller's grip-site rotation matrix
+#: (``robots[0].controller.ee_ori_mat``, 3 x 3), which LeRobot's LiberoEnv hands X-VLA as
+#: ``robot_state.eef.mat`` (``lerobot@v0.4.4:src/lerobot/envs/libero.py:255``).
 STATE_KEYS = ("robot0_joint_pos", "robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_joint_vel",
-              "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_gripper_qvel")
+              "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_gripper_qvel",
+              "controller_ee_ori_mat")
+#: How the arm takes its 7-D actions after the settle phase: ``delta`` (robosuite's OSC default,
+#: LIBERO's) or ``absolute`` targets (``controller.use_delta = False`` after the settle steps, which
+#: run as delta commands; LeRobot's ``--env.control_mode=absolute``, envs/libero.py:296-317).
+CONTROLS = ("delta", "absolute")
 
 @dataclass(frozen=True)
 class Protocol:
@@ -57,10 +65,12 @@ class Protocol:
     #: protocols whose limits differ from OpenVLA's per suite (LeRobot's LiberoEnv); a LIBERO-PRO
     #: variant takes its base suite's. ``max_steps``, when set, wins over both.
     suite_max_steps: tuple[tuple[str, int], ...] = ()
+    #: ``CONTROLS``: the arm's action interpretation after the settle phase.
+    control: str = "delta"
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("layouts", self.layouts, LAYOUTS), ("reference_loop", self.reference_loop, REFERENCE_LOOPS),
-                                     ("simulator", self.simulator, SIMULATORS)):
+                                     ("simulator", self.simulator, SIMULATORS), ("control", self.control, CONTROLS)):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
@@ -82,6 +92,8 @@ class Protocol:
             **({"layout_replay": self.layout_replay} if self.layouts == "reference" else {}),
             # Stated only when set, so protocols without it keep their hashes.
             **({"suite_max_steps": {k: v for k, v in self.suite_max_steps}} if self.suite_max_steps else {}),
+            # Stated only when absolute, so delta protocols keep their hashes.
+            **({"control": self.control} if self.control != "delta" else {}),
         }
 
     @classmethod
@@ -146,6 +158,7 @@ def read_protocol(p: dict[str, Any], what: str) -> Protocol:
             simulator=typed(p, "simulator", str, what, default="robosuite-1.4.0"),
             state=tuple(state),
             suite_max_steps=tuple(sorted(suite_steps.items())),
+            control=typed(p, "control", str, what, default="delta"),
         )
     except ValueError as e:
         raise UserError(f"{what}: {e}") from None

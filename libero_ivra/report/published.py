@@ -9,7 +9,10 @@ result on OpenVLA-OFT is published. SmolVLA: the SmolVLA paper's 0.45 B LIBERO n
 in huggingface/lerobot#3287 (average 87.3); users reproduce them lower (63/93/81/56 on lerobot 0.5.1,
 lerobot#3264); no IVRA result on SmolVLA is published. π0.5: LeRobot's docs for
 lerobot/pi05_libero_finetuned at n_action_steps 10 (libero.mdx:160-172; average 97.5); openpi's own
-pi05_libero reports 98.8/98.2/98.0/92.4; no IVRA result on π0.5 is published.
+pi05_libero reports 98.8/98.2/98.0/92.4; no IVRA result on π0.5 is published. X-VLA: the X-VLA
+paper's X-VLA-0.9B figures (arXiv 2510.10274; average 98.1), paper figures of the authors' release;
+allenai's vla-eval reproduced 97.8/98.6/98.0/95.2 (``REPRODUCED``); LeRobot's docs report 93 % for
+lerobot/xvla-libero without a per-suite split; no IVRA result on X-VLA is published.
 """
 
 from __future__ import annotations
@@ -27,6 +30,11 @@ _TABLE: dict[tuple[str, bool], tuple[float, ...]] = {
     ("oft_combined", False): (),
     ("smolvla", False): (90.0, 96.0, 92.0, 71.0),
     ("pi05", False): (97.0, 99.0, 98.0, 96.0),
+    ("xvla", False): (98.2, 98.6, 97.8, 97.6),  # paper figures (X-VLA-0.9B)
+}
+#: Third-party reproductions beside the published figures, with who measured them.
+REPRODUCED: dict[str, tuple[str, tuple[float, ...]]] = {
+    "xvla": ("allenai vla-eval", (97.8, 98.6, 98.0, 95.2)),
 }
 
 

@@ -93,6 +93,8 @@ class EnvSlot:
             last = self.protocol.wait_steps - 1
             for i in range(self.protocol.wait_steps):
                 frames, _ = env.step(np.asarray(self.protocol.wait_action), self._renders(observe and i == last))
+            if self.protocol.control == "absolute":  # the settle steps ran as delta commands (LiberoEnv.reset)
+                env.use_absolute_control()
             return StartResult(frames if observe or self.render_every_step else None, env.instruction, first)
         except UserError as e:  # e.g. a layout stream that cannot be read: no episode could start
             self.close()

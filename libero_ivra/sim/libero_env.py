@@ -139,6 +139,10 @@ class CameraGate:
         return result
 
 
+#: Protocol state keys read from the arm controller rather than the observation: key -> attribute.
+CONTROLLER_STATE = {"controller_ee_ori_mat": "ee_ori_mat"}
+
+
 class LiberoTaskEnv:
     """A task env that runs one episode at a time: ``start(trial)``, then ``step(action)``.
 
@@ -183,8 +187,23 @@ class LiberoTaskEnv:
             img = obs[f"{cam}_image"]
             out[cam] = np.ascontiguousarray(img[::-1, ::-1] if self.protocol.rotate_180 else img)
         for name in self.protocol.state:
-            out[name] = np.array(obs[name], dtype=np.float64)
+            out[name] = np.array(self._controller_state(name) if name in CONTROLLER_STATE else obs[name], dtype=np.float64)
         return out
+
+    def _controller_state(self, name: str) -> np.ndarray:
+        """A state read from the arm's controller, as LeRobot's LiberoEnv reads it after the step."""
+        return getattr(self._env.env.robots[0].controller, CONTROLLER_STATE[name])
+
+    def use_absolute_control(self) -> None:
+        """From now on the 7-D actions are absolute targets (position, axis-angle), not deltas.
+
+        LeRobot's LiberoEnv with ``control_mode="absolute"`` sets ``robot.controller.use_delta = False``
+        on every robot after its settle steps (envs/libero.py:310-317). The next reset loads new
+        controllers (robosuite 1.4 ``Robot.reset`` -> ``_load_controller``): delta mode again, the
+        goals at the new pose, after a hard and a fast reset alike.
+        """
+        for robot in self._env.env.robots:
+            robot.controller.use_delta = False
 
     def start(self, trial: int) -> Frames:
         """Reset to the fixed initial state ``init_states[trial]``; return the first frames.

@@ -6,3 +6,10 @@ runs it on LIBERO, with IVRA.
 ``libero_ivra.policies.build_policy`` calls, and ``make_tiny_checkpoint`` writes a tiny random
 checkpoint in LeRobot's layout.
 """
+
+from libero_ivra.policies.xvla.loading import load_xvla
+from libero_ivra.policies.xvla.modeling import XVLA
+from libero_ivra.policies.xvla.policy import XVLAPolicy, build_policy
+from libero_ivra.policies.xvla.tiny import make_tiny_checkpoint
+
+__all__ = ["XVLA", "XVLAPolicy", "build_policy", "load_xvla", "make_tiny_checkpoint"]

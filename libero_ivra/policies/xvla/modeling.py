@@ -195,6 +195,8 @@ class XVLA(nn.Module):
         source = ivra.source or IVRA_SOURCES[0]
         if source not in IVRA_SOURCES:
             raise ValueError(f"unknown X-VLA IVRA source {ivra.source!r}; use one of {', '.join(IVRA_SOURCES)}")
+        if ivra.spans != "patches":  # one view in the encoder, its pooled token first: only the patches
+            raise ValueError(f"X-VLA mixes the agent view's patch tokens (spans = \"patches\"), got spans = {ivra.spans!r}")
         if self._injector is not None:
             self._injector.remove()
             self._injector = None
