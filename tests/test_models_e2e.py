@@ -24,9 +24,11 @@ def test_plumbing_policies_run_with_the_defaults(tmp_path, model):
         assert (ep.error, ep.steps) == (None, 3)
 
 
-# Chunking models run past their first chunk (FLOWER 10 actions, OpenVLA-OFT 8, the tiny SmolVLA 10, π0.5 10).
+# Chunking models run past their first chunk (FLOWER 10 actions, OpenVLA-OFT 8, the tiny SmolVLA 10, π0.5 10,
+# the tiny X-VLA 6).
 # OpenVLA takes this path in test_new_user.py, as the README's first commands: make-tiny, then compare (IVRA off and on).
-@pytest.mark.parametrize("model, steps", [("oft", 9), ("flower", 12), ("smolvla", 11), ("pi05", 12)])
+@pytest.mark.parametrize("model, steps", [("oft", 9), ("flower", 12), ("smolvla", 11), ("pi05", 12),
+                                          ("xvla", 8)])
 def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, steps):
     ckpt, out = tmp_path / "ckpt", tmp_path / "out"
     main(["make-tiny", model, str(ckpt)])
@@ -41,7 +43,7 @@ def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, ste
         assert off.protocol_hash == on.protocol_hash and off.policy_hash != on.policy_hash
         assert on.spec["policy"]["ivra"]["enabled"] and not off.spec["policy"]["ivra"]["enabled"]
         assert on.spec["policy"]["ivra"]["spans"] == {"openvla": "patches", "oft": "patches", "flower": "released",
-                                                        "smolvla": "patches", "pi05": "patches"}[model]
+                                                        "smolvla": "patches", "pi05": "patches", "xvla": "patches"}[model]
         if model == "flower":
             # The hub is offline in the tests: the <Flow> stand-in, recorded as such.
             assert {r.spec["policy"]["model_settings"]["flow_embedding_source"] for r in runs} == {"checkpoint"}
