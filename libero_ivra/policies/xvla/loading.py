@@ -3,7 +3,7 @@
 The folder holds LeRobot's files (``policies.lerobot``): ``config.json`` of type ``xvla`` with the
 whole Florence-2 architecture under ``florence_config`` (no Florence-2 repo is needed), the weights
 (keymap.py) and both processor pipelines. The tokenizer is the tokenizer step's ``tokenizer_name``
-(default ``facebook/bart-large``): a folder next to the checkpoint, a folder as given, or a hub id
+(else the config's, default ``facebook/bart-large``): a folder next to the checkpoint, a folder as given, or a hub id
 through the Hugging Face cache. Every weight of the model must be in ``model.safetensors`` and
 nothing else may be (the LM bias left by the deleted ``lm_head`` is the one known extra): a
 renamed key is one line, never random weights.
@@ -23,15 +23,12 @@ from libero_ivra.policies.device import resolve_device
 from libero_ivra.policies.lerobot import Processors, assign_strict, read_config, read_processors, read_weights
 from libero_ivra.policies.meta_init import parameters_on_meta
 from libero_ivra.policies.xvla import keymap
-from libero_ivra.policies.xvla.config import XVLAConfig, xvla_config
+from libero_ivra.policies.xvla.config import POLICY_TYPE, XVLAConfig, xvla_config
 from libero_ivra.policies.xvla.modeling import XVLA
 from libero_ivra.policies.xvla.processing import XVLAProcessor, domain_id
 
 log = logging.getLogger(__name__)
 
-POLICY_TYPE = "xvla"
-#: ``XVLAConfig.tokenizer_name``'s default (configuration_xvla.py:66-69).
-DEFAULT_TOKENIZER = "facebook/bart-large"
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "vocab.json", "merges.txt",
                    "added_tokens.json")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
@@ -90,7 +87,8 @@ def load_xvla(folder: Path, device: str | torch.device = "cpu", dtype: torch.dty
     folder = Path(folder)
     cfg = xvla_config(read_config(folder, POLICY_TYPE), f"X-VLA checkpoint {folder}")
     processors = read_processors(folder)  # before the weights: a missing file is found in milliseconds
-    name = processors.tokenizer.name if processors.tokenizer and processors.tokenizer.name else DEFAULT_TOKENIZER
+    # The tokenizer step's name, else the config's tokenizer_name (default facebook/bart-large).
+    name = processors.tokenizer.name if processors.tokenizer and processors.tokenizer.name else cfg.tokenizer_name
     tokenizer = load_tokenizer(tokenizer_folder(name, folder))
     processor = XVLAProcessor(cfg, processors, tokenizer, domain_id(folder))
     model = load_model(folder, cfg, resolve_device(device), dtype)

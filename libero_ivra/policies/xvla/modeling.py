@@ -264,7 +264,7 @@ class XVLA(nn.Module):
         """``generate_actions``' loop (modeling_xvla.py:231-267): t = i/steps for i = steps..1,
         ``x_t = x1 t + a (1 - t)`` with ``a`` the previous x0 prediction (0 first), gripper dims zeroed
         in x_t and proprio; the last prediction, gripper through a sigmoid, is the chunk."""
-        steps = max(1, int(steps or self.config.num_denoising_steps))
+        steps = max(1, int(steps or self.config.num_denoising_steps))  # generate_actions: max(1, int(steps))
         x1 = noise.to(self.dtype)
         b = x1.shape[0]
         context = self.transformer.project(enc.vlm_features, enc.aux_visual_inputs, domain_id)

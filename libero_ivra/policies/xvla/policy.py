@@ -59,10 +59,10 @@ class XVLAPolicy(LeRobotChunkingPolicy):
         self.image_size = protocol.image_size
         self.state_keys = tuple(protocol.state)
         self.numerics = numerics
-        self.n_action_steps = int(n_action_steps or cfg.n_action_steps)
+        self.n_action_steps = cfg.n_action_steps if n_action_steps is None else n_action_steps
         if not 1 <= self.n_action_steps <= cfg.chunk_size:
             raise UserError(f"n_action_steps must lie in 1..{cfg.chunk_size}, got {self.n_action_steps}")
-        self.num_steps = int(num_denoising_steps or cfg.num_denoising_steps)
+        self.num_steps = cfg.num_denoising_steps if num_denoising_steps is None else num_denoising_steps
         if self.num_steps < 1:
             raise UserError(f"num_denoising_steps must be at least 1, got {self.num_steps}")
         self.noise_shape = (cfg.chunk_size, ACTION_DIM)
@@ -115,6 +115,7 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
     if unknown:
         raise UserError(f"model preset {preset.name!r}: unknown X-VLA settings {', '.join(unknown)}")
     loaded = load_xvla(checkpoint.folder, device=device)
+    steps = {k: v for k, v in preset.model.items() if k in ("n_action_steps", "num_denoising_steps")}
+    settings = loaded.model.config.with_settings(steps, f"model preset {preset.name!r}")
     return XVLAPolicy(loaded, preset.protocol, numerics=preset.numerics, ivra=ivra,
-                      n_action_steps=preset.model.get("n_action_steps"),
-                      num_denoising_steps=preset.model.get("num_denoising_steps"))
+                      n_action_steps=settings.n_action_steps, num_denoising_steps=settings.num_denoising_steps)

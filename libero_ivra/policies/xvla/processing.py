@@ -101,14 +101,14 @@ class XVLAProcessor:
             raise UserError(f"X-VLA checkpoint wants a {config.state_dim}-D state; LeRobot's X-VLA LIBERO state has 20")
         if domain < 0 or domain >= config.num_domains:
             raise UserError(f"X-VLA checkpoint: domain id {domain} outside the model's {config.num_domains} domains")
-        unknown = [k for k in config.camera_keys if k not in CAMERA_KEYS]
+        unknown = [k for k in config.image_keys if k not in CAMERA_KEYS]
         if unknown:
             raise UserError(f"X-VLA checkpoint image input {unknown[0]!r} is none of LeRobot's LIBERO cameras "
                             f"({', '.join(CAMERA_KEYS)})")
         if processors.tokenizer is None:
             raise UserError("X-VLA checkpoint: policy_preprocessor.json has no tokenizer_processor step")
         self.config, self.processors, self.tokenizer, self.domain = config, processors, tokenizer, domain
-        self.cameras = tuple(CAMERA_KEYS[k] for k in config.camera_keys)
+        self.cameras = tuple(CAMERA_KEYS[k] for k in config.image_keys)
 
     def tokens(self, instructions: Sequence[str]) -> torch.Tensor:
         """Token ids as the tokenizer step makes them (``task.language``, nothing appended)."""
@@ -121,7 +121,7 @@ class XVLAProcessor:
         """``[B, V, 3, H, W]`` normalised views (empty views zero) and their ``[B, V]`` validity."""
         cfg = self.config
         views = []
-        for key, cam in zip(cfg.camera_keys, self.cameras):
+        for key, cam in zip(cfg.image_keys, self.cameras):
             img = view_images(np.stack([np.asarray(f[cam], dtype=np.uint8) for f in frames]), key)
             img = self.processors.normalizer.normalize(key, img)
             if cfg.resize_imgs_with_padding is not None:
