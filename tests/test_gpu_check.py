@@ -100,7 +100,7 @@ def _kit(tmp_path: Path, wheels: dict | None = None) -> Path:
 
 
 def test_dry_run_models_and_a_failing_phase(tmp_path, monkeypatch, torch_one_thread):
-    """Cost: ~30 s (tiny OpenVLA, OpenVLA-OFT, FLOWER, SmolVLA and π0.5 built as the real shapes are, on CPU)."""
+    """Cost: ~30 s (tiny OpenVLA, OpenVLA-OFT, FLOWER, SmolVLA, π0.5 and X-VLA built as the real shapes are, on CPU)."""
     kit = _kit(tmp_path, wheels={"fakewheel": ["fakewheel/__init__.py"]})
     monkeypatch.setattr(check, "egl", lambda: 1 / 0)
     monkeypatch.setattr(sys, "path", list(sys.path))
@@ -111,7 +111,7 @@ def test_dry_run_models_and_a_failing_phase(tmp_path, monkeypatch, torch_one_thr
     result = json.loads(out.read_text())
     assert result["egl"]["ok"] is False and "ZeroDivisionError" in result["egl"]["error"]
     models = [f"model:{name}" for name in check.MODEL_KINDS]
-    assert models == ["model:openvla", "model:oft", "model:flower", "model:smolvla", "model:pi05"]
+    assert models == ["model:openvla", "model:oft", "model:flower", "model:smolvla", "model:pi05", "model:xvla"]
     assert all(result[p]["ok"] for p in ("machine", "flash_attention", *models)), result
     assert list(result["machine"]["plan"])[:3] == ["flash_attention", "egl", "episodes:libero_goal"]
     site = Path(sys.path[0])
@@ -122,7 +122,7 @@ def test_dry_run_models_and_a_failing_phase(tmp_path, monkeypatch, torch_one_thr
         assert all(v > 0 for v in entry["policy_steps_per_s"].values())
         assert 0.0 <= entry["differing_actions_fast_vs_strict"] <= 1.0
         assert set(entry["ivra_overhead"]) == {"strict batch 1", "fast batch 2"}
-    for name in ("model:oft", "model:flower", "model:smolvla", "model:pi05"):  # continuous chunks: how far fast moves them is measured too
+    for name in ("model:oft", "model:flower", "model:smolvla", "model:pi05", "model:xvla"):  # continuous chunks: how far fast moves them is measured too
         assert result[name]["max_abs_difference_fast_vs_strict"] >= 0
     assert all("seconds" in result[p] and "rss_peak_mib" in result[p] for p in ("egl", "model:openvla"))
 

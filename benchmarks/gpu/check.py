@@ -20,7 +20,7 @@ dropped.
 - ``episodes:<scene>`` for the first scene: one full episode per protocol (OpenVLA:
   agentview 256, every frame read; FLOWER: agentview + wrist 224, read every 10 steps) through
   the runner, frames rendered by EGL on the GPU, with the plumbing policies of ``bench_runner.py``.
-- ``model:<kind>``, one phase per entry of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT, FLOWER, SmolVLA, π0.5), at the
+- ``model:<kind>``, one phase per entry of ``MODEL_KINDS`` (OpenVLA, OpenVLA-OFT, FLOWER, SmolVLA, π0.5, X-VLA), at the
   real shape with random weights (``random_weights``: built on the meta device, drawn on the GPU)
   in the kind's GPU dtype: policy steps/s at batch 1 ``strict`` and batch 16 ``fast``, the
   fraction of actions that differ between the two on the same inputs, and IVRA's overhead.
@@ -617,6 +617,54 @@ def _pi05_ivra(model, enabled: bool) -> None:
                                        replace(load_policy_preset("pi05").ivra, enabled=True)) if enabled else None
 
 
+def _xvla_build(tiny: bool, device, dtype, samples: int):
+    """X-VLA at the released shape (about 0.9 B: Florence-2-large's DaViT and BART encoder, the 24-block
+    soft-prompted transformer of width 1024 at LeRobot's code defaults, chunk 32, 30 domains), weights
+    drawn on ``device`` in ``dtype`` (float32, as ``XVLAConfig.dtype`` ships), or the ``make-tiny xvla``
+    checkpoint. Inputs: the kit's two renders (raw, the agent view turned by the processor), the 20-D
+    state from the eef position and a grip-site matrix, the tiny checkpoint's tokenizer (ids inside the
+    real vocabulary; the text is padded to 64 either way), domain 3, fixed noise."""
+    import json
+
+    import numpy as np
+    import torch
+
+    from libero_ivra.policies.florence2.sizes import FLORENCE2_LARGE_TEXT, FLORENCE2_LARGE_VISION
+    from libero_ivra.policies.xvla import XVLA, load_xvla, make_tiny_checkpoint
+    from libero_ivra.policies.xvla.config import xvla_config
+
+    folder = make_tiny_checkpoint(_scratch("xvla-tiny-"))
+    loaded = load_xvla(folder, device=device, dtype=dtype)
+    model = loaded.model
+    if not tiny:
+        raw = json.loads((folder / "config.json").read_text())
+        for key in ("chunk_size", "n_action_steps", "hidden_size", "depth", "num_heads", "mlp_ratio", "num_domains",
+                    "len_soft_prompts", "dim_time", "max_len_seq"):
+            raw.pop(key)  # LeRobot's code defaults (configuration_xvla.py:51-114)
+        raw["florence_config"] = {"projection_dim": 1024, "vision_config": dict(FLORENCE2_LARGE_VISION),
+                                  "text_config": dict(FLORENCE2_LARGE_TEXT, vocab_size=51289, max_position_embeddings=1024,
+                                                      pad_token_id=1, bos_token_id=0, eos_token_id=2)}
+        config = xvla_config(raw, "X-VLA-0.9B")
+        model = random_weights(lambda: XVLA(config), device, dtype)
+    pos, _quat, _grip = _robot_state(samples)
+    frames = [{"agentview": FRAMES[i % 2], "robot0_eye_in_hand": FRAMES[(i + 1) % 2], "robot0_eef_pos": pos[i],
+               "controller_ee_ori_mat": np.diag([1.0, -1.0, -1.0])} for i in range(samples)]
+    batch = loaded.processor(frames, [TEXTS[i % len(TEXTS)] for i in range(samples)])
+    noise = torch.randn(samples, model.config.chunk_size, 20, generator=torch.Generator().manual_seed(0))
+    return model, tuple(t.to(device) for t in (batch.pixel_values, batch.image_mask, batch.input_ids, batch.proprio,
+                                               batch.domain_id, noise))
+
+
+def _xvla_act(model, inputs, numerics: str, batch: int):
+    """Chunks ``[samples, chunk, 20]`` (model space): strict one sample per call, fast batches of ``batch``."""
+    import torch
+
+    step = 1 if numerics == "strict" else batch
+    with torch.inference_mode():
+        return torch.cat([model(*(t[i:i + step] for t in inputs)).float().cpu()
+                          for i in range(0, len(inputs[0]), step)]).numpy()
+
+
 def _ivra_of(preset: str):
     def ivra(model, enabled: bool) -> None:
         from libero_ivra.presets import load_policy_preset
@@ -635,6 +683,7 @@ MODEL_KINDS: dict[str, ModelKind] = {
                         estimate_s=25.0),
     "smolvla": ModelKind(build=_smolvla_build, act=_smolvla_act, ivra=_smolvla_ivra, estimate_s=30.0),
     "pi05": ModelKind(build=_pi05_build, act=_pi05_act, ivra=_pi05_ivra, estimate_s=45.0),
+    "xvla": ModelKind(build=_xvla_build, act=_xvla_act, ivra=_ivra_of("xvla"), dtype="float32", estimate_s=25.0),
 }
 
 

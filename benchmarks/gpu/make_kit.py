@@ -117,7 +117,7 @@ print(json.dumps({"scenes": scenes, "distributions": dists}))
 
 #: What the check's phases import besides the task envs (the model kinds, the runner, the plumbing policies).
 CHECK_MODULES = ("libero_ivra.policies.openvla", "libero_ivra.policies.oft", "libero_ivra.policies.flower",
-                 "libero_ivra.policies.smolvla", "libero_ivra.policies.pi05",
+                 "libero_ivra.policies.smolvla", "libero_ivra.policies.pi05", "libero_ivra.policies.xvla",
                  "libero_ivra.policies.prismatic.observation", "libero_ivra.policies.plumbing",
                  "libero_ivra.run.scheduler", "libero_ivra.run.workers", "bench_runner")
 
