@@ -9,6 +9,7 @@ never built.
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
+import dataclasses
 from contextlib import contextmanager
 from typing import Any
 
@@ -17,6 +18,11 @@ from torch import nn
 from transformers import BartConfig, Florence2Config, Florence2VisionConfig
 from transformers.models.bart.modeling_bart import BartEncoder
 from transformers.models.florence2.modeling_florence2 import Florence2MultiModalProjector, Florence2VisionBackbone
+
+from libero_ivra.ivra import IVRAConfig, IVRAInjector
+
+#: Affinity sources for IVRA (see ``Florence2Encoder.capture_vision``); "" means the first.
+IVRA_SOURCES = ("davit_keys", "davit_output")
 
 
 
@@ -91,6 +97,20 @@ class Florence2Encoder(nn.Module):
             yield captured
         finally:
             handle.remove()
+
+    def install_ivra(self, current: IVRAInjector | None, ivra: IVRAConfig, model: str) -> tuple[IVRAInjector | None, IVRAConfig]:
+        """Remove ``current`` and, when ``ivra`` is enabled, hook the encoder's layers; returns the new
+        injector (None when disabled) and the settings with the source and layer indices resolved."""
+        source = ivra.source or IVRA_SOURCES[0]
+        if source not in IVRA_SOURCES:
+            raise ValueError(f"unknown {model} IVRA source {ivra.source!r}; use one of {', '.join(IVRA_SOURCES)}")
+        if current is not None:
+            current.remove()
+        ivra = dataclasses.replace(ivra, source=source)
+        if not ivra.enabled:
+            return None, ivra
+        injector = IVRAInjector(self.encoder.layers, ivra)
+        return injector, dataclasses.replace(ivra, layers=injector.layer_indices)
 
     def embed(self, input_ids: torch.Tensor) -> torch.Tensor:
         return self.encoder.embed_tokens(input_ids)

@@ -12,7 +12,6 @@ the cross-attention context of the flow head.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -27,8 +26,6 @@ from libero_ivra.policies.flower.config import FlowerConfig
 from libero_ivra.policies.flower.flow_head import FlowHead
 from libero_ivra.policies.flower.sampling import euler_sample
 
-#: Affinity sources for IVRA (see ``Florence2Encoder.capture_vision``); "" means the default.
-IVRA_SOURCES = ("davit_keys", "davit_output")
 
 
 def visual_patch_starts(grid: int, num_views: int) -> list[int]:
@@ -122,16 +119,7 @@ class FLOWER(nn.Module):
 
     def configure_ivra(self, ivra: IVRAConfig) -> None:
         """Install (or, when disabled, remove) IVRA on the encoder layers."""
-        source = ivra.source or IVRA_SOURCES[0]
-        if source not in IVRA_SOURCES:
-            raise ValueError(f"unknown FLOWER IVRA source {ivra.source!r}; use one of {', '.join(IVRA_SOURCES)}")
-        if self._injector is not None:
-            self._injector.remove()
-            self._injector = None
-        self.ivra = dataclasses.replace(ivra, source=source)
-        if ivra.enabled:
-            self._injector = IVRAInjector(self.vlm.encoder.layers, self.ivra)
-            self.ivra = dataclasses.replace(self.ivra, layers=self._injector.layer_indices)
+        self._injector, self.ivra = self.vlm.install_ivra(self._injector, ivra, "FLOWER")
 
     # Inputs.
 

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from libero_ivra.errors import UserError
 from libero_ivra.frames import Frames
 from libero_ivra.policies.base import ChunkingPolicy
 from libero_ivra.policies.lerobot.noise import chunk_noise
@@ -25,11 +26,28 @@ class LeRobotChunkingPolicy(ChunkingPolicy):
 
     #: ``(chunk_size, max_action_dim)`` of one chunk's noise; set by the subclass.
     noise_shape: tuple[int, int]
+    #: ``strict``: one forward per slot (a slot's actions never depend on the batch); ``fast``: one batch.
+    numerics: str = "strict"
 
     def __init__(self) -> None:
         super().__init__()
         self._seeds: dict[int, int] = {}
         self._steps: dict[int, int] = {}
+
+    def serve(self, protocol, *, numerics: str, n_action_steps: int, chunk_size: int, noise_shape: tuple[int, int]) -> None:
+        """Take the protocol's cameras, render size and state, the numerics mode, the actions executed per
+        chunk (``1..chunk_size``, else one line) and one chunk's noise shape."""
+        if not 1 <= n_action_steps <= chunk_size:
+            raise UserError(f"n_action_steps must lie in 1..{chunk_size}, got {n_action_steps}")
+        self.cameras = tuple(protocol.cameras)
+        self.image_size = protocol.image_size
+        self.state_keys = tuple(protocol.state)
+        self.numerics = numerics
+        self.n_action_steps = n_action_steps
+        self.noise_shape = noise_shape
+
+    def close(self) -> None:
+        self._seeds.clear()
 
     def reset_slot(self, slot: int, seed: int) -> None:
         self._seeds[slot] = int(seed)
@@ -48,6 +66,24 @@ class LeRobotChunkingPolicy(ChunkingPolicy):
             self._steps[s] += 1
         return actions
 
-    @abc.abstractmethod
+    @torch.inference_mode()
     def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
-        """``[len(slots), n_action_steps, 7]`` env actions; the noise is ``self.noise(slots)``."""
+        """``[len(slots), n_action_steps, 7]`` env actions with ``self.noise(slots)``: ``sample`` per slot
+        (``strict``) or once for the batch (``fast``)."""
+        noise = self.noise(slots)
+        if self.numerics == "strict":
+            return np.concatenate([self.sample(frames[b:b + 1], instructions[b:b + 1], noise[b:b + 1])
+                                   for b in range(len(slots))])
+        return self.sample(frames, instructions, noise)
+
+    @abc.abstractmethod
+    def sample(self, frames: Sequence[Frames], instructions: Sequence[str], noise: torch.Tensor) -> np.ndarray:
+        """One model call: ``[B, n_action_steps, 7]`` float64 env actions for ``noise [B, ...]``."""
+
+
+def check_model_settings(preset, known: Sequence[str], kind: str) -> dict:
+    """The preset's ``[model]`` table when every key is one the kind reads (else one line), before loading."""
+    unknown = sorted(set(preset.model) - set(known))
+    if unknown:
+        raise UserError(f"model preset {preset.name!r}: unknown {kind} settings {', '.join(unknown)}")
+    return dict(preset.model)

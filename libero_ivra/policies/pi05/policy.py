@@ -82,14 +82,7 @@ class Pi05Policy(LeRobotChunkingPolicy):
         return self.processor.inputs(images, state, list(instructions))
 
     @torch.inference_mode()
-    def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
-        noise = self.noise(slots)
-        if self.numerics == "strict":
-            return np.concatenate([self._sample(frames[b: b + 1], instructions[b: b + 1], noise[b: b + 1])
-                                   for b in range(len(slots))])
-        return self._sample(frames, instructions, noise)
-
-    def _sample(self, frames: Sequence[Frames], instructions: Sequence[str], noise: torch.Tensor) -> np.ndarray:
+    def sample(self, frames: Sequence[Frames], instructions: Sequence[str], noise: torch.Tensor) -> np.ndarray:
         """One model call: ``[B, n_action_steps, 7]`` float64 env actions."""
         batch = self.inputs(frames, instructions)
         device = self.device

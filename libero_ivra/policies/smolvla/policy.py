@@ -24,7 +24,7 @@ from libero_ivra.presets import IVRAConfig, PolicyPreset, Protocol, Suite
 from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.lerobot import STATE_KEYS, image_tensor, libero_state
 from libero_ivra.policies.lerobot.config import ACTION_KEY, STATE_KEY
-from libero_ivra.policies.lerobot.policy import LeRobotChunkingPolicy
+from libero_ivra.policies.lerobot.policy import LeRobotChunkingPolicy, check_model_settings
 from libero_ivra.policies.smolvla import ivra as smolvla_ivra
 from libero_ivra.policies.smolvla.config import CAMERA_KEYS
 from libero_ivra.policies.smolvla.loading import Loaded, load_smolvla
@@ -60,17 +60,11 @@ class SmolVLAPolicy(LeRobotChunkingPolicy):
             raise UserError(f"SmolVLA reads the state {', '.join(STATE_KEYS)}; the preset hands {list(protocol.state)}")
         if cfg.state_dim != 8:
             raise UserError(f"SmolVLA checkpoint wants a {cfg.state_dim}-D state; LeRobot's LIBERO state has 8")
-        self.cameras = tuple(protocol.cameras)
-        self.image_size = protocol.image_size
-        self.state_keys = tuple(protocol.state)
-        self.numerics = numerics
-        self.n_action_steps = cfg.n_action_steps if n_action_steps is None else n_action_steps
-        if not 1 <= self.n_action_steps <= cfg.chunk_size:
-            raise UserError(f"n_action_steps must lie in 1..{cfg.chunk_size}, got {self.n_action_steps}")
+        self.serve(protocol, numerics=numerics, chunk_size=cfg.chunk_size, noise_shape=(cfg.chunk_size, cfg.max_action_dim),
+                   n_action_steps=cfg.n_action_steps if n_action_steps is None else n_action_steps)
         self.num_steps = cfg.num_steps if num_steps is None else num_steps
         if self.num_steps < 1:
             raise UserError(f"num_steps must be at least 1, got {self.num_steps}")
-        self.noise_shape = (cfg.chunk_size, cfg.max_action_dim)
         self.ivra = ivra
         self.ivra_layers: tuple[int, ...] = ()
         if ivra.enabled:
@@ -108,14 +102,6 @@ class SmolVLAPolicy(LeRobotChunkingPolicy):
     # Chunks.
 
     @torch.inference_mode()
-    def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
-        noise = self.noise(slots)
-        if self.numerics == "strict":
-            return np.concatenate([self.sample(frames[b:b + 1], instructions[b:b + 1], noise[b:b + 1])
-                                   for b in range(len(slots))])
-        return self.sample(frames, instructions, noise)
-
-    @torch.inference_mode()
     def sample(self, frames: Sequence[Frames], instructions: Sequence[str], noise: torch.Tensor) -> np.ndarray:
         """One model call: ``[B, n_action_steps, 7]`` env actions, float64."""
         model = self.model
@@ -133,18 +119,13 @@ class SmolVLAPolicy(LeRobotChunkingPolicy):
         actions = self.loaded.processors.unnormalizer.unnormalize(ACTION_KEY, actions)
         return actions.double().numpy()
 
-    def close(self) -> None:
-        self._seeds.clear()
-
 
 def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig,
                  device: torch.device) -> SmolVLAPolicy:
     """SmolVLA for a suite from a resolved checkpoint folder."""
-    unknown = sorted(set(preset.model) - set(MODEL_SETTINGS))
-    if unknown:
-        raise UserError(f"model preset {preset.name!r}: unknown SmolVLA settings {', '.join(unknown)}")
+    model = check_model_settings(preset, MODEL_SETTINGS, "SmolVLA")
     loaded = load_smolvla(checkpoint.folder, device=device)
-    steps = {k: v for k, v in preset.model.items() if k in ("n_action_steps", "num_steps")}
+    steps = {k: v for k, v in model.items() if k in ("n_action_steps", "num_steps")}
     settings = loaded.model.config.with_settings(steps, f"model preset {preset.name!r}")
     return SmolVLAPolicy(loaded, preset.protocol, numerics=preset.numerics, ivra=ivra,
                          n_action_steps=settings.n_action_steps, num_steps=settings.num_steps)

@@ -14,7 +14,6 @@ DaViT tokens go straight to the transformer as auxiliary tokens.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -29,8 +28,6 @@ from libero_ivra.policies.florence2.encoder import Florence2Encoder
 from libero_ivra.policies.xvla.actions import postprocess, preprocess
 from libero_ivra.policies.xvla.config import ACTION_DIM, XVLAConfig
 
-#: Affinity sources for IVRA (see ``Florence2Encoder.capture_vision``); "" means the first.
-IVRA_SOURCES = ("davit_keys", "davit_output")
 #: Sequence offset of the agent view's first patch in the encoder (its pooled token sits at 0).
 AGENT_PATCH_START = 1
 
@@ -192,18 +189,9 @@ class XVLA(nn.Module):
 
     def configure_ivra(self, ivra: IVRAConfig) -> None:
         """Install (or, when disabled, remove) IVRA on the BART encoder's layers."""
-        source = ivra.source or IVRA_SOURCES[0]
-        if source not in IVRA_SOURCES:
-            raise ValueError(f"unknown X-VLA IVRA source {ivra.source!r}; use one of {', '.join(IVRA_SOURCES)}")
         if ivra.spans != "patches":  # one view in the encoder, its pooled token first: only the patches
             raise ValueError(f"X-VLA mixes the agent view's patch tokens (spans = \"patches\"), got spans = {ivra.spans!r}")
-        if self._injector is not None:
-            self._injector.remove()
-            self._injector = None
-        self.ivra = dataclasses.replace(ivra, source=source)
-        if ivra.enabled:
-            self._injector = IVRAInjector(self.vlm.encoder.layers, self.ivra)
-            self.ivra = dataclasses.replace(self.ivra, layers=self._injector.layer_indices)
+        self._injector, self.ivra = self.vlm.install_ivra(self._injector, ivra, "X-VLA")
 
     def grid(self, height: int, width: int) -> tuple[int, int]:
         """The DaViT feature map of an ``height x width`` input (strides and paddings of the convs)."""

@@ -23,7 +23,7 @@ import torch
 from libero_ivra.errors import UserError
 from libero_ivra.frames import Frames
 from libero_ivra.hub import Checkpoint
-from libero_ivra.policies.lerobot.policy import LeRobotChunkingPolicy
+from libero_ivra.policies.lerobot.policy import LeRobotChunkingPolicy, check_model_settings
 from libero_ivra.policies.xvla.actions import env_actions
 from libero_ivra.policies.xvla.config import ACTION_DIM
 from libero_ivra.policies.xvla.loading import Loaded, load_xvla
@@ -55,17 +55,11 @@ class XVLAPolicy(LeRobotChunkingPolicy):
         if protocol.rotate_180:
             raise UserError("X-VLA turns the agent view itself (the wrist view is used as rendered): "
                             "set rotate_180 = false in the preset")
-        self.cameras = tuple(protocol.cameras)
-        self.image_size = protocol.image_size
-        self.state_keys = tuple(protocol.state)
-        self.numerics = numerics
-        self.n_action_steps = cfg.n_action_steps if n_action_steps is None else n_action_steps
-        if not 1 <= self.n_action_steps <= cfg.chunk_size:
-            raise UserError(f"n_action_steps must lie in 1..{cfg.chunk_size}, got {self.n_action_steps}")
+        self.serve(protocol, numerics=numerics, chunk_size=cfg.chunk_size, noise_shape=(cfg.chunk_size, ACTION_DIM),
+                   n_action_steps=cfg.n_action_steps if n_action_steps is None else n_action_steps)
         self.num_steps = cfg.num_denoising_steps if num_denoising_steps is None else num_denoising_steps
         if self.num_steps < 1:
             raise UserError(f"num_denoising_steps must be at least 1, got {self.num_steps}")
-        self.noise_shape = (cfg.chunk_size, ACTION_DIM)
         self.ivra = ivra
         self.configure_ivra(ivra)
 
@@ -87,14 +81,6 @@ class XVLAPolicy(LeRobotChunkingPolicy):
                       batch.domain_id.to(d))
 
     @torch.inference_mode()
-    def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
-        noise = self.noise(slots)
-        if self.numerics == "strict":
-            return np.concatenate([self.sample(frames[b:b + 1], instructions[b:b + 1], noise[b:b + 1])
-                                   for b in range(len(slots))])
-        return self.sample(frames, instructions, noise)
-
-    @torch.inference_mode()
     def sample(self, frames: Sequence[Frames], instructions: Sequence[str], noise: torch.Tensor) -> np.ndarray:
         """One model call: ``[B, n_action_steps, 7]`` env actions, float64."""
         b = self.inputs(frames, instructions)
@@ -104,18 +90,13 @@ class XVLAPolicy(LeRobotChunkingPolicy):
         queued = self.loaded.processors.unnormalizer.unnormalize(ACTION_KEY, queued)
         return np.stack([env_actions(c) for c in queued.numpy()]).astype(np.float64)
 
-    def close(self) -> None:
-        self._seeds.clear()
-
 
 def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig,
                  device: torch.device) -> XVLAPolicy:
     """X-VLA for a suite from a resolved checkpoint folder."""
-    unknown = sorted(set(preset.model) - set(MODEL_SETTINGS))
-    if unknown:
-        raise UserError(f"model preset {preset.name!r}: unknown X-VLA settings {', '.join(unknown)}")
+    model = check_model_settings(preset, MODEL_SETTINGS, "X-VLA")
     loaded = load_xvla(checkpoint.folder, device=device)
-    steps = {k: v for k, v in preset.model.items() if k in ("n_action_steps", "num_denoising_steps")}
+    steps = {k: v for k, v in model.items() if k in ("n_action_steps", "num_denoising_steps")}
     settings = loaded.model.config.with_settings(steps, f"model preset {preset.name!r}")
     return XVLAPolicy(loaded, preset.protocol, numerics=preset.numerics, ivra=ivra,
                       n_action_steps=settings.n_action_steps, num_denoising_steps=settings.num_denoising_steps)
