@@ -178,3 +178,18 @@ def test_the_domain_id_without_a_domain_step_is_lerobots_default(tmp_path, caplo
                lambda p: p.update(steps=[s for s in p["steps"] if s["registry_name"] != "xvla_add_domain_id"]))
     assert domain_id(folder) == DEFAULT_DOMAIN_ID == 0
     assert "has no xvla_add_domain_id step; the model gets domain 0" in caplog.text
+
+
+def test_absolute_control_is_a_protocol_setting_stated_only_when_absolute(tmp_path):
+    import tomllib
+
+    from libero_ivra.presets import Protocol
+    from libero_ivra.presets.protocol import read_protocol
+
+    p = load_policy_preset("xvla").protocol
+    assert p.control == "absolute" and p.to_dict()["control"] == "absolute"
+    assert Protocol.from_dict(p.to_dict()) == p  # a stored run reads it back
+    assert "control" not in load_policy_preset("pi05").protocol.to_dict()  # delta protocols keep their hashes
+    table = tomllib.loads((Path(__file__).parents[1] / "libero_ivra/presets/policies/xvla.toml").read_text())["protocol"]
+    with pytest.raises(UserError, match="control must be one of delta, absolute, got 'joint'"):
+        read_protocol({**table, "control": "joint"}, "preset x")
