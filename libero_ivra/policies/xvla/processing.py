@@ -37,7 +37,6 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 CAMERA_KEYS = {"observation.images.image": "agentview", "observation.images.image2": "robot0_eye_in_hand"}
 #: The robot state X-VLA reads: ``robot_state.eef.pos`` and ``.mat`` (``envs/libero.py:251-277``).
 STATE_KEYS = ("robot0_eef_pos", "controller_ee_ori_mat")
-STATE_DIM = 20
 DOMAIN_STEP = "xvla_add_domain_id"
 #: ``XVLAAddDomainIdProcessorStep.domain_id``'s code default (processor_xvla.py:426-436): what the
 #: model gets when the policy preprocessor has no domain step (the env-side step has no effect).
@@ -97,8 +96,8 @@ class XVLAProcessor:
     """Frames, state and instructions of a batch -> ``Inputs`` (and chunks back to the action space)."""
 
     def __init__(self, config: XVLAConfig, processors: Processors, tokenizer, domain: int) -> None:
-        if config.state_dim != STATE_DIM:
-            raise UserError(f"X-VLA checkpoint wants a {config.state_dim}-D state; LeRobot's X-VLA LIBERO state has 20")
+        # The state is the env processor's 20-D one whatever width config.json states: LeRobot pads it to
+        # max_state_dim (pad_vector, truncate=True) without reading the feature's shape.
         if domain < 0 or domain >= config.num_domains:
             raise UserError(f"X-VLA checkpoint: domain id {domain} outside the model's {config.num_domains} domains")
         unknown = [k for k in config.image_keys if k not in CAMERA_KEYS]
@@ -136,7 +135,7 @@ class XVLAProcessor:
         return stacked, mask
 
     def state(self, frames: Sequence[Frames]) -> torch.Tensor:
-        """The normalised 20-D state, zero-padded to ``max_state_dim`` (``pad_vector``)."""
+        """The normalised 20-D state, zero-padded (or cut) to ``max_state_dim`` (``pad_vector(truncate=True)``)."""
         raw = libero_state(*(np.stack([np.asarray(f[k], dtype=np.float64) for f in frames]) for k in STATE_KEYS))
         state = self.processors.normalizer.normalize(STATE_KEY, raw)
         return torch.nn.functional.pad(state, (0, self.config.proprio_dim - state.shape[-1]))
