@@ -16,7 +16,7 @@ RUN_ARGS = --suite $(SUITE) --model $(MODEL) --out $(OUT) \
 	$(if $(MAX_STEPS),--max-steps $(MAX_STEPS)) $(if $(DEVICE),--device $(DEVICE)) \
 	$(if $(WORKERS),--workers $(WORKERS)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
-.PHONY: venv test test-kernels libero sweep bench demo nightly chromium clean
+.PHONY: venv openpi-client test test-kernels libero sweep bench demo nightly chromium clean
 
 venv: $(STAMP)
 
@@ -30,12 +30,24 @@ $(STAMP): pyproject.toml
 
 # The HTML report test renders the page in headless Chromium (Debian's package); apt-get needs root.
 # LIBERO_IVRA_SKIP_BROWSER=1 skips that test (and this install) on purpose; CI keeps it on.
+# openpi's own client, for the test that drives our policy server with it: openpi-client 0.1.2 pins
+# numpy<2 and imports typing_extensions without declaring it, so it gets a small venv of its own.
+OPENPI_VENV := .venv-openpi
+OPENPI_STAMP := $(OPENPI_VENV)/.installed
+
+openpi-client: $(OPENPI_STAMP)
+
+$(OPENPI_STAMP):
+	test -x $(OPENPI_VENV)/bin/python || $(PYTHON) -m venv $(OPENPI_VENV)
+	$(OPENPI_VENV)/bin/python -m pip install --quiet openpi-client==0.1.2 typing_extensions==4.16.0
+	touch $@
+
 chromium:
 	@[ "$$LIBERO_IVRA_SKIP_BROWSER" = 1 ] || command -v chromium >/dev/null 2>&1 || { \
 		echo "installing Debian's chromium for the HTML report test (apt-get, needs root; LIBERO_IVRA_SKIP_BROWSER=1 skips it)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
-test: $(STAMP) chromium
+test: $(STAMP) chromium $(OPENPI_STAMP)
 	$(BIN)/python -m pytest -q
 
 # The golden parity tests once per ATen CPU kernel family this CPU runs (default, AVX2, AVX-512):
@@ -80,5 +92,5 @@ nightly: $(STAMP)
 
 # Removes the environment and build outputs; results under runs/ are kept.
 clean:
-	rm -rf $(VENV) build .pytest_cache .hypothesis
+	rm -rf $(VENV) $(OPENPI_VENV) build .pytest_cache .hypothesis
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

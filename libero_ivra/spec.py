@@ -61,6 +61,9 @@ class RunSpec:
     trials: int
     max_steps: int
     seed: int = BASE_SEED
+    #: A policy server (``ws://HOST:PORT``) that answers the policy steps; None: the policy runs here.
+    #: Not hashed: the run records the served model's identity and resumes only against the same.
+    server: str | None = None
 
     def __post_init__(self) -> None:
         bad = [t for t in self.tasks if not 0 <= t < self.suite.n_tasks]
@@ -87,6 +90,8 @@ class RunSpec:
             "checkpoint": self.checkpoint,
             "model_settings": self.preset.model,
             "ivra": self.ivra.to_dict() if self.ivra.enabled else {"enabled": False},
+            # Stated only for a served policy, so local runs keep their hashes (a served run is its own run).
+            **({"served": True} if self.server else {}),
         }
 
     def protocol_config(self) -> dict[str, Any]:
@@ -306,6 +311,7 @@ def build_spec(
     flow_embedding_source: str | None = None,
     numerics: str | None = None,
     seed: int = BASE_SEED,
+    server: str | None = None,
 ) -> RunSpec:
     """Build and validate a run spec from names and command-line overrides.
 
@@ -315,6 +321,9 @@ def build_spec(
 
     numerics: ``strict`` or ``fast``, overriding the preset's ``[model] numerics`` (a policy
     setting, so it is in the policy hash); plumbing policies have no numerics and ignore it.
+
+    server: a policy server (``ws://HOST:PORT``) that answers the policy steps; it loads the
+    checkpoint, so none is located here and ``checkpoint`` must not be given.
     """
     from libero_ivra.sim.benchmarks import check_suite
     from libero_ivra.sim.layouts import check_layout_stream
@@ -348,9 +357,17 @@ def build_spec(
     if ivra and takes_ivra(preset.kind) is False:
         raise UserError(f"the {preset.name} policy loads no model, so IVRA would change nothing: run it without "
                         f"--ivra (IVRA applies to {', '.join(MODEL_KINDS)})")
+    if server is not None:
+        from libero_ivra.serving.client import check_url
+
+        if checkpoint:
+            raise UserError("--checkpoint names weights here, but with --server the server loads its own: leave one out")
+        if preset.kind in PLUMBING_KINDS:
+            raise UserError(f"the {preset.name} policy loads no model, there is nothing to serve: run it without --server")
+        check_url(server)
     checkpoint = resolve_checkpoint(checkpoint)
     plumbing = preset.kind in PLUMBING_KINDS  # they load nothing, so their runs ignore it
-    return _with_sources_located(RunSpec(
+    spec = RunSpec(
         suite=suite_p,
         preset=preset,
         checkpoint=None if plumbing else checkpoint,
@@ -359,4 +376,6 @@ def build_spec(
         trials=trials if trials is not None else suite_p.trials,
         max_steps=max_steps if max_steps is not None else preset.protocol.max_steps_for(suite_p),
         seed=seed,
-    ))
+        server=server,
+    )
+    return spec if server else _with_sources_located(spec)

@@ -6,7 +6,7 @@ lives above the run spec, which calls it, so the spec never imports this package
 ``build_policy(spec, options)`` is the one entry point to a policy. It resolves the device
 (``auto`` -> CUDA when available) and the checkpoint, then calls the model package's
 ``build_policy(preset, *, suite, checkpoint, ivra, device)`` with a resolved
-``hub.Checkpoint`` and ``torch.device``.
+``hub.Checkpoint`` and ``torch.device``; a spec with a ``server`` gets a ``remote.RemotePolicy``.
 """
 
 from __future__ import annotations
@@ -45,6 +45,10 @@ def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Poli
     """Instantiate the policy a run spec names, on the device the execution options name."""
     preset = spec.preset
     device_name = (options or ExecutionOptions()).device
+    if spec.server:  # the server loads the checkpoint, on its own device
+        from libero_ivra.policies.remote import RemotePolicy
+
+        return RemotePolicy(spec)
     if preset.kind in PLUMBING_KINDS:
         from libero_ivra.policies.plumbing import RandomPolicy, ZeroPolicy
 

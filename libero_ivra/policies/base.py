@@ -77,6 +77,12 @@ class ChunkingPolicy(Policy):
     def reset_slot(self, slot: int, seed: int) -> None:
         """Per-slot state besides the queue (e.g. the noise generator)."""
 
+    def seek(self, slot: int, step: int) -> None:
+        """Put ``slot``'s episode at env step ``step`` before ``predict_chunks`` is called directly (a
+        policy server answering a client's chunk request, ``libero_ivra.serving.server``). A policy whose
+        chunks depend on the step sets it here; one whose state advances per chunk needs nothing, as a
+        served slot's requests come in order."""
+
     def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
         need = [i for i, s in enumerate(slots) if not self._queues.get(s)]
         if need:

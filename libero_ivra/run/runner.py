@@ -61,6 +61,19 @@ def check_out_dir(out: Path) -> None:
         raise UserError(f"{store} is read-only; make it writable or choose another --out")
 
 
+def served_identity(spec: RunSpec) -> dict:
+    """The identity of the model the server at ``spec.server`` serves (a UserError, within the connect
+    deadline, when it cannot be reached or serves something else than ``spec`` names)."""
+    from libero_ivra.policies.remote import check_served
+    from libero_ivra.serving.client import Connection
+
+    connection = Connection(spec.server)
+    try:
+        return check_served(spec, spec.server, connection.metadata)
+    finally:
+        connection.close()
+
+
 def checkpoint_content(spec: RunSpec) -> dict | None:
     """The content fingerprint of the checkpoint ``spec`` loads (None for the plumbing policies)."""
     located = locate_checkpoint(spec.preset, spec.suite, spec.checkpoint)
@@ -69,19 +82,22 @@ def checkpoint_content(spec: RunSpec) -> dict | None:
     return checkpoint_fingerprint(located.folder, located.local, CHECKPOINT_FILES[spec.preset.kind])
 
 
-def run_fingerprint(spec: RunSpec, content: dict | None) -> dict:
-    """What a new run records: the environment, and the checkpoint content it loads."""
-    return {**environment_fingerprint(spec.preset.protocol.simulator), "checkpoint": content}
+def run_fingerprint(spec: RunSpec, content: dict | None, served: dict | None = None) -> dict:
+    """What a new run records: the environment, the checkpoint content it loads and, for a served
+    policy, the served model's identity (the server's own environment is the server's)."""
+    return {**environment_fingerprint(spec.preset.protocol.simulator), "checkpoint": content,
+            **({"server": served} if served is not None else {})}
 
 
-def plan(spec: RunSpec, out: Path, fresh: bool, content: dict | None = None) -> RunPlan:
+def plan(spec: RunSpec, out: Path, fresh: bool, content: dict | None = None, served: dict | None = None) -> RunPlan:
     """Which run to continue and which episodes are still to do (reads, never writes).
 
     A run is only continued in the environment it was recorded in: when a drift-relevant
     version, the GPU or its driver differ, its episodes would mix two environments, so the
     user is asked for ``--fresh`` instead. Likewise a run is only continued with the checkpoint
     content it was recorded with (``content``, its ``checkpoint_fingerprint``): a spec names a
-    checkpoint by path, and the weights in that path may have changed since.
+    checkpoint by path, and the weights in that path may have changed since. A served run is only
+    continued against a server serving the same model (``served``, the identity in its metadata).
     """
     keys = spec.episode_keys()
     path = out / STORE_NAME
@@ -99,6 +115,9 @@ def plan(spec: RunSpec, out: Path, fresh: bool, content: dict | None = None) -> 
             raise UserError(f"run {run} was recorded in another environment ({diffs}); resuming it would mix "
                             "episodes of both: pass --fresh to start a new run")
         _check_content(run, spec, (recorded or {}).get("checkpoint"), content)
+        if served is not None and (recorded or {}).get("server") != served:
+            raise UserError(f"run {run} was recorded against a server serving another model; resuming it against "
+                            f"{spec.server} would mix episodes of two models: pass --fresh to start a new run")
     return RunPlan(run, todo, len(keys))
 
 
@@ -143,15 +162,16 @@ def execute(
     step_deadline_s()  # a bad $LIBERO_IVRA_WORKER_TIMEOUT_S is refused before anything starts
     check_out_dir(out)
     with writer_lock(out / STORE_NAME, wait=wait, on_wait=on_wait):
-        content = checkpoint_content(spec)
-        todo = plan(spec, out, fresh, content)
+        served = served_identity(spec) if spec.server else None
+        content = served["checkpoint"] if served else checkpoint_content(spec)
+        todo = plan(spec, out, fresh, content, served)
         run = todo.run or new_run_name(spec)
         if not todo.todo:
             if on_start:
                 on_start(run, todo)
             return run, todo
         try:
-            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content))
+            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content, served))
         except (KeyboardInterrupt, Stopped) as e:
             signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
             held = stored_text(out / STORE_NAME, [run])

@@ -53,6 +53,9 @@ class LeRobotChunkingPolicy(ChunkingPolicy):
         self._seeds[slot] = int(seed)
         self._steps[slot] = 0
 
+    def seek(self, slot: int, step: int) -> None:
+        self._steps[slot] = int(step)
+
     def noise(self, slots: Sequence[int]) -> torch.Tensor:
         """``[len(slots), *noise_shape]``: each slot's noise for a chunk predicted at its current step."""
         missing = [s for s in slots if s not in self._seeds]

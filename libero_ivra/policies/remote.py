@@ -1,0 +1,95 @@
+"""A policy served over the network, on the runner's side: still a ``Policy``.
+
+``RemotePolicy`` sends the project's own request form (``libero_ivra.serving.protocol``): per
+replanning batch, one request holding every slot that needs a chunk, with the raw frames at the
+protocol's render size, the raw robot state, the episode seed and env step and the run's IVRA
+settings, so a served episode is bit-identical to the local one. It checks on connect that the
+server serves what the run spec names (kind, model settings, observation, IVRA), and hands the
+run the served model's identity to record. A lost server, an error reply or a malformed one is an
+exception in ``act``: the episodes of that batch are stored as errors naming it; the next batch
+connects again, and refuses a server that now serves another model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from libero_ivra.errors import UserError
+from libero_ivra.frames import Frames
+from libero_ivra.policies.base import ChunkingPolicy
+from libero_ivra.serving.client import Connection, ServerError
+from libero_ivra.serving.protocol import PROTOCOL, Item, Observation, identity, read_chunks, request
+
+if TYPE_CHECKING:
+    from libero_ivra.spec import RunSpec
+
+
+def check_served(spec: RunSpec, url: str, metadata: Mapping[str, Any]) -> dict[str, Any]:
+    """The served model's identity, once the server at ``url`` is known to serve what ``spec`` names."""
+    if metadata.get("protocol") != PROTOCOL or "kind" not in metadata:
+        raise UserError(f"the server at {url} is no libero-ivra policy server (its metadata names no kind); "
+                        "a foreign server needs a preset of kind remote (e.g. --model openpi)")
+    preset = spec.preset
+    if metadata["kind"] != preset.kind:
+        raise UserError(f"the server at {url} serves a {metadata['kind']} model ({metadata.get('model')}), "
+                        f"this run's preset {preset.name!r} is {preset.kind}: pass --model {metadata.get('model')}")
+    served = metadata.get("model_settings") or {}
+    for name in sorted(set(served) | set(preset.model)):
+        if served.get(name) != preset.model.get(name):
+            raise UserError(f"the server at {url} runs {preset.kind} with {name} = {served.get(name)!r}, this run "
+                            f"asks {preset.model.get(name)!r}: serve with the same preset settings")
+    protocol = preset.protocol
+    wanted = Observation(tuple(protocol.cameras), protocol.image_size, tuple(protocol.state))
+    try:
+        given = Observation.from_dict(metadata["observation"])
+    except (KeyError, TypeError, ValueError):
+        raise UserError(f"the server at {url} states no observation it reads") from None
+    if given != wanted:
+        raise UserError(f"the server at {url} reads {given.to_dict()}, this run's protocol renders "
+                        f"{wanted.to_dict()}: serve with the same preset")
+    if spec.ivra.enabled and not (metadata.get("ivra") or {}).get("applies"):
+        raise UserError(f"the server at {url} cannot apply IVRA: run it without --ivra")
+    return identity(metadata)
+
+
+class RemotePolicy(ChunkingPolicy):
+    """One run's policy answered by a libero-ivra policy server at ``spec.server``."""
+
+    def __init__(self, spec: RunSpec) -> None:
+        super().__init__()
+        self.spec, self.url = spec, spec.server
+        protocol = spec.preset.protocol
+        self.cameras, self.image_size, self.state_keys = tuple(protocol.cameras), protocol.image_size, tuple(protocol.state)
+        self._ivra = spec.ivra.to_dict() if spec.ivra.enabled else {"enabled": False}
+        self._seeds: dict[int, int] = {}
+        self._steps: dict[int, int] = {}
+        self._connection = Connection(self.url)
+        self.identity = check_served(spec, self.url, self._connection.metadata)
+
+    def reset_slot(self, slot: int, seed: int) -> None:
+        self._seeds[slot], self._steps[slot] = int(seed), 0
+
+    def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        actions = super().act(slots, frames, instructions)
+        for s in slots:
+            self._steps[s] += 1
+        return actions
+
+    def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        items = [Item(s, self._seeds[s], self._steps[s], text, {k: f[k] for k in (*self.cameras, *self.state_keys)})
+                 for s, f, text in zip(slots, frames, instructions)]
+        return read_chunks(self._connected().infer(request(items, self._ivra)), len(items))
+
+    def _connected(self) -> Connection:
+        if not self._connection.open:  # lost in an earlier batch: that batch's episodes are errors already
+            self._connection = Connection(self.url)
+            if identity(self._connection.metadata) != self.identity:
+                self._connection.close()
+                raise ServerError(f"the server at {self.url} now serves another model; this run keeps its own")
+        return self._connection
+
+    def close(self) -> None:
+        self._connection.close()

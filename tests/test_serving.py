@@ -1,0 +1,263 @@
+"""Policies over the network, without a simulator: openpi's codec and protocol, the real openpi
+client 0.1.2 (in its own venv, ``make openpi-client``), batching across clients, the API key,
+malformed replies. One tiny SmolVLA server on loopback serves the module."""
+
+import json
+import subprocess
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from websockets.sync.server import serve as sync_serve
+
+from libero_ivra.errors import UserError
+from libero_ivra.serving import msgpack_numpy
+from libero_ivra.serving.client import Connection, ServerError
+from libero_ivra.serving.hosting import policy_server
+from libero_ivra.serving.protocol import PROTOCOL, Item, ProtocolError, read_chunks, request
+from libero_ivra.serving.server import check_bind
+from libero_ivra.spec import build_spec
+
+OPENPI_PYTHON = Path(__file__).resolve().parent.parent / ".venv-openpi" / "bin" / "python"
+
+
+def openpi_python() -> str:
+    assert OPENPI_PYTHON.exists(), f"{OPENPI_PYTHON} is missing: `make openpi-client` (make test) creates it"
+    return str(OPENPI_PYTHON)
+
+
+def frames(seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"agentview": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+            "robot0_eye_in_hand": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+            "robot0_eef_pos": rng.normal(size=3), "robot0_eef_quat": np.array([0.1, 0.2, 0.3, 0.927]),
+            "robot0_gripper_qpos": rng.normal(size=2) * 0.04}
+
+
+@pytest.fixture(scope="module")
+def smolvla_spec(tiny_checkpoints):
+    return build_spec(suite="goal", model="smolvla", tasks=(0,), trials=1, max_steps=11,
+                      checkpoint=str(tiny_checkpoints / "smolvla"))
+
+
+@pytest.fixture(scope="module")
+def server(smolvla_spec, torch_one_thread):
+    """Batch 4, waiting up to 300 ms for a batch to fill."""
+    srv = policy_server(smolvla_spec, port=0, batch_size=4, max_wait_ms=300)
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def url(srv) -> str:
+    return f"ws://127.0.0.1:{srv.port}"
+
+
+def test_codec_round_trip_and_refusals():
+    message = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "s": np.float32(2.5), "t": "x", "n": [1, {"b": b"y"}]}
+    back = msgpack_numpy.unpackb(msgpack_numpy.packb(message))
+    assert back["a"].dtype == np.float32 and back["a"].shape == (2, 3) and (back["a"] == message["a"]).all()
+    assert type(back["s"]) is np.float32 and back["s"] == 2.5 and back["n"] == [1, {"b": b"y"}]
+    assert not back["a"].flags.writeable  # openpi's decoding: a view over the message bytes
+    for refused in (np.zeros(2, dtype=object), np.zeros(2, dtype=np.complex64), np.zeros(2, dtype="V4")):
+        with pytest.raises(msgpack_numpy.CodecError, match="unsupported dtype"):
+            msgpack_numpy.packb({"x": refused})
+    forged = {b"__ndarray__": True, b"data": b"\0" * 16, b"dtype": "|O", b"shape": [2]}
+    import msgpack
+    with pytest.raises(msgpack_numpy.CodecError, match="unsupported dtype"):
+        msgpack_numpy.unpackb(msgpack.packb(forged))
+    with pytest.raises(msgpack_numpy.CodecError, match="not a msgpack-numpy message"):
+        msgpack_numpy.unpackb(b"\xc1garbage")
+
+
+def test_metadata_healthz_and_loopback(server):
+    meta = Connection(url(server)).metadata
+    assert meta["protocol"] == PROTOCOL and meta["kind"] == "smolvla" and meta["model_settings"] == {"numerics": "strict"}
+    assert len(meta["checkpoint"]["digest"]) == 16 and meta["ivra"] == {"applies": True, "per_request": True}
+    assert meta["observation"]["image_size"] == 256 and meta["batch_size"] == 4
+    with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=5) as answer:
+        assert answer.status == 200 and answer.read() == b"OK\n"
+    assert server.host == "127.0.0.1"
+    with pytest.raises(UserError, match="needs an API key"):
+        check_bind("0.0.0.0", None)
+    check_bind("0.0.0.0", "k")  # given a key, anywhere
+    check_bind("::1", None)
+
+
+def test_api_key_is_checked_before_any_inference(smolvla_spec, server):
+    keyed = policy_server(smolvla_spec, port=0, api_key="s3cret")
+    keyed.engine = server.engine  # the module's loaded model, so a call would count
+    keyed.start()
+    try:
+        calls = server.engine.calls
+        for key in (None, "wrong"):
+            with pytest.raises(UserError, match="refused the API key .HTTP 401"):
+                Connection(url(keyed), api_key=key or "")
+        good = Connection(url(keyed), api_key="s3cret")
+        assert server.engine.calls == calls
+        chunks = read_chunks(good.infer(request([Item(0, 1, 0, "go", frames(0))])), 1)
+        assert chunks.shape == (1, 10, 7) and server.engine.calls == calls + 1
+    finally:
+        keyed.stop()
+
+
+def test_four_concurrent_clients_get_their_chunks_alone_in_fewer_calls(server):
+    alone = []
+    for i in range(4):
+        c = Connection(url(server))
+        alone.append(read_chunks(c.infer(request([Item(0, 100 + i, 0, f"task {i}", frames(i))])), 1))
+        c.close()
+    calls = server.engine.calls
+    got: dict[int, np.ndarray] = {}
+    connections = [Connection(url(server)) for _ in range(4)]
+    barrier = threading.Barrier(4)
+
+    def client(i: int) -> None:
+        barrier.wait()
+        got[i] = read_chunks(connections[i].infer(request([Item(0, 100 + i, 0, f"task {i}", frames(i))])), 1)
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert sorted(got) == [0, 1, 2, 3]
+    for i in range(4):
+        assert np.array_equal(got[i], alone[i]), f"client {i}'s chunk changed in a batch"
+    assert len({a.tobytes() for a in alone}) == 4  # the inputs differ, so the equality above means something
+    assert server.engine.calls - calls < 4, "four concurrent requests were not batched"
+
+
+def test_ivra_per_request_and_step_keyed_noise(server):
+    c = Connection(url(server))
+    base = read_chunks(c.infer(request([Item(0, 7, 0, "go", frames(0))])), 1)
+    mixed = read_chunks(c.infer(request([Item(0, 7, 0, "go", frames(0))],
+                                        {"enabled": True, "layers": [1], "position": "P0", "lam": 0.9,
+                                         "source": "vision_last", "clip_negative": True, "spans": "patches"})), 1)
+    later = read_chunks(c.infer(request([Item(0, 7, 10, "go", frames(0))])), 1)
+    again = read_chunks(c.infer(request([Item(0, 7, 0, "go", frames(0))])), 1)
+    assert not np.array_equal(base, mixed) and not np.array_equal(base, later) and np.array_equal(base, again)
+    with pytest.raises(ServerError, match="no episode state for client slot 3 at step 5"):
+        c.infer(request([Item(3, 7, 5, "go", frames(0))]))
+
+
+def _openpi(script: str, port: int) -> subprocess.CompletedProcess:
+    return subprocess.run([openpi_python(), "-c", script, str(port)], capture_output=True, text=True, timeout=120)
+
+
+OPENPI_CLIENT = """
+import sys, json, numpy as np
+from openpi_client import image_tools, websocket_client_policy as wcp
+client = wcp.WebsocketClientPolicy(host="127.0.0.1", port=int(sys.argv[1]))
+meta = client.get_server_metadata()
+rng = np.random.default_rng(0)
+img = image_tools.convert_to_uint8(image_tools.resize_with_pad(rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)[::-1, ::-1], 224, 224))
+obs = {"observation/image": img, "observation/wrist_image": img, "prompt": "put the bowl on the plate",
+       "observation/state": np.array([0.1, 0.0, 1.0, 3.1, 0.1, -0.2, 0.03, -0.03])}
+out = client.infer(obs)
+try:
+    client.infer({"observation/image": img})
+    error = None
+except RuntimeError as e:
+    error = str(e)
+print(json.dumps({"kind": meta["kind"], "shape": list(out["actions"].shape), "dtype": str(out["actions"].dtype),
+                  "timing": sorted(out["server_timing"]), "error": error}))
+"""
+
+
+def test_real_openpi_client_drives_the_server(server):
+    done = _openpi(OPENPI_CLIENT, server.port)
+    assert done.returncode == 0, done.stderr
+    said = json.loads(done.stdout)
+    assert said["kind"] == "smolvla" and said["shape"] == [10, 7] and said["dtype"] == "float64"
+    assert said["timing"] == ["infer_ms"]
+    assert said["error"].startswith("Error in inference server:\nTraceback") and "needs 'prompt'" in said["error"]
+
+
+OPENPI_CODEC_SERVER = """
+import sys, numpy as np
+from websockets.sync.server import serve
+from openpi_client import msgpack_numpy
+def handler(ws):
+    ws.send(msgpack_numpy.packb({"protocol": "openpi-websocket/msgpack-numpy", "echo": True}))
+    for frame in ws:
+        got = msgpack_numpy.unpackb(frame)
+        ws.send(msgpack_numpy.packb({"actions": np.full((len(got["items"]), 2, 7), 0.25), "echo": got}))
+with serve(handler, "127.0.0.1", 0) as server:
+    print(server.socket.getsockname()[1], flush=True)
+    server.serve_forever()
+"""
+
+
+def test_our_client_against_openpi_codec():
+    proc = subprocess.Popen([openpi_python(), "-c", OPENPI_CODEC_SERVER], stdout=subprocess.PIPE, text=True)
+    try:
+        port = int(proc.stdout.readline())
+        c = Connection(f"ws://127.0.0.1:{port}")
+        assert c.metadata == {"protocol": PROTOCOL, "echo": True}
+        sent = request([Item(2, 9, 4, "go", frames(1))], {"enabled": False})
+        answer = c.infer(sent)
+        assert read_chunks(answer, 1).tolist() == np.full((1, 2, 7), 0.25).tolist()
+        echoed = answer["echo"]["items"][0]
+        assert (echoed["slot"], echoed["seed"], echoed["step"], echoed["prompt"]) == (2, 9, 4, "go")
+        for k, v in frames(1).items():
+            assert echoed["frames"][k].dtype == v.dtype and np.array_equal(echoed["frames"][k], v)
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+BAD_REPLIES = {
+    "no actions": ({"server_timing": {}}, "has no 'actions'"),
+    "wrong shape": ({"actions": np.zeros((1, 5, 6))}, r"shape \(1, 5, 6\), expected \(1, 'T', 7\)"),
+    "wrong dtype": ({"actions": np.zeros((1, 5, 7), dtype=np.int32)}, "dtype int32, expected float"),
+    "nan": ({"actions": np.array([[[0, 0, 0, np.nan, 0, 0, 0]]])}, r"hold nan at index \(0, 0, 3\)"),
+}
+
+
+@pytest.fixture(scope="module")
+def bad_server():
+    """Answers request i with the i-th malformed reply, then garbage bytes, then a text error."""
+    replies = [msgpack_numpy.packb(r) for r, _ in BAD_REPLIES.values()] + [b"\xc1\xc1", "Traceback ...\nValueError: boom"]
+
+    def handler(ws):
+        ws.send(msgpack_numpy.packb({"protocol": PROTOCOL}))
+        for i, _ in enumerate(ws):
+            ws.send(replies[i])
+
+    with sync_serve(handler, "127.0.0.1", 0) as srv:
+        thread = threading.Thread(target=srv.serve_forever, daemon=True)
+        thread.start()
+        yield srv.socket.getsockname()[1]
+        srv.shutdown()
+
+
+def test_malformed_replies_are_named(bad_server):
+    c = Connection(f"ws://127.0.0.1:{bad_server}")
+    one = request([Item(0, 1, 0, "go", frames(0))])
+    for _, fault in BAD_REPLIES.values():
+        with pytest.raises(ProtocolError, match=fault):
+            read_chunks(c.infer(one), 1)
+    with pytest.raises(ServerError, match="reply is malformed"):
+        c.infer(one)
+    with pytest.raises(ServerError, match="server error: ValueError: boom"):
+        c.infer(one)
+
+
+def test_unreachable_server_is_one_line_within_the_deadline(monkeypatch):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nobody listens there
+    monkeypatch.setenv("LIBERO_IVRA_SERVER_TIMEOUT_S", "2")
+    started = time.monotonic()
+    with pytest.raises(UserError, match=f"cannot reach the policy server at ws://127.0.0.1:{port} within 2 s"):
+        Connection(f"ws://127.0.0.1:{port}")
+    assert time.monotonic() - started < 5
+    with pytest.raises(UserError, match="must look like ws://HOST:PORT"):
+        Connection("http://127.0.0.1:1")
