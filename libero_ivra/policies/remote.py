@@ -85,7 +85,10 @@ class RemotePolicy(ChunkingPolicy):
 
     def _connected(self) -> Connection:
         if not self._connection.open:  # lost in an earlier batch: that batch's episodes are errors already
-            self._connection = Connection(self.url)
+            try:
+                self._connection = Connection(self.url)
+            except UserError as e:
+                raise ServerError(f"lost the server at {self.url}, and connecting again failed: {e}") from None
             if identity(self._connection.metadata) != self.identity:
                 self._connection.close()
                 raise ServerError(f"the server at {self.url} now serves another model; this run keeps its own")

@@ -114,10 +114,10 @@ def plan(spec: RunSpec, out: Path, fresh: bool, content: dict | None = None, ser
             diffs = ", ".join(f"{c.field} {c.before or 'unknown'} -> {c.after or 'unknown'}" for c in changes)
             raise UserError(f"run {run} was recorded in another environment ({diffs}); resuming it would mix "
                             "episodes of both: pass --fresh to start a new run")
-        _check_content(run, spec, (recorded or {}).get("checkpoint"), content)
         if served is not None and (recorded or {}).get("server") != served:
             raise UserError(f"run {run} was recorded against a server serving another model; resuming it against "
                             f"{spec.server} would mix episodes of two models: pass --fresh to start a new run")
+        _check_content(run, spec, (recorded or {}).get("checkpoint"), content)
     return RunPlan(run, todo, len(keys))
 
 
