@@ -261,3 +261,25 @@ def test_unreachable_server_is_one_line_within_the_deadline(monkeypatch):
     assert time.monotonic() - started < 5
     with pytest.raises(UserError, match="must look like ws://HOST:PORT"):
         Connection("http://127.0.0.1:1")
+
+
+def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    import os
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "libero_ivra.cli", *args], capture_output=True, text=True,
+                          timeout=180, env={**os.environ, **(env or {})})
+
+
+def test_cli_faults_are_one_line(tiny_checkpoints, tmp_path):
+    started = time.monotonic()
+    done = _cli("run", "--suite", "goal", "--model", "smolvla", "--tasks", "0", "--trials", "1",
+                "--server", "ws://127.0.0.1:9", "--out", str(tmp_path), env={"LIBERO_IVRA_SERVER_TIMEOUT_S": "1"})
+    assert done.returncode == 2 and time.monotonic() - started < 60, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "cannot reach the policy server" in done.stderr
+    assert not (tmp_path / "results.sqlite").exists()
+    done = _cli("serve", "--model", "smolvla", "--checkpoint", str(tiny_checkpoints / "smolvla"), "--host", "0.0.0.0",
+                env={"LIBERO_IVRA_API_KEY": ""})
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        "error: serving on 0.0.0.0 (beyond this machine) needs an API key: set LIBERO_IVRA_API_KEY (clients send "
+        "the same), or serve on 127.0.0.1 and reach it through an SSH tunnel"], done.stderr

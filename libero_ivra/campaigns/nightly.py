@@ -37,8 +37,8 @@ DEFAULT_STORE = Path("~/.cache/libero-ivra/nightly")
 
 #: Execution options a nightly config may set (the same as ``libero-ivra run``'s).
 _EXECUTION_KEYS = {"device", "workers", "batch_size", "backend", "ray_address", "ray_actors", "video"}
-_KEYS = {"store", "report", "suites", "models", "ivra", "tasks", "trials", "max_steps", "checkpoints", "regression",
-         *_EXECUTION_KEYS}
+_KEYS = {"store", "report", "suites", "models", "ivra", "tasks", "trials", "max_steps", "checkpoints", "servers",
+         "regression", *_EXECUTION_KEYS}
 _REGRESSION_KEYS = {"alpha", "min_effect", "fail_on_drift"}
 
 
@@ -56,6 +56,7 @@ class NightlyConfig:
     max_steps: int | None = None
     execution: ExecutionOptions = field(default_factory=ExecutionOptions)
     checkpoints: dict[str, str] = field(default_factory=dict)
+    servers: dict[str, str] = field(default_factory=dict)  # model -> policy server ws://HOST:PORT
     thresholds: Thresholds = field(default_factory=Thresholds)
     fail_on_drift: bool = False
 
@@ -63,7 +64,7 @@ class NightlyConfig:
         """The matrix, validated before anything runs."""
         return [
             build_spec(suite=s, model=m, tasks=self.tasks, trials=self.trials, max_steps=self.max_steps,
-                       checkpoint=self.checkpoints.get(m), ivra=on)
+                       checkpoint=self.checkpoints.get(m), ivra=on, server=self.servers.get(m))
             for s in self.suites for m in self.models for on in self.ivra
         ]
 
@@ -109,8 +110,9 @@ def _execution(d: dict[str, Any]) -> ExecutionOptions:
     return ExecutionOptions(**given)
 
 
-def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
-    """Read and validate a nightly config; ``store`` (the --store flag) overrides the file's."""
+def load_config(path: Path, store: Path | None = None, server: str | None = None) -> NightlyConfig:
+    """Read and validate a nightly config; ``store`` (the --store flag) overrides the file's, ``server``
+    (the --server flag) its ``[servers]`` for a matrix of one model."""
     if not path.is_file():
         raise UserError(f"nightly config not found: {path}")
     try:
@@ -128,6 +130,15 @@ def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
     checkpoints = d.get("checkpoints", {})
     if not isinstance(checkpoints, dict) or not all(isinstance(v, str) for v in checkpoints.values()):
         raise UserError("nightly config: [checkpoints] maps model names to checkpoint paths or hub ids")
+    servers = d.get("servers", {})
+    if not isinstance(servers, dict) or not all(isinstance(v, str) for v in servers.values()):
+        raise UserError("nightly config: [servers] maps model names to policy servers (ws://HOST:PORT)")
+    models = _list(d, "models", str, True)
+    if server is not None:
+        if len(models) != 1:
+            raise UserError(f"--server answers one model, this matrix has {len(models)}: name each model's "
+                            "server under [servers] in the config")
+        servers = {models[0]: server}
     ivra = _list(d, "ivra", bool, False) or (False, True)
     fail_on_drift = reg.get("fail_on_drift", False)
     if not isinstance(fail_on_drift, bool):  # a string such as "no" would read as true
@@ -140,7 +151,7 @@ def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
         store=store_dir,
         report=_path(d["report"], base, "report") if "report" in d else store_dir / "report",
         suites=_list(d, "suites", str, True),
-        models=_list(d, "models", str, True),
+        models=models,
         ivra=ivra,
         tasks=_list(d, "tasks", int, False),
         trials=_int(d, "trials"),
@@ -148,6 +159,7 @@ def load_config(path: Path, store: Path | None = None) -> NightlyConfig:
         execution=_execution(d),
         checkpoints={k: str(_path(v, base, f"checkpoint of {k}")) if v.startswith((".", "/", "~")) else v
                      for k, v in checkpoints.items()},
+        servers=dict(servers),
         thresholds=thresholds,
         fail_on_drift=fail_on_drift,
     )

@@ -1,6 +1,6 @@
 """The ``libero-ivra`` command line (typer). Errors a user can fix: one line, exit code 2.
 
-A module per command family (``runs``, ``campaigns``, ``looking``, ``tools``) over the shared option
+A module per command family (``runs``, ``campaigns``, ``looking``, ``tools``, ``serving``) over the shared option
 groups and parsers (``options``); ``app`` registers the commands, ``main`` turns errors, interrupts and
 closed pipes into exit codes.
 """

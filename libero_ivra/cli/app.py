@@ -2,7 +2,7 @@
 
 import typer
 
-from libero_ivra.cli import campaigns, looking, runs, tools
+from libero_ivra.cli import campaigns, looking, runs, serving, tools
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="LIBERO benchmark runner for IVRA on VLA policies.")
 
@@ -18,3 +18,5 @@ app.command()(campaigns.nightly)
 app.add_typer(campaigns.baseline_app, name="baseline")
 app.command()(looking.show)
 app.command()(looking.affinity)
+app.command()(serving.serve)
+app.command()(serving.crosscheck)

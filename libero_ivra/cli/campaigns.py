@@ -10,7 +10,7 @@ import typer
 
 from libero_ivra.cli.console import console
 from libero_ivra.cli.executor import NIGHTLY, Executor
-from libero_ivra.cli.options import Wait
+from libero_ivra.cli.options import Server, Wait
 from libero_ivra.errors import UserError
 
 baseline_app = typer.Typer(no_args_is_help=True, help="Accepted baselines of the nightly store.")
@@ -19,6 +19,7 @@ def nightly(
     config: Path = typer.Option(Path("nightly.toml"), help="Nightly matrix (TOML)."),
     store: Optional[Path] = typer.Option(None, help="Nightly store folder (default: the config's, else "
                                                     "~/.cache/libero-ivra/nightly)."),
+    server: Server = None,
     wait: Wait = False,
 ) -> None:
     """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression.
@@ -28,7 +29,7 @@ def nightly(
     from libero_ivra.campaigns.nightly import load_config, night, write_night
     from libero_ivra.report.terminal import print_nightly
 
-    cfg = load_config(config, store)
+    cfg = load_config(config, store, server)
     with Executor(cfg.execution, fresh=True, wait=wait, hints=NIGHTLY) as execute:
         result = night(cfg, execute)
         print_nightly(console, result, write_night(cfg.report, result))

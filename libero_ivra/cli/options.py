@@ -97,6 +97,9 @@ FlowEmbeddingSource = Annotated[Optional[str], typer.Option(
 Numerics = Annotated[Optional[str], typer.Option(
     "--numerics", help="strict (one sample per forward, batch-invariant, as the reference; the preset default) "
                        "or fast (one batched forward per step).")]
+Server = Annotated[Optional[str], typer.Option(
+    "--server", help="A policy server ws://HOST:PORT (libero-ivra serve) answers the policy steps; protocol, "
+                     "store and reports stay as they are (docs/serving.md).")]
 Device = Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")]
 Workers = Annotated[str, typer.Option(help="Simulator processes (N or auto: one per usable core), per actor with Ray.")]
 BatchSize = Annotated[Optional[int], typer.Option(

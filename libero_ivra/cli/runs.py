@@ -10,7 +10,7 @@ import typer
 from libero_ivra.cli.console import console
 from libero_ivra.cli.executor import Executor
 from libero_ivra.cli.options import (EXECUTION, IVRA_OVERRIDES, PRESETS, Checkpoint, Fresh, IvraClip, IvraSource,
-                                     MaxSteps, Numerics, Tasks, Trials, Wait, FlowEmbeddingSource, listed,
+                                     MaxSteps, Numerics, Server, Tasks, Trials, Wait, FlowEmbeddingSource, listed,
                                      parse_floats, parse_ints, parse_names, whole_run_names, with_options)
 from libero_ivra.errors import UserError
 
@@ -28,6 +28,7 @@ def run(
     ivra: bool = typer.Option(False, "--ivra/--no-ivra", help="Apply IVRA at inference."),
     flow_embedding_source: FlowEmbeddingSource = None,
     numerics: Numerics = None,
+    server: Server = None,
     fresh: Fresh = False,
     wait: Wait = False,
     ivra_overrides: dict = None,
@@ -40,7 +41,7 @@ def run(
 
     spec = build_spec(suite=suite, model=model, tasks=parse_ints(tasks, "--tasks"), trials=trials,
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
-                      flow_embedding_source=flow_embedding_source, **ivra_overrides)
+                      flow_embedding_source=flow_embedding_source, server=server, **ivra_overrides)
     with Executor(options, fresh=fresh, wait=wait) as execute:
         run_name = execute(spec, out)
         print_run_table(console, out / STORE_NAME, run_name, spec)
@@ -59,6 +60,7 @@ def compare(
     max_steps: MaxSteps = None,
     checkpoint: Checkpoint = None,
     numerics: Numerics = None,
+    server: Server = None,
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
@@ -83,7 +85,7 @@ def compare(
         else:
             specs = ab_specs(list(parse_names(suite, "--suite")), model, tasks=parse_ints(tasks, "--tasks"),
                              trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
-                             **ivra_overrides)
+                             server=server, **ivra_overrides)
             pairs = run_ab(specs, out, execute)
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:
@@ -114,6 +116,7 @@ def sweep(
     trials: Trials = None,
     max_steps: MaxSteps = None,
     checkpoint: Checkpoint = None,
+    server: Server = None,
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
@@ -141,7 +144,7 @@ def sweep(
 
     plans = sweep_specs(list(parse_names(suite, "--suite")), model, grid, tasks=parse_ints(tasks, "--tasks"),
                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
-                        ivra_clip=ivra_clip, on_suite=announce)
+                        ivra_clip=ivra_clip, server=server, on_suite=announce)
     with Executor(options, fresh=fresh, wait=wait) as execute:
         runs = run_sweep(plans, out, execute)
         store_path = out / STORE_NAME

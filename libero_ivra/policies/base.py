@@ -90,3 +90,17 @@ class ChunkingPolicy(Policy):
             for i, chunk in zip(need, chunks):
                 self._queues.setdefault(slots[i], deque()).extend(np.asarray(chunk, dtype=np.float64))
         return np.stack([self._queues[s].popleft() for s in slots])
+
+
+def answer_chunks(policy: Policy, slots: Sequence[int], steps: Sequence[int], frames: Sequence[Frames],
+                  instructions: Sequence[str]) -> np.ndarray:
+    """``[len(slots), T, 7]`` float64 chunks straight from ``policy``, its queues bypassed (a policy server,
+    a crosscheck): a chunking policy's ``predict_chunks`` with each slot put at its env step, chunks of one
+    action from a policy that acts step by step."""
+    if isinstance(policy, ChunkingPolicy):
+        for slot, step in zip(slots, steps):
+            policy.seek(slot, step)
+        chunks = policy.predict_chunks(slots, frames, instructions)
+    else:
+        chunks = np.asarray(policy.act(slots, frames, instructions))[:, None, :]
+    return np.ascontiguousarray(chunks, dtype=np.float64)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import replace
 from importlib import metadata as dist
 
-from libero_ivra.checkpoints import takes_ivra
+from libero_ivra.kinds import takes_ivra
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy, policy_class
 from libero_ivra.presets import IVRAConfig

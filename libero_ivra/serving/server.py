@@ -37,7 +37,7 @@ from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from libero_ivra.errors import UserError
-from libero_ivra.policies.base import ChunkingPolicy, Policy
+from libero_ivra.policies.base import Policy, answer_chunks
 from libero_ivra.presets import IVRAConfig
 from libero_ivra.serving.client import API_KEY_ENV
 from libero_ivra.serving.msgpack_numpy import packb, unpackb
@@ -152,22 +152,15 @@ class Engine:
                 slot.seed = it.seed
                 policy.reset(slot.index, it.seed)
             slot.step = it.step
-            if isinstance(policy, ChunkingPolicy):
-                policy.seek(slot.index, it.step)
             indices.append(slot.index)
         return indices
 
     def _predict(self, policy: Policy, work: list[tuple[int, Item]]) -> np.ndarray:
         """One policy call for every (slot, item) of a batch: ``[len(work), T, 7]`` float64."""
-        indices = [index for index, _ in work]
-        frames, instructions = [it.frames for _, it in work], [it.instruction for _, it in work]
         self.calls += 1
         self.items += len(work)
-        if isinstance(policy, ChunkingPolicy):
-            chunks = policy.predict_chunks(indices, frames, instructions)
-        else:  # a policy that acts step by step answers chunks of one action
-            chunks = policy.act(indices, frames, instructions)[:, None, :]
-        return np.ascontiguousarray(chunks, dtype=np.float64)
+        return answer_chunks(policy, [index for index, _ in work], [it.step for _, it in work],
+                             [it.frames for _, it in work], [it.instruction for _, it in work])
 
     def _take(self) -> int:
         if self._free:
