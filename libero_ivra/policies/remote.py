@@ -72,6 +72,9 @@ class RemotePolicy(ChunkingPolicy):
     def reset_slot(self, slot: int, seed: int) -> None:
         self._seeds[slot], self._steps[slot] = int(seed), 0
 
+    def seek(self, slot: int, step: int) -> None:
+        self._steps[slot] = int(step)
+
     def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
         actions = super().act(slots, frames, instructions)
         for s in slots:
