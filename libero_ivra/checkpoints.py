@@ -11,14 +11,14 @@ from __future__ import annotations
 
 from libero_ivra import hub
 from libero_ivra.errors import UserError
-from libero_ivra.kinds import CHECKPOINT_FILES, PLUMBING_KINDS, check_kind, is_import_path
+from libero_ivra.kinds import CHECKPOINT_FILES, PLUMBING_KINDS, REMOTE_KIND, check_kind, is_import_path
 from libero_ivra.presets import PolicyPreset, Suite
 
 
 def locate_checkpoint(preset: PolicyPreset, suite: Suite, checkpoint: str | None) -> hub.Checkpoint | None:
     """The folder of the checkpoint a policy loads (``checkpoint``, else the preset's for ``suite``); None
-    for the plumbing policies, which load nothing. A hub id comes from the cache or is fetched."""
-    if preset.kind in PLUMBING_KINDS:
+    for the plumbing policies and a foreign server's policy, which load nothing here. A hub id comes from the cache or is fetched."""
+    if preset.kind in PLUMBING_KINDS or preset.kind == REMOTE_KIND:
         return None
     source = checkpoint or preset.checkpoint_for(suite)
     if is_import_path(preset.kind):  # a policy of one's own loads a checkpoint only when one is named

@@ -28,13 +28,16 @@ CHECKPOINT_FILES: dict[str, tuple[str, ...]] = {
     "xvla": ("config.json", "model.safetensors", "policy_*processor*.json", "policy_*processor*.safetensors"),
 }
 MODEL_KINDS = tuple(CHECKPOINT_FILES)
+#: A policy answered by a foreign server (openpi's ``serve_policy.py``): the preset states the client
+#: side of its protocol, the server holds the model; nothing is loaded here and IVRA cannot apply.
+REMOTE_KIND = "remote"
 #: A preset may also name its own policy class by import path, ``module.path:ClassName`` (docs/policies.md).
 IMPORT_PATH_FORM = "module.path:ClassName"
 
 
 def kind_names() -> tuple[str, ...]:
-    """Every built-in kind a preset may name: the models, then the plumbing policies."""
-    return MODEL_KINDS + PLUMBING_KINDS
+    """Every built-in kind a preset may name: the models, a foreign server's, then the plumbing policies."""
+    return MODEL_KINDS + (REMOTE_KIND,) + PLUMBING_KINDS
 
 
 def is_import_path(kind: str) -> bool:
@@ -51,8 +54,8 @@ def check_kind(kind: str, what: str) -> str:
 
 
 def takes_ivra(kind: str) -> bool | None:
-    """Whether a kind can apply IVRA: True for the models, False for the plumbing policies, None for a
-    class named by import path (its ``applies_ivra`` attribute says, once it is imported)."""
-    if kind in PLUMBING_KINDS:
+    """Whether a kind can apply IVRA: True for the models, False for the plumbing policies and a foreign
+    server, None for a class named by import path (its ``applies_ivra`` attribute says, once imported)."""
+    if kind in PLUMBING_KINDS or kind == REMOTE_KIND:
         return False
     return None if is_import_path(kind) else True

@@ -23,7 +23,7 @@ from typing import Any
 from libero_ivra.checkpoints import locate_checkpoint
 from libero_ivra.errors import UserError, shorten
 from libero_ivra.hub import Unavailable, is_hub_id, locate_weights
-from libero_ivra.kinds import MODEL_KINDS, takes_ivra
+from libero_ivra.kinds import MODEL_KINDS, REMOTE_KIND, takes_ivra
 from libero_ivra.presets import MAX_STEPS, PLUMBING_KINDS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 
 log = logging.getLogger(__name__)
@@ -354,6 +354,12 @@ def build_spec(
     dropped = [flag for flag, value in given.items() if value is not None]
     if dropped and not ivra:
         raise UserError(f"{dropped[0]} sets IVRA, which is off: add --ivra, or leave {dropped[0]} out")
+    if preset.kind == REMOTE_KIND:
+        if ivra:
+            raise UserError(f"the {preset.name} preset drives a foreign server, which cannot apply IVRA (a foreign "
+                            "server gives baselines only): run it without --ivra")
+        if server is None:
+            raise UserError(f"the {preset.name} preset drives a foreign policy server: pass --server ws://HOST:PORT")
     if ivra and takes_ivra(preset.kind) is False:
         raise UserError(f"the {preset.name} policy loads no model, so IVRA would change nothing: run it without "
                         f"--ivra (IVRA applies to {', '.join(MODEL_KINDS)})")

@@ -30,11 +30,14 @@ def openpi_python() -> str:
     return str(OPENPI_PYTHON)
 
 
+UNIT_QUAT = np.array([0.1, 0.2, 0.3, 0.927]) / np.linalg.norm([0.1, 0.2, 0.3, 0.927])
+
+
 def frames(seed: int) -> dict:
     rng = np.random.default_rng(seed)
     return {"agentview": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
             "robot0_eye_in_hand": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
-            "robot0_eef_pos": rng.normal(size=3), "robot0_eef_quat": np.array([0.1, 0.2, 0.3, 0.927]),
+            "robot0_eef_pos": rng.normal(size=3), "robot0_eef_quat": UNIT_QUAT,
             "robot0_gripper_qpos": rng.normal(size=2) * 0.04}
 
 
@@ -283,3 +286,44 @@ def test_cli_faults_are_one_line(tiny_checkpoints, tmp_path):
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [
         "error: serving on 0.0.0.0 (beyond this machine) needs an API key: set LIBERO_IVRA_API_KEY (clients send "
         "the same), or serve on 127.0.0.1 and reach it through an SSH tunnel"], done.stderr
+
+
+RESIZE = """
+import sys, numpy as np
+from openpi_client import image_tools
+img = np.load(sys.argv[1])
+np.save(sys.argv[2], image_tools.convert_to_uint8(image_tools.resize_with_pad(img, 224, 224)))
+np.save(sys.argv[3], image_tools.resize_with_pad(img[:200], 224, 224))
+"""
+
+
+def test_openpi_preset_sends_what_openpis_libero_client_sends(server, tmp_path):
+    from libero_ivra.policies.remote import OpenpiPolicy
+    from libero_ivra.serving import openpi
+    from libero_ivra.serving.protocol import Observation, read_request
+
+    image = frames(3)["agentview"]
+    np.save(tmp_path / "in.npy", image)
+    done = subprocess.run([openpi_python(), "-c", RESIZE, *(str(tmp_path / n) for n in ("in.npy", "sq.npy", "pad.npy"))],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    square, padded = openpi.resize_with_pad(image, 224, 224), openpi.resize_with_pad(image[:200], 224, 224)
+    assert np.array_equal(square, np.load(tmp_path / "sq.npy")) and np.array_equal(padded, np.load(tmp_path / "pad.npy"))
+    assert not np.array_equal(square, image[:224, :224]) and (padded[:12] == 0).all()  # resized, and padded with zeros
+
+    given = frames(3)
+    sent = openpi.observation(given, "go", ("agentview", "robot0_eye_in_hand"), 224)
+    (item,), _, single = read_request(msgpack_numpy.unpackb(msgpack_numpy.packb(sent)),
+                                      Observation(("agentview", "robot0_eye_in_hand"), 256, openpi.LIBERO_STATE_KEYS))
+    assert single and np.allclose(item.frames["robot0_eef_quat"], UNIT_QUAT, atol=1e-12)  # the state back where it came from
+    assert np.array_equal(item.frames["robot0_gripper_qpos"], given["robot0_gripper_qpos"])
+
+    spec = build_spec(suite="goal", model="openpi", tasks=(0,), trials=1, server=url(server))
+    policy = OpenpiPolicy(spec)
+    policy.reset(0, 5)
+    chunk = policy.predict_chunks([0], [given], ["go"])
+    direct = Connection(url(server)).infer(sent)["actions"]
+    assert chunk.shape == (1, 5, 7) and np.array_equal(chunk[0], direct[:5])
+    assert policy.identity["foreign"] and policy.identity["metadata"]["kind"] == "smolvla"
+    with pytest.raises(UserError, match="cannot apply IVRA"):
+        build_spec(suite="goal", model="openpi", ivra=True, server=url(server))

@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 
 from libero_ivra.checkpoints import locate_checkpoint
 from libero_ivra.errors import UserError
-from libero_ivra.kinds import (CHECKPOINT_FILES, IMPORT_PATH_FORM, MODEL_KINDS, PLUMBING_KINDS, check_kind, is_import_path,
+from libero_ivra.kinds import (CHECKPOINT_FILES, IMPORT_PATH_FORM, MODEL_KINDS, PLUMBING_KINDS, REMOTE_KIND, check_kind,
+                               is_import_path,
                                kind_names, takes_ivra)
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies.base import Policy
@@ -46,9 +47,9 @@ def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Poli
     preset = spec.preset
     device_name = (options or ExecutionOptions()).device
     if spec.server:  # the server loads the checkpoint, on its own device
-        from libero_ivra.policies.remote import RemotePolicy
+        from libero_ivra.policies.remote import OpenpiPolicy, RemotePolicy
 
-        return RemotePolicy(spec)
+        return OpenpiPolicy(spec) if preset.kind == REMOTE_KIND else RemotePolicy(spec)
     if preset.kind in PLUMBING_KINDS:
         from libero_ivra.policies.plumbing import RandomPolicy, ZeroPolicy
 

@@ -64,12 +64,12 @@ def check_out_dir(out: Path) -> None:
 def served_identity(spec: RunSpec) -> dict:
     """The identity of the model the server at ``spec.server`` serves (a UserError, within the connect
     deadline, when it cannot be reached or serves something else than ``spec`` names)."""
-    from libero_ivra.policies.remote import check_served
+    from libero_ivra.policies.remote import served_identity as identity
     from libero_ivra.serving.client import Connection
 
     connection = Connection(spec.server)
     try:
-        return check_served(spec, spec.server, connection.metadata)
+        return identity(spec, spec.server, connection.metadata)
     finally:
         connection.close()
 
@@ -163,7 +163,7 @@ def execute(
     check_out_dir(out)
     with writer_lock(out / STORE_NAME, wait=wait, on_wait=on_wait):
         served = served_identity(spec) if spec.server else None
-        content = served["checkpoint"] if served else checkpoint_content(spec)
+        content = served.get("checkpoint") if served else checkpoint_content(spec)
         todo = plan(spec, out, fresh, content, served)
         run = todo.run or new_run_name(spec)
         if not todo.todo:
