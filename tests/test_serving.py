@@ -327,3 +327,39 @@ def test_openpi_preset_sends_what_openpis_libero_client_sends(server, tmp_path):
     assert policy.identity["foreign"] and policy.identity["metadata"]["kind"] == "smolvla"
     with pytest.raises(UserError, match="cannot apply IVRA"):
         build_spec(suite="goal", model="openpi", ivra=True, server=url(server))
+
+
+def test_a_server_keeps_at_most_two_idle_policies_loaded():
+    from libero_ivra.policies.plumbing import ZeroPolicy
+    from libero_ivra.presets import IVRAConfig, load_policy_preset
+    from libero_ivra.serving.server import Engine
+
+    closed = []
+
+    class Counted(ZeroPolicy):
+        def close(self):
+            closed.append(self.lam)
+
+    def build(ivra):
+        policy = Counted(load_policy_preset("zero").protocol)
+        policy.lam = ivra.lam
+        return policy
+
+    engine = Engine(build, IVRAConfig(), applies_ivra=True)
+    item = [Item(0, 1, 0, "go", {})]
+
+    def ask(connection, lam):
+        (chunks,) = engine.answer([(connection, item, {"enabled": True, "lam": lam})])
+        assert chunks.shape == (1, 1, 7)
+
+    ask(0, 0.1)
+    engine.forget(0)  # 0.1 idle
+    ask(1, 0.2)  # connection 1's episode holds 0.2
+    ask(2, 0.3)  # two loaded: the idle 0.1 goes, the held 0.2 stays
+    assert closed == [0.1] and len(engine._policies) == 2
+    ask(3, 0.4)  # both held: a third is loaded
+    assert closed == [0.1] and len(engine._policies) == 3
+    for connection in (1, 2, 3):
+        engine.forget(connection)
+    ask(4, 0.5)
+    assert closed == [0.1, 0.2, 0.3] and sorted(p.lam for p in engine._policies.values()) == [0.4, 0.5]

@@ -46,6 +46,8 @@ from libero_ivra.serving.protocol import Item, Observation, read_request, reply
 log = logging.getLogger(__name__)
 
 LOOPBACK_NAMES = ("localhost",)
+#: Policies (one per IVRA setting asked for) a server keeps loaded while no episode holds them.
+KEPT_POLICIES = 2
 
 
 def is_loopback(host: str) -> bool:
@@ -79,7 +81,8 @@ class _Slot:
 class Engine:
     """The policy side of a server: one policy per IVRA setting asked for, one slot per client slot.
 
-    ``build(ivra)`` makes the policy for an IVRA setting (loading the model once per setting in use);
+    ``build(ivra)`` makes the policy for an IVRA setting (loading the model once per setting in use; at
+    most ``KEPT_POLICIES`` stay loaded once no episode holds them);
     ``default`` is the setting a request gets when it names none. Runs in one thread.
     """
 
@@ -102,8 +105,19 @@ class Engine:
             raise UserError("this server's policy does not apply IVRA: ask it for baselines only")
         key = _ivra_key(ivra)
         if key not in self._policies:
+            self._release_idle()
             self._policies[key] = self.build(ivra)
+        self._policies[key] = self._policies.pop(key)  # the most recently used last
         return key, self._policies[key]
+
+    def _release_idle(self) -> None:
+        """Keep at most ``KEPT_POLICIES`` loaded: close the least recently used that no episode holds
+        (a sweep against one server asks for one IVRA setting after another)."""
+        idle = [k for k in self._policies if not self._slots.get(k)]
+        while len(self._policies) >= KEPT_POLICIES and idle:
+            key = idle.pop(0)
+            self._policies.pop(key).close()
+            self._slots.pop(key, None)
 
     def settings(self, asked: Mapping[str, Any] | None) -> IVRAConfig:
         if asked is None:
