@@ -129,6 +129,11 @@ def crosscheck(spec: RunSpec, other: RunSpec, options: ExecutionOptions | None =
                tolerance: float = TOLERANCE, on_episode: Callable[[EpisodeRecord], None] | None = None) -> Crosscheck:
     """Run ``spec``'s episodes with its policy, ``other``'s policy answering alongside (``other.server``: a server)."""
     options = options or ExecutionOptions()
+    mine, theirs = spec.preset.protocol, other.preset.protocol
+    if theirs.image_size != mine.image_size or not set(theirs.cameras) <= set(mine.cameras) \
+            or not set(theirs.state) <= set(mine.state):
+        raise UserError(f"{other.preset.name} reads {list(theirs.cameras)} at {theirs.image_size} px with state "
+                        f"{list(theirs.state)}, which {spec.preset.name}'s protocol does not render")
     keys = spec.episode_keys()
     processes, slots = layout(options.n_workers, options.batch_size, len(keys))
     pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes,

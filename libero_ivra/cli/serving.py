@@ -65,6 +65,9 @@ def crosscheck(
     against: Optional[str] = typer.Option(None, "--against", help="A policy server ws://HOST:PORT answering alongside."),
     against_checkpoint: Optional[str] = typer.Option(None, "--against-checkpoint",
                                                      help="Or a local checkpoint of the same preset answering alongside."),
+    against_model: Optional[str] = typer.Option(None, "--against-model",
+                                                help="The answering side's preset (default: --model), e.g. openpi "
+                                                     "for openpi's own server."),
     tasks: Tasks = None,
     trials: int = typer.Option(2, help="Trials per task."),
     max_steps: MaxSteps = None,
@@ -84,10 +87,11 @@ def crosscheck(
         raise UserError("crosscheck needs one of --against ws://HOST:PORT or --against-checkpoint DIR")
     if not tolerance >= 0:
         raise UserError(f"--tolerance must be 0 or more, got {tolerance}")
-    common = dict(suite=suite, model=model, tasks=parse_ints(tasks, "--tasks"), trials=trials, max_steps=max_steps,
-                  ivra=ivra, numerics=numerics, **ivra_overrides)
-    spec = build_spec(**common, checkpoint=checkpoint)
-    other = build_spec(**common, checkpoint=against_checkpoint, server=against)
+    common = dict(suite=suite, tasks=parse_ints(tasks, "--tasks"), trials=trials, max_steps=max_steps)
+    mine = dict(ivra=ivra, numerics=numerics, **ivra_overrides)
+    spec = build_spec(**common, **mine, model=model, checkpoint=checkpoint)
+    other = build_spec(**common, **({} if against_model else mine), model=against_model or model,
+                       checkpoint=against_checkpoint, server=against)
     check = run_crosscheck(spec, other, options, tolerance=tolerance)
     print_crosscheck(console, check, write(out, check))
     sys.exit(0 if check.agree else 1)
