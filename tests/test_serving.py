@@ -363,3 +363,52 @@ def test_a_server_keeps_at_most_two_idle_policies_loaded():
         engine.forget(connection)
     ask(4, 0.5)
     assert closed == [0.1, 0.2, 0.3] and sorted(p.lam for p in engine._policies.values()) == [0.4, 0.5]
+
+
+def test_openvla_deploy_preset_speaks_json_numpy_rest(tmp_path):
+    """A stand-in for deploy.py on loopback (http.server): the body it receives, the action it returns."""
+    import http.server
+
+    import json_numpy
+
+    from libero_ivra.policies.prismatic.observation import libero_preprocess
+    from libero_ivra.policies.remote import DeployPolicy
+    from libero_ivra.serving import json_numpy as ours
+
+    got, answers = [], [np.array([0.1, -0.2, 0.3, 0.0, 0.0, 0.5, 0.9], dtype=np.float32), "error",
+                        np.array([0.0, np.nan, 0, 0, 0, 0, 0])]
+
+    class Act(http.server.BaseHTTPRequestHandler):
+        def do_POST(self):
+            assert self.path == "/act"
+            got.append(json_numpy.loads(self.rfile.read(int(self.headers["Content-Length"]))))
+            body = json_numpy.dumps(answers[len(got) - 1]).encode()
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    srv = http.server.HTTPServer(("127.0.0.1", 0), Act)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        spec = build_spec(suite="goal", model="openvla_deploy", tasks=(0,), trials=1,
+                          server=f"http://127.0.0.1:{srv.server_port}")
+        policy = DeployPolicy(spec)
+        image = frames(4)["agentview"]
+        action = policy.act([0], [{"agentview": image}], ["open the drawer"])
+        assert got[0]["instruction"] == "open the drawer" and got[0]["unnorm_key"] == "libero_goal"
+        assert np.array_equal(got[0]["image"], libero_preprocess(image, crop=True)) and got[0]["image"].shape == (224, 224, 3)
+        assert np.allclose(action[0, :6], answers[0][:6]) and action[0, 6] == -1.0  # gripper 0.9 -> +1 -> inverted
+        with pytest.raises(ServerError, match="answered 'error'"):
+            policy.act([0], [{"agentview": image}], ["open the drawer"])
+        with pytest.raises(ProtocolError, match="non-finite"):
+            policy.act([0], [{"agentview": image}], ["open the drawer"])
+    finally:
+        srv.shutdown()
+    value = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.uint8(7), "c": "x"}
+    assert ours.dumps(value) == json_numpy.dumps(value)  # the codec, byte for byte
+    back = ours.loads(json_numpy.dumps(value))
+    assert back["a"].dtype == np.float32 and np.array_equal(back["a"], value["a"]) and back["b"] == 7

@@ -47,9 +47,9 @@ def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Poli
     preset = spec.preset
     device_name = (options or ExecutionOptions()).device
     if spec.server:  # the server loads the checkpoint, on its own device
-        from libero_ivra.policies.remote import OpenpiPolicy, RemotePolicy
+        from libero_ivra.policies.remote import RemotePolicy, foreign_policy
 
-        return OpenpiPolicy(spec) if preset.kind == REMOTE_KIND else RemotePolicy(spec)
+        return foreign_policy(spec) if preset.kind == REMOTE_KIND else RemotePolicy(spec)
     if preset.kind in PLUMBING_KINDS:
         from libero_ivra.policies.plumbing import RandomPolicy, ZeroPolicy
 

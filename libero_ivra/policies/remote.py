@@ -1,7 +1,8 @@
 """A policy served over the network, on the runner's side: still a ``Policy``.
 
 ``OpenpiPolicy`` (a preset of kind ``remote``, e.g. ``openpi``) drives a foreign server the way openpi's
-LIBERO client does; it records the server's metadata as the served model and never applies IVRA.
+LIBERO client does, ``DeployPolicy`` (``openvla_deploy``) OpenVLA's ``deploy.py`` over REST and json-numpy;
+they record the server's metadata (if any) as the served model and never apply IVRA.
 
 ``RemotePolicy`` sends the project's own request form (``libero_ivra.serving.protocol``): per
 replanning batch, one request holding every slot that needs a chunk, with the raw frames at the
@@ -16,6 +17,7 @@ connects again, and refuses a server that now serves another model.
 from __future__ import annotations
 
 import json
+import urllib.request
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -24,9 +26,11 @@ import numpy as np
 from libero_ivra.errors import UserError
 from libero_ivra.frames import Frames
 from libero_ivra.kinds import REMOTE_KIND
-from libero_ivra.policies.base import ChunkingPolicy
-from libero_ivra.serving.client import Connection, ServerError
-from libero_ivra.serving import openpi
+from libero_ivra.options import seconds_from_env
+from libero_ivra.policies.base import ChunkingPolicy, Policy
+from libero_ivra.serving import json_numpy, openpi
+from libero_ivra.serving.client import REPLY_TIMEOUT_ENV, Connection, ServerError, check_reachable, check_url
+from libero_ivra.serving.msgpack_numpy import CodecError
 from libero_ivra.serving.protocol import (LIBERO_STATE_KEYS, PROTOCOL, Item, Observation, ProtocolError, identity,
                                           read_chunk, read_chunks, request)
 
@@ -66,7 +70,8 @@ def served_identity(spec: RunSpec, url: str, metadata: Mapping[str, Any]) -> dic
     """What a run against ``url`` records as the served model: a libero-ivra server's identity (once it is
     known to serve what ``spec`` names), or a foreign server's metadata as it came."""
     if spec.preset.kind == REMOTE_KIND:
-        return {"foreign": True, "metadata": json.loads(json.dumps(metadata, sort_keys=True, default=str))}
+        return {"foreign": True, "form": spec.preset.model.get("form", "openpi"),
+                "metadata": json.loads(json.dumps(metadata, sort_keys=True, default=str))}
     return check_served(spec, url, metadata)
 
 
@@ -135,7 +140,7 @@ class OpenpiPolicy(ServedPolicy):
     executed open loop."""
 
     def __init__(self, spec: RunSpec) -> None:
-        unknown = sorted(set(spec.preset.model) - {*OPENPI_SETTINGS, "numerics"})
+        unknown = sorted(set(spec.preset.model) - {*OPENPI_SETTINGS, "numerics", "form"})
         if unknown:
             raise UserError(f"model preset {spec.preset.name!r}: unknown settings {', '.join(unknown)} "
                             f"(a remote preset takes {', '.join(OPENPI_SETTINGS)})")
@@ -156,3 +161,86 @@ class OpenpiPolicy(ServedPolicy):
                                     f"{self.replan_steps} (replan_steps)")
             chunks.append(chunk[: self.replan_steps])
         return np.stack(chunks)
+
+
+#: Model settings of an OpenVLA ``deploy.py`` preset: the client's share of run_libero_eval.py's pipeline
+#: (the server runs the processor and the model only) and the suffix of the statistics key it sends.
+DEPLOY_SETTINGS = {"center_crop": True, "unnorm_key_suffix": ""}
+
+
+class DeployPolicy(Policy):
+    """OpenVLA's ``vla-scripts/deploy.py``: ``POST /act`` with ``{"image", "instruction", "unnorm_key"}`` in
+    json-numpy, one 7-D action per step (reference/serving.md). deploy.py hands the image to the processor
+    as it comes, so the client does what run_libero_eval.py does before: the JPEG round trip, the Lanczos
+    resize to 224 and the centre crop (``prismatic.observation.libero_preprocess``), and after: the LIBERO
+    gripper post-processing. One request per slot, one slot after another."""
+
+    def __init__(self, spec: RunSpec) -> None:
+        unknown = sorted(set(spec.preset.model) - {*DEPLOY_SETTINGS, "numerics", "form"})
+        if unknown:
+            raise UserError(f"model preset {spec.preset.name!r}: unknown settings {', '.join(unknown)} "
+                            f"(an openvla-deploy preset takes {', '.join(DEPLOY_SETTINGS)})")
+        settings = {**DEPLOY_SETTINGS, **spec.preset.model}
+        self.url, self.cameras = spec.server.rstrip("/"), tuple(spec.preset.protocol.cameras[:1])
+        self.image_size = spec.preset.protocol.image_size
+        self.center_crop = bool(settings["center_crop"])
+        self.unnorm_key = f"{spec.suite.checkpoint_suite}{settings['unnorm_key_suffix']}"
+        self._reply_s = seconds_from_env(REPLY_TIMEOUT_ENV, 600.0, 0.1, 86400.0)
+        self.identity = served_identity(spec, self.url, {})
+
+    def reset(self, slot: int, seed: int) -> None:
+        """Greedy decoding on the server keeps no per-episode state."""
+
+    def act(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
+        from libero_ivra.policies.openvla.actions import postprocess_gripper
+        from libero_ivra.policies.prismatic.observation import libero_preprocess
+
+        actions = []
+        for f, text in zip(frames, instructions):
+            image = libero_preprocess(np.asarray(f[self.cameras[0]], dtype=np.uint8), crop=self.center_crop)
+            actions.append(self._act(json_numpy.dumps({"image": image, "instruction": text,
+                                                       "unnorm_key": self.unnorm_key})))
+        return postprocess_gripper(np.stack(actions))
+
+    def _act(self, body: str) -> np.ndarray:
+        post = urllib.request.Request(f"{self.url}/act", data=body.encode(), method="POST",
+                                      headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(post, timeout=self._reply_s) as answer:
+                reply = json_numpy.loads(answer.read())
+        except (OSError, CodecError) as e:  # URLError, HTTPError, timeouts and resets are OSErrors
+            raise ServerError(f"no action from the server at {self.url} ({type(e).__name__}: {e})") from None
+        if isinstance(reply, str):  # deploy.py answers "error" when its model call raised
+            raise ServerError(f"server error: the server at {self.url} answered {reply!r}")
+        action = np.asarray(reply)
+        if action.dtype.kind != "f" or action.shape != (7,) or not np.isfinite(action).all():
+            raise ProtocolError(f"the server's action is {action.dtype} of shape {action.shape}"
+                                f"{'' if action.dtype.kind != 'f' or np.isfinite(action).all() else ' with non-finite values'}, "
+                                "expected 7 finite floats")
+        return action.astype(np.float64)
+
+
+#: The client side of each foreign server a ``remote`` preset can name (its ``[model] form``).
+REMOTE_FORMS = {"openpi": OpenpiPolicy, "openvla-deploy": DeployPolicy}
+
+
+def foreign_policy(spec: RunSpec) -> Policy:
+    """The policy that drives the foreign server a ``remote`` preset names."""
+    form = spec.preset.model.get("form", "openpi")
+    if form not in REMOTE_FORMS:
+        raise UserError(f"model preset {spec.preset.name!r}: form must be one of {', '.join(REMOTE_FORMS)}, got {form!r}")
+    return REMOTE_FORMS[form](spec)
+
+
+def probe(spec: RunSpec) -> dict[str, Any]:
+    """The served model's identity for a run against ``spec.server``: a UserError, within the connect deadline,
+    when nothing answers there or what answers is not what ``spec`` names."""
+    if spec.preset.kind == REMOTE_KIND and spec.preset.model.get("form") == "openvla-deploy":
+        check_url(spec.server, ("http", "https"))
+        check_reachable(spec.server)
+        return served_identity(spec, spec.server, {})
+    connection = Connection(spec.server)
+    try:
+        return served_identity(spec, spec.server, connection.metadata)
+    finally:
+        connection.close()

@@ -64,14 +64,9 @@ def check_out_dir(out: Path) -> None:
 def served_identity(spec: RunSpec) -> dict:
     """The identity of the model the server at ``spec.server`` serves (a UserError, within the connect
     deadline, when it cannot be reached or serves something else than ``spec`` names)."""
-    from libero_ivra.policies.remote import served_identity as identity
-    from libero_ivra.serving.client import Connection
+    from libero_ivra.policies.remote import probe
 
-    connection = Connection(spec.server)
-    try:
-        return identity(spec, spec.server, connection.metadata)
-    finally:
-        connection.close()
+    return probe(spec)
 
 
 def checkpoint_content(spec: RunSpec) -> dict | None:

@@ -30,18 +30,34 @@ class ServerError(RuntimeError):
     """No usable reply: the connection broke, the server answered with an error (a text frame) or garbage."""
 
 
-def check_url(url: str) -> str:
-    """``url`` if it is a ``ws://`` or ``wss://`` address, else a UserError."""
-    if not url.startswith(("ws://", "wss://")) or len(url.split("://", 1)[1]) == 0:
-        raise UserError(f"server address {shorten(url)!r} must look like ws://HOST:PORT")
+def check_url(url: str, schemes: tuple[str, ...] = ("ws", "wss", "http", "https")) -> str:
+    """``url`` if it is an address of one of ``schemes`` (``ws://HOST:PORT``), else a UserError."""
+    scheme, sep, rest = url.partition("://")
+    if not (sep and scheme in schemes and rest):
+        raise UserError(f"server address {shorten(url)!r} must look like {schemes[0]}://HOST:PORT")
     return url
+
+
+def check_reachable(url: str) -> None:
+    """A UserError, within the connect deadline, when nothing listens at ``url``'s host and port."""
+    import socket
+    from urllib.parse import urlsplit
+
+    deadline = seconds_from_env(CONNECT_TIMEOUT_ENV, 10.0, 0.1, 600.0)
+    parts = urlsplit(url)
+    try:
+        socket.create_connection((parts.hostname, parts.port or (443 if parts.scheme == "https" else 80)),
+                                 timeout=deadline).close()
+    except (OSError, ValueError) as e:
+        raise UserError(f"cannot reach the policy server at {url} within {deadline:g} s ({type(e).__name__}: {e}); "
+                        f"is it running? ({CONNECT_TIMEOUT_ENV} sets the deadline)") from None
 
 
 class Connection:
     """One connection to a policy server; ``metadata`` is the map the server sent on connect."""
 
     def __init__(self, url: str, api_key: str | None = None) -> None:
-        self.url = check_url(url)
+        self.url = check_url(url, ("ws", "wss"))
         deadline = seconds_from_env(CONNECT_TIMEOUT_ENV, 10.0, 0.1, 600.0)
         self._reply_s = seconds_from_env(REPLY_TIMEOUT_ENV, 600.0, 0.1, 86400.0)
         key = os.environ.get(API_KEY_ENV) if api_key is None else api_key
