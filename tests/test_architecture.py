@@ -17,8 +17,10 @@ from test_import_graph import import_graph  # noqa: E402
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "architecture.md"
 #: Modules whose room is not their folder's (the doc says why): the models' affinity adapters,
-#: which only the affinity command loads, belong to the affinity room.
-ROOM_OF = {r"libero_ivra\.policies\.\w+\.affinity": "affinity"}
+#: which only the affinity command loads, belong to the affinity room; the server half of serving/
+#: (the server over policies/, hosting over run/) stands above the wire half the policies use.
+ROOM_OF = {r"libero_ivra\.policies\.\w+\.affinity": "affinity", r"libero_ivra\.serving\.server": "serving/server",
+           r"libero_ivra\.serving\.hosting": "serving/hosting"}
 
 
 def room(module: str) -> str:

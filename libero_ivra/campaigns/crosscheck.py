@@ -22,6 +22,7 @@ from libero_ivra.frames import Frames
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy
 from libero_ivra.policies.base import ChunkingPolicy, Policy, answer_chunks
+from libero_ivra.report.crosscheck import Crosscheck, TaskCheck
 from libero_ivra.run.pool import SetupFailure
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, layout
@@ -81,34 +82,6 @@ class Shadowed(ChunkingPolicy):
     def close(self) -> None:
         self.driver.close()
         self.other.close()
-
-
-@dataclass(frozen=True)
-class TaskCheck:
-    """One task's agreement: per action dimension the max and mean absolute difference."""
-
-    task_id: int
-    episodes: int
-    chunks: int  # replanning steps compared
-    actions: int  # actions compared
-    max_abs: tuple[float, ...]
-    mean_abs: tuple[float, ...]
-    gripper_agreement: float  # share of compared actions whose gripper signs agree
-    first_parting: int | None  # the first env step with a difference above the tolerance (None: never)
-    errors: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class Crosscheck:
-    driver: str  # e.g. "goal smolvla"
-    other: str  # e.g. "ws://gpu-box:8000" or "goal smolvla (checkpoint /x)"
-    suite: str
-    tolerance: float
-    tasks: tuple[TaskCheck, ...]
-
-    @property
-    def agree(self) -> bool:
-        return all(t.first_parting is None and not t.errors for t in self.tasks)
 
 
 def _task(task_id: int, episodes: list[tuple[EpisodeRecord, _Episode]], tolerance: float) -> TaskCheck:

@@ -129,14 +129,14 @@ class RemotePolicy(ServedPolicy):
         return read_chunks(self._connected().infer(request(items, self._ivra)), len(items))
 
 
-#: Model settings of a ``remote`` preset (``[model]``): the first actions of each chunk executed, the
-#: size the client resizes both images to (openpi's examples/libero/main.py: replan_steps 5, 224).
-OPENPI_SETTINGS = {"replan_steps": 5, "resize": 224}
+#: Model settings of a ``remote`` preset (``[model]``): the first actions of each chunk executed (``chunk``,
+#: openpi's examples/libero/main.py ``replan_steps``: 5), the size the client resizes both images to (224).
+OPENPI_SETTINGS = {"chunk": 5, "resize": 224}
 
 
 class OpenpiPolicy(ServedPolicy):
     """A foreign server on openpi's LIBERO form, as openpi's ``examples/libero/main.py`` drives it: one
-    request per slot (its client sends one observation), the first ``replan_steps`` actions of each chunk
+    request per slot (its client sends one observation), the first ``chunk`` actions of each chunk
     executed open loop."""
 
     def __init__(self, spec: RunSpec) -> None:
@@ -149,17 +149,16 @@ class OpenpiPolicy(ServedPolicy):
             raise UserError(f"model preset {spec.preset.name!r}: openpi's LIBERO form sends two cameras and the "
                             f"state {', '.join(LIBERO_STATE_KEYS)}")
         settings = {**OPENPI_SETTINGS, **spec.preset.model}
-        self.replan_steps, self.resize = int(settings["replan_steps"]), int(settings["resize"])
+        self.chunk, self.resize = int(settings["chunk"]), int(settings["resize"])
         super().__init__(spec)
 
     def predict_chunks(self, slots: Sequence[int], frames: Sequence[Frames], instructions: Sequence[str]) -> np.ndarray:
         chunks = []
         for f, text in zip(frames, instructions):
             chunk = read_chunk(self._connected().infer(openpi.observation(f, text, self.cameras, self.resize)))
-            if len(chunk) < self.replan_steps:  # main.py asserts as much
-                raise ProtocolError(f"the server's chunk holds {len(chunk)} actions, the preset executes "
-                                    f"{self.replan_steps} (replan_steps)")
-            chunks.append(chunk[: self.replan_steps])
+            if len(chunk) < self.chunk:  # main.py asserts as much
+                raise ProtocolError(f"the server's chunk holds {len(chunk)} actions, the preset executes {self.chunk}")
+            chunks.append(chunk[: self.chunk])
         return np.stack(chunks)
 
 

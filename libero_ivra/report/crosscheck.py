@@ -1,21 +1,49 @@
-"""A crosscheck rendered: the terminal table, the JSON document and the HTML page (rendering only)."""
+"""A crosscheck's result (``campaigns/crosscheck.py`` runs it) and its renderings: the terminal table,
+the JSON document and the HTML page."""
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 from rich.table import Table as RichTable
 
-from libero_ivra.campaigns.crosscheck import Crosscheck, TaskCheck
 from libero_ivra.report.render_html import Row, Table, _render
 from libero_ivra.report.writer import _write
 
 DIMENSIONS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+
+
+@dataclass(frozen=True)
+class TaskCheck:
+    """One task's agreement: per action dimension the max and mean absolute difference."""
+
+    task_id: int
+    episodes: int
+    chunks: int  # replanning steps compared
+    actions: int  # actions compared
+    max_abs: tuple[float, ...]
+    mean_abs: tuple[float, ...]
+    gripper_agreement: float  # share of compared actions whose gripper signs agree
+    first_parting: int | None  # the first env step with a difference above the tolerance (None: never)
+    errors: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Crosscheck:
+    driver: str  # e.g. "goal smolvla"
+    other: str  # e.g. "ws://gpu-box:8000" or "goal smolvla (checkpoint /x)"
+    suite: str
+    tolerance: float
+    tasks: tuple[TaskCheck, ...]
+
+    @property
+    def agree(self) -> bool:
+        return all(t.first_parting is None and not t.errors for t in self.tasks)
 
 
 def _parting(t: TaskCheck) -> str:
