@@ -29,6 +29,9 @@ TORCH_FREE = [
     "libero_ivra.report.sweep",
     "libero_ivra.campaigns.sweep",
     "libero_ivra.planning",
+    # A run against a policy server loads no torch on the simulators' machine.
+    "libero_ivra.serving.client",
+    "libero_ivra.policies.remote",
 ]
 
 
