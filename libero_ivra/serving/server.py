@@ -21,7 +21,6 @@ import asyncio
 import hmac
 import http
 import ipaddress
-import logging
 import threading
 import time
 import traceback
@@ -42,8 +41,6 @@ from libero_ivra.presets import IVRAConfig
 from libero_ivra.serving.client import API_KEY_ENV
 from libero_ivra.serving.msgpack_numpy import packb, unpackb
 from libero_ivra.serving.protocol import Item, Observation, read_request, reply
-
-log = logging.getLogger(__name__)
 
 LOOPBACK_NAMES = ("localhost",)
 #: Policies (one per IVRA setting asked for) a server keeps loaded while no episode holds them.
