@@ -47,8 +47,11 @@ chromium:
 		echo "installing Debian's chromium for the HTML report test (apt-get, needs root; LIBERO_IVRA_SKIP_BROWSER=1 skips it)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
+# Two pytest-xdist workers, each file whole on one of them (tests/conftest.py): on 2 cores the suite
+# takes about half the time of one process. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 test: $(STAMP) chromium $(OPENPI_STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 
 # The golden parity tests once per ATen CPU kernel family this CPU runs (default, AVX2, AVX-512):
 # a tolerance that holds on one family only fails here, on any machine.

@@ -1,5 +1,6 @@
 """Shared test set-up: headless EGL before anything imports MuJoCo or robosuite; the Hugging
-Face hub offline (read when huggingface_hub is imported), so no test waits on the network."""
+Face hub offline (read when huggingface_hub is imported), so no test waits on the network; how
+the files are spread over pytest-xdist workers (``make test``)."""
 
 import os
 from pathlib import Path
@@ -7,6 +8,10 @@ from pathlib import Path
 import pytest
 
 os.environ["HF_HUB_OFFLINE"] = "1"
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # One of several parallel workers: one math thread each (read when torch is imported), so that the
+    # workers share the cores instead of each spinning threads on all of them.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from libero_ivra.sim.rendering import configure_headless
 
@@ -27,15 +32,25 @@ def torch_one_thread():
 @pytest.fixture(scope="session")
 def tiny_checkpoints(tmp_path_factory):
     """Tiny random checkpoints (seed 0) of every model kind, in ``<root>/openvla``, ``<root>/flower``, ``<root>/oft``,
-    ``<root>/smolvla`` and ``<root>/pi05``."""
+    ``<root>/smolvla`` and ``<root>/pi05``.
+
+    Written once per test session: the pytest-xdist workers of one session share the folder (the first
+    to arrive writes it under a lock; the others wait and read it)."""
+    from filelock import FileLock
+
     from libero_ivra.policies import flower, oft, openvla, pi05, smolvla
 
-    root = tmp_path_factory.mktemp("tiny")
-    openvla.make_tiny_checkpoint(root / "openvla", seed=0)
-    flower.make_tiny_checkpoint(root / "flower", seed=0)
-    oft.make_tiny_checkpoint(root / "oft", seed=0)
-    smolvla.make_tiny_checkpoint(root / "smolvla", seed=0)
-    pi05.make_tiny_checkpoint(root / "pi05", seed=0)
+    shared = tmp_path_factory.getbasetemp().parent if os.environ.get("PYTEST_XDIST_WORKER") else \
+        tmp_path_factory.getbasetemp()
+    root, done = shared / "tiny", shared / "tiny.done"
+    with FileLock(str(shared / "tiny.lock")):
+        if not done.exists():
+            openvla.make_tiny_checkpoint(root / "openvla", seed=0)
+            flower.make_tiny_checkpoint(root / "flower", seed=0)
+            oft.make_tiny_checkpoint(root / "oft", seed=0)
+            smolvla.make_tiny_checkpoint(root / "smolvla", seed=0)
+            pi05.make_tiny_checkpoint(root / "pi05", seed=0)
+            done.touch()
     return root
 
 
@@ -61,3 +76,21 @@ def quick_random_reference(quick_random_spec, tmp_path_factory):
     out = tmp_path_factory.mktemp("reference")
     run, _ = execute(quick_random_spec, out, ExecutionOptions(workers=1, batch_size=1))
     return episode_records(out, run)
+
+
+#: Test files that share one pytest-xdist worker: both start Ray clusters on this machine.
+SHARED_WORKER = {"test_ray": "ray", "test_ray_driver": "ray"}
+#: The files whose tests take longest, started first so that no long file is left for the end of a
+#: parallel run (measured with --durations; the order of the other files stays as collected).
+LONGEST_FIRST = ("test_models_e2e", "test_ray", "test_render_on_demand", "test_smolvla_sim", "test_reliability",
+                 "test_workers", "test_serving_run", "test_xvla_sim", "test_new_user", "test_layouts")
+
+
+def pytest_collection_modifyitems(config, items):
+    """``make test`` runs pytest-xdist with ``--dist loadgroup``: each file's tests run on one worker (so
+    a module-scoped simulator or model fixture is built once), the Ray files on the same one."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(SHARED_WORKER.get(item.path.stem, item.path.stem)))
+    rank = {stem: i for i, stem in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: each file keeps its order
