@@ -99,3 +99,82 @@ def _build(kind: str, folder: Path, **model):
 def test_a_preset_step_count_is_read_as_the_config_field(kind, setting, value, message, torch_one_thread):
     with pytest.raises(UserError, match=re.escape(f"model preset {kind!r}: {message}")):
         _build(kind, FIXTURES / f"{kind}_tiny", **{setting: value})
+
+
+# -- issue 35 point 2: the normaliser statistics ---------------------------------------------------
+
+def _edit_stats(folder: Path, key: str, edit) -> None:
+    """``edit(values)`` applied in place to statistic ``key`` in both pipelines' state files."""
+    from safetensors.numpy import load_file, save_file
+
+    for path in folder.glob("*normalizer_processor.safetensors"):
+        tensors = load_file(path)
+        if key in tensors:
+            values = tensors[key].copy()
+            edited = edit(values)
+            tensors[key] = values if edited is None else edited
+            save_file(tensors, path)
+
+
+def _use_mode(folder: Path, mode: str) -> None:
+    """Both pipelines normalise the state and the action in ``mode``."""
+    for name in ("policy_preprocessor.json", "policy_postprocessor.json"):
+        pipeline = json.loads((folder / name).read_text())
+        for step in pipeline["steps"]:
+            if "norm_map" in step.get("config", {}):
+                step["config"]["norm_map"].update(STATE=mode, ACTION=mode)
+        (folder / name).write_text(json.dumps(pipeline))
+
+
+def _set(index, value):
+    def edit(values):
+        values[index] = value
+    return edit
+
+
+@pytest.mark.parametrize("kind, key, edit, message", [
+    ("smolvla", "action.std", _set(slice(None), 0.0), "action.std is 0 in every dimension"),
+    ("smolvla", "action.std", _set(3, -0.5), "action.std[3] is -0.5: a std cannot be negative"),
+    ("smolvla", "observation.state.std", _set(2, float("nan")), "observation.state.std[2] must be a finite number, got nan"),
+    ("smolvla", "action.mean", _set(0, float("inf")), "action.mean[0] must be a finite number, got inf"),
+    ("smolvla", "action.std", lambda v: v[:5], "action.std has 5 values, the feature 7"),
+    ("pi05", "action.q01", _set(1, 5.0), "action.q01[1] 5 exceeds q99[1]"),
+    ("pi05", "observation.state.q99", _set(0, float("nan")), "observation.state.q99[0] must be a finite number"),
+])
+def test_bad_normaliser_statistics_are_refused_at_load(tmp_path, kind, key, edit, message):
+    from libero_ivra.policies.lerobot import read_processors
+
+    folder = _copy(kind, tmp_path)
+    if kind == "pi05":
+        _use_mode(folder, "QUANTILES")  # LeRobot's π0.5 default (configuration_pi05.py)
+        read_processors(folder)  # the fixture's quantiles are fine
+    _edit_stats(folder, key, edit)
+    with pytest.raises(UserError, match=re.escape(message)):
+        read_processors(folder)
+
+
+def test_a_negative_std_is_one_line_and_exit_2_through_the_cli(tmp_path, capsys):
+    from libero_ivra.cli import main
+
+    folder, out = _copy("smolvla", tmp_path), tmp_path / "out"
+    _edit_stats(folder, "action.std", _set(0, -1.0))
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "--suite", "goal", "--model", "smolvla", "--checkpoint", str(folder), "--tasks", "0",
+              "--trials", "1", "--max-steps", "2", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.strip().splitlines() == [
+        f"error: {folder}/policy_preprocessor.json: action.std[0] is -1: a std cannot be negative"]
+    assert not out.exists()
+
+
+def test_a_std_of_zero_in_some_dimensions_is_said_once_naming_them(tmp_path, caplog):
+    from libero_ivra.policies.lerobot import read_processors
+
+    folder = _copy("smolvla", tmp_path)
+    _edit_stats(folder, "action.std", _set([1, 4], 0.0))
+    with caplog.at_level("WARNING"):
+        processors = read_processors(folder)
+    notes = [r.getMessage() for r in caplog.records]
+    assert notes == [f"LeRobot checkpoint {folder}: action.std is 0 in dimension(s) 1, 4: LeRobot divides by "
+                     "std + 1e-08, so those dimensions are constant"]
+    assert processors.unnormalizer.stats["action"]["std"][1].item() == 0.0  # kept as LeRobot keeps it

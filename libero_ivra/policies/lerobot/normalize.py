@@ -11,7 +11,10 @@ Per feature type (``VISUAL``, ``STATE``, ``ACTION``) a mode from the checkpoint'
 
 The statistics are cast to the input's dtype and device before the arithmetic, as LeRobot does
 (:318-321). Fidelity note: LeRobot leaves a feature unchanged when its statistics are absent
-(:308); here a feature whose mode needs statistics and lacks them is an error at load.
+(:308); here a feature whose mode needs statistics and lacks them is an error at load. LeRobot
+checks no statistic's values either; ``check_statistics`` refuses at load what would make every
+action wrong (a non-finite value, a wrong length, a negative std, ``min > max``, a std of 0 in
+every dimension) and names the dimensions a std of 0 makes constant (``/ (0 + eps)``).
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ MODES = ("IDENTITY", "MEAN_STD", "MIN_MAX", "QUANTILES", "QUANTILE10")
 NEEDED = {"IDENTITY": (), "MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99"),
           "QUANTILE10": ("q10", "q90")}
 DEFAULT_EPS = 1e-8
+#: The pairs that must be ordered, per mode.
+BOUNDS = {"MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99"), "QUANTILE10": ("q10", "q90")}
 
 
 @dataclass(frozen=True)
@@ -72,7 +77,7 @@ class Normalizer:
             return x
         if mode == "MEAN_STD":
             return (x - self._stat(key, "mean", x)) / (self._stat(key, "std", x) + self.eps)
-        low, high = {"MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99"), "QUANTILE10": ("q10", "q90")}[mode]
+        low, high = BOUNDS[mode]
         return 2.0 * (x - self._stat(key, low, x)) / self._denominator(key, low, high, x) - 1.0
 
     def unnormalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
@@ -84,5 +89,43 @@ class Normalizer:
             return x * self._stat(key, "std", x) + self._stat(key, "mean", x)
         if mode == "MIN_MAX":
             return (x + 1) / 2 * self._denominator(key, "min", "max", x) + self._stat(key, "min", x)
-        low, high = ("q01", "q99") if mode == "QUANTILES" else ("q10", "q90")
+        low, high = BOUNDS[mode]
         return (x + 1.0) * self._denominator(key, low, high, x) / 2.0 + self._stat(key, low, x)
+
+
+def check_statistics(normalizer: Normalizer, widths: Mapping[str, int]) -> list[str]:
+    """Raise ``ValueError`` naming the first statistic that would make a normalised feature wrong;
+    return a note per feature whose std is 0 in some dimensions (they become constants).
+
+    ``widths[key]`` is the feature's length (its ``shape``); every statistic its mode reads must have it.
+    """
+    notes = []
+    for f in normalizer.features.values():
+        stats = {name: normalizer.stats[f.key][name].reshape(-1) for name in NEEDED[f.mode]}
+        for name, values in stats.items():
+            width = widths.get(f.key)
+            if width is not None and values.numel() != width:
+                raise ValueError(f"{f.key}.{name} has {values.numel()} values, the feature {width}")
+            bad = (~torch.isfinite(values)).nonzero()
+            if len(bad):
+                i = int(bad[0])
+                raise ValueError(f"{f.key}.{name}[{i}] must be a finite number, got {values[i].item()}")
+        if f.mode == "MEAN_STD":
+            std = stats["std"]
+            if (std < 0).any():
+                i = int((std < 0).nonzero()[0])
+                raise ValueError(f"{f.key}.std[{i}] is {std[i].item():g}: a std cannot be negative")
+            zero = (std == 0).nonzero().reshape(-1).tolist()
+            if len(zero) == std.numel():
+                raise ValueError(f"{f.key}.std is 0 in every dimension: every {f.key} would be its mean")
+            if zero:
+                notes.append(f"{f.key}.std is 0 in dimension(s) {', '.join(map(str, zero))}: LeRobot divides by "
+                             f"std + {normalizer.eps:g}, so those dimensions are constant")
+        elif f.mode in BOUNDS:
+            low, high = BOUNDS[f.mode]
+            wrong = (stats[low] > stats[high]).nonzero().reshape(-1).tolist()
+            if wrong:
+                i = wrong[0]
+                raise ValueError(f"{f.key}.{low}[{i}] {stats[low][i].item():g} exceeds {high}[{i}] "
+                                 f"{stats[high][i].item():g}")
+    return notes

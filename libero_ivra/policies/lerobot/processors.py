@@ -12,6 +12,7 @@ policy can check the ones it implements.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,9 @@ from safetensors.torch import load_file
 
 from libero_ivra.errors import UserError
 from libero_ivra.policies.lerobot.checkpoint import read_json
-from libero_ivra.policies.lerobot.normalize import DEFAULT_EPS, Feature, Normalizer
+from libero_ivra.policies.lerobot.normalize import DEFAULT_EPS, Feature, Normalizer, check_statistics
+
+log = logging.getLogger(__name__)
 
 PREPROCESSOR = "policy_preprocessor.json"
 POSTPROCESSOR = "policy_postprocessor.json"
@@ -66,7 +69,8 @@ def _step(steps: list[dict[str, Any]], registry_name: str, path: Path) -> dict[s
     return found[0]
 
 
-def _normalizer(folder: Path, step: dict[str, Any], path: Path) -> Normalizer:
+def _normalizer(folder: Path, step: dict[str, Any], path: Path) -> tuple[Normalizer, list[str]]:
+    """A pipeline's (un)normaliser, its statistics checked, and the notes on constant dimensions."""
     config = step.get("config", {})
     norm_map = config.get("norm_map", {})
     features = {key: Feature(key, f["type"], norm_map.get(f["type"], "IDENTITY"))
@@ -82,10 +86,18 @@ def _normalizer(folder: Path, step: dict[str, Any], path: Path) -> Normalizer:
         for name, tensor in flat.items():
             key, _, stat = name.rpartition(".")
             stats.setdefault(key, {})[stat] = tensor.to(torch.float32)  # normalize_processor.py:209
+    widths = {key: _width(f.get("shape")) for key, f in config.get("features", {}).items()}
     try:
-        return Normalizer(features, stats, float(config.get("eps", DEFAULT_EPS)))
+        normalizer = Normalizer(features, stats, float(config.get("eps", DEFAULT_EPS)))
+        notes = check_statistics(normalizer, {k: w for k, w in widths.items() if w is not None})
     except ValueError as e:
         raise UserError(f"{path}: {e}") from None
+    return normalizer, notes
+
+
+def _width(shape: Any) -> int | None:
+    """The length of a 1-D feature (``[7]``); None for images and anything else."""
+    return shape[0] if isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) else None
 
 
 def read_processors(folder: Path) -> Processors:
@@ -100,9 +112,9 @@ def read_processors(folder: Path) -> Processors:
             name=c.get("tokenizer_name"), max_length=int(c.get("max_length", 512)),
             padding=str(c.get("padding", "max_length")), padding_side=str(c.get("padding_side", "right")),
             truncation=bool(c.get("truncation", True)), task_key=str(c.get("task_key", "task")))
-    return Processors(
-        steps=tuple(names), post_steps=tuple(s["registry_name"] for s in post),
-        normalizer=_normalizer(folder, _step(pre, "normalizer_processor", pre_path), pre_path),
-        unnormalizer=_normalizer(folder, _step(post, "unnormalizer_processor", post_path), post_path),
-        tokenizer=tokenizer,
-    )
+    normalizer, notes = _normalizer(folder, _step(pre, "normalizer_processor", pre_path), pre_path)
+    unnormalizer, post_notes = _normalizer(folder, _step(post, "unnormalizer_processor", post_path), post_path)
+    for note in dict.fromkeys(notes + post_notes):  # the action statistics are in both pipelines: said once
+        log.warning("LeRobot checkpoint %s: %s", folder, note)
+    return Processors(steps=tuple(names), post_steps=tuple(s["registry_name"] for s in post),
+                      normalizer=normalizer, unnormalizer=unnormalizer, tokenizer=tokenizer)
