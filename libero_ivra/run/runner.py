@@ -155,7 +155,18 @@ def execute(
     """
     options = options or ExecutionOptions()
     step_deadline_s()  # a bad $LIBERO_IVRA_WORKER_TIMEOUT_S is refused before anything starts
+    created = not out.exists()
     check_out_dir(out)
+    try:
+        return _execute_in(spec, out, options, fresh, wait, on_wait, on_start, on_episode)
+    finally:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # a run that stopped before its first episode leaves no folder either
+
+
+def _execute_in(spec: RunSpec, out: Path, options: ExecutionOptions, fresh: bool, wait: bool,
+                on_wait: Callable[[str], None] | None, on_start: Callable[[str, RunPlan], None] | None,
+                on_episode: Callable[[EpisodeRecord], None] | None) -> tuple[str, RunPlan]:
     with writer_lock(out / STORE_NAME, wait=wait, on_wait=on_wait):
         served = served_identity(spec) if spec.server else None
         content = served.get("checkpoint") if served else checkpoint_content(spec)
