@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from libero_ivra import hub
 from libero_ivra.errors import UserError
-from libero_ivra.kinds import CHECKPOINT_FILES, PLUMBING_KINDS, REMOTE_KIND, check_kind, is_import_path
+from libero_ivra.kinds import PLUMBING_KINDS, REMOTE_KIND, check_kind, checkpoint_files, is_import_path
 from libero_ivra.presets import PolicyPreset, Suite
 
 
@@ -22,14 +22,14 @@ def locate_checkpoint(preset: PolicyPreset, suite: Suite, checkpoint: str | None
         return None
     source = checkpoint or preset.checkpoint_for(suite)
     if is_import_path(preset.kind):  # a policy of one's own loads a checkpoint only when one is named
-        return hub.resolve(source, ("*",)) if source else None
+        return hub.resolve(source, checkpoint_files(preset.kind)) if source else None
     check_kind(preset.kind, f"model preset {preset.name!r}")
     ways_out = (f"pass --checkpoint DIR, or try it without weights: libero-ivra make-tiny {preset.kind} "
                 f"tiny/{preset.kind}, then --checkpoint tiny/{preset.kind}")
     if not source:
         raise UserError(f"there is no released {preset.name} checkpoint for {suite.checkpoint_suite}; {ways_out}")
     try:
-        return hub.resolve(source, CHECKPOINT_FILES[preset.kind])
+        return hub.resolve(source, checkpoint_files(preset.kind))
     except UserError as e:
         if checkpoint:  # the user named it: the hub's line says what is wrong with it
             raise

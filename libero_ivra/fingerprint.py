@@ -183,6 +183,16 @@ def _hub_files(folder: Path, patterns: Sequence[str]) -> dict[str, str]:
     return files
 
 
+def with_sources(content: dict[str, Any], sources: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """A checkpoint's fingerprint with those of the other folders its model loads (``sources``, by
+    role: a base VLM, a tokenizer repo) under ``loads``; its ``digest`` then covers them all."""
+    if not sources:
+        return content
+    parts = {"checkpoint": content["digest"], **{role: s["digest"] for role, s in sources.items()}}
+    digest = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
+    return {**content, "loads": sources, "digest": digest}
+
+
 def checkpoint_fingerprint(folder: Path, local: bool, patterns: Sequence[str]) -> dict[str, Any]:
     """What identifies a checkpoint's content: ``{"source", "revision", "files", "digest"}``.
 

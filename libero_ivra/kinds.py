@@ -31,8 +31,15 @@ MODEL_KINDS = tuple(CHECKPOINT_FILES)
 #: A policy answered by a foreign server (openpi's ``serve_policy.py``): the preset states the client
 #: side of its protocol, the server holds the model; nothing is loaded here and IVRA cannot apply.
 REMOTE_KIND = "remote"
+#: A policy class of one's own may read anything in the checkpoint it is given.
+OWN_POLICY_FILES = ("*",)
 #: A preset may also name its own policy class by import path, ``module.path:ClassName`` (docs/policies.md).
 IMPORT_PATH_FORM = "module.path:ClassName"
+
+
+def checkpoint_files(kind: str) -> tuple[str, ...]:
+    """The files a checkpoint of ``kind`` (a model kind or an import path) is read from."""
+    return OWN_POLICY_FILES if is_import_path(kind) else CHECKPOINT_FILES[kind]
 
 
 def kind_names() -> tuple[str, ...]:

@@ -23,9 +23,12 @@ from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies.base import Policy
 
 __all__ = ["CHECKPOINT_FILES", "IMPORT_PATH_FORM", "MODEL_KINDS", "Policy", "build_policy", "check_kind", "is_import_path",
-           "kind_names", "locate_checkpoint", "policy_class", "takes_ivra"]
+           "kind_names", "loaded_sources", "locate_checkpoint", "policy_class", "takes_ivra"]
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
+    from libero_ivra.hub import Checkpoint
     from libero_ivra.spec import RunSpec
 
 
@@ -40,6 +43,15 @@ def policy_class(kind: str) -> type[Policy]:
     if not (isinstance(cls, type) and issubclass(cls, Policy)):
         raise UserError(f"policy kind {kind!r}: {module_name} has no Policy subclass {name!r}")
     return cls
+
+
+def loaded_sources(kind: str, folder: Path) -> dict[str, tuple[Checkpoint, tuple[str, ...]]]:
+    """The folders a model kind reads besides its checkpoint ``folder`` (a LeRobot kind's base VLM or
+    tokenizer), each with the files read from it: ``{role: (checkpoint, patterns)}``."""
+    if kind not in MODEL_KINDS:
+        return {}
+    sources = getattr(importlib.import_module(f"libero_ivra.policies.{kind}"), "loaded_sources", None)
+    return sources(folder) if sources else {}
 
 
 def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Policy:

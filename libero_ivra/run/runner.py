@@ -29,9 +29,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from libero_ivra.errors import Stopped, UserError
-from libero_ivra.fingerprint import checkpoint_fingerprint, environment_fingerprint, fingerprint_changes
+from libero_ivra.fingerprint import checkpoint_fingerprint, environment_fingerprint, fingerprint_changes, with_sources
+from libero_ivra.kinds import checkpoint_files
 from libero_ivra.options import ExecutionOptions
-from libero_ivra.policies import CHECKPOINT_FILES, build_policy, locate_checkpoint
+from libero_ivra.policies import build_policy, loaded_sources, locate_checkpoint
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, layout, step_deadline_s
 from libero_ivra.spec import EpisodeKey, RunSpec
@@ -70,11 +71,16 @@ def served_identity(spec: RunSpec) -> dict:
 
 
 def checkpoint_content(spec: RunSpec) -> dict | None:
-    """The content fingerprint of the checkpoint ``spec`` loads (None for the plumbing policies)."""
+    """The content fingerprint of everything the model of ``spec`` loads: its checkpoint and the other
+    folders it reads (a base VLM, a tokenizer repo); None for the plumbing policies."""
     located = locate_checkpoint(spec.preset, spec.suite, spec.checkpoint)
     if located is None:
         return None
-    return checkpoint_fingerprint(located.folder, located.local, CHECKPOINT_FILES[spec.preset.kind])
+    kind = spec.preset.kind
+    content = checkpoint_fingerprint(located.folder, located.local, checkpoint_files(kind))
+    sources = {role: checkpoint_fingerprint(source.folder, source.local, patterns)
+               for role, (source, patterns) in loaded_sources(kind, located.folder).items()}
+    return with_sources(content, sources)
 
 
 def run_fingerprint(spec: RunSpec, content: dict | None, served: dict | None = None) -> dict:

@@ -26,7 +26,7 @@ Stable API (model packages import these names from the submodules or from here):
 ``sampling``: ``time_grid(steps)``, ``euler_sample(velocity, noise, steps)`` (t from 1 to 0),
     ``sinusoidal_time_embedding(time, dim, min_period, max_period)`` (float64).
 ``noise``: ``chunk_seed(episode_seed, step)``, ``chunk_noise(episode_seed, step, shape)``.
-``vlm``: ``resolve_base_vlm(name, folder, patterns)``: the folder of the base VLM a checkpoint names.
+``vlm``: ``resolve_base_vlm(name, folder, patterns) -> hub.Checkpoint``: the base VLM a checkpoint names.
 ``policy``: ``LeRobotChunkingPolicy``: per-slot step counts and chunk noise for a LeRobot VLA.
 
 LeRobot's LIBERO protocol is the preset side: ``presets/policies/smolvla.toml`` (``reference_loop =

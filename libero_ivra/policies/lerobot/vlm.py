@@ -22,17 +22,18 @@ BASE_VLM_FILES = ("config.json", "tokenizer.json", "tokenizer_config.json", "spe
                   "preprocessor_config.json", "processor_config.json", "generation_config.json")
 
 
-def resolve_base_vlm(name: str, checkpoint: Path, patterns: Sequence[str] = BASE_VLM_FILES) -> Path:
-    """The folder of the base VLM ``name`` (config and tokenizer files), or one ``UserError`` line."""
+def resolve_base_vlm(name: str, checkpoint: Path, patterns: Sequence[str] = BASE_VLM_FILES) -> hub.Checkpoint:
+    """The folder of the base VLM ``name`` (config and tokenizer files), local or a hub snapshot, or one
+    ``UserError`` line."""
     if not isinstance(name, str) or not name.strip():
         raise UserError(f"LeRobot checkpoint {checkpoint} names no base VLM (vlm_model_name)")
     path = Path(name).expanduser()
     for candidate in ([checkpoint / path] if not path.is_absolute() else []) + [path]:
         if candidate.is_dir():
-            folder = candidate.resolve()
+            found = hub.Checkpoint(candidate.resolve(), True)
             break
     else:
-        folder = hub.resolve(name, patterns, "base VLM").folder
-    if not (folder / "config.json").is_file():
-        raise UserError(f"base VLM {name!r} ({folder}) has no config.json")
-    return folder
+        found = hub.resolve(name, patterns, "base VLM")
+    if not (found.folder / "config.json").is_file():
+        raise UserError(f"base VLM {name!r} ({found.folder}) has no config.json")
+    return found

@@ -58,6 +58,15 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
                       numerics=preset.numerics, ivra=ivra)
 
 
+def loaded_sources(folder) -> dict[str, tuple[Checkpoint, tuple[str, ...]]]:
+    """The folders π0.5 reads besides its checkpoint, with the files read from each: the PaliGemma
+    tokenizer's repo, unless its ``tokenizer.json`` lies beside the weights (one of the checkpoint's files)."""
+    from libero_ivra.policies.pi05.tokenizer import TOKENIZER_FILE, tokenizer_source
+
+    source = tokenizer_source(folder)
+    return {} if source is None else {"tokenizer": (source, (TOKENIZER_FILE,))}
+
+
 def make_tiny_checkpoint(directory, seed: int = 0):
     from libero_ivra.policies.pi05.tiny import make_tiny_checkpoint as make
 

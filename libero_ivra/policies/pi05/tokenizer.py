@@ -46,14 +46,19 @@ class PromptTokenizer:
         return ids, mask
 
 
-def tokenizer_path(folder: Path) -> Path:
-    local = Path(folder) / TOKENIZER_FILE
-    if local.is_file():
-        return local
+def tokenizer_source(folder: Path) -> hub.Checkpoint | None:
+    """The PaliGemma repo's snapshot the tokenizer comes from; None when it lies beside the weights."""
+    if (Path(folder) / TOKENIZER_FILE).is_file():
+        return None
     try:
-        path = hub.resolve(TOKENIZER_REPO, [TOKENIZER_FILE], "PaliGemma tokenizer").folder / TOKENIZER_FILE
+        return hub.resolve(TOKENIZER_REPO, [TOKENIZER_FILE], "PaliGemma tokenizer")
     except UserError as error:
         raise UserError(f"π0.5 needs the gated PaliGemma tokenizer ({TOKENIZER_REPO}): {HOW_TO_GET} ({error})") from None
+
+
+def tokenizer_path(folder: Path) -> Path:
+    source = tokenizer_source(folder)
+    path = Path(folder) / TOKENIZER_FILE if source is None else source.folder / TOKENIZER_FILE
     if not path.is_file():
         raise UserError(f"π0.5 needs {TOKENIZER_REPO}/{TOKENIZER_FILE}, which the cache lacks: {HOW_TO_GET}")
     return path

@@ -16,9 +16,10 @@ from pathlib import Path
 import torch
 
 from libero_ivra.errors import UserError
+from libero_ivra.hub import Checkpoint
 from libero_ivra.policies.device import resolve_device
 from libero_ivra.policies.lerobot import Processors, assign_strict, read_config, read_processors, read_weights
-from libero_ivra.policies.lerobot.vlm import resolve_base_vlm
+from libero_ivra.policies.lerobot.vlm import BASE_VLM_FILES, resolve_base_vlm
 from libero_ivra.policies.meta_init import parameters_on_meta
 from libero_ivra.policies.smolvla.config import POLICY_TYPE, SmolVLAConfig, base_config
 from libero_ivra.policies.smolvla.modeling import SmolVLA
@@ -66,16 +67,35 @@ def load_tokenizer(folder: Path):
         raise UserError(f"the SmolVLA tokenizer in {folder} cannot be read: {str(e).splitlines()[0]}") from None
 
 
+def read_settings(folder: Path) -> tuple[SmolVLAConfig, Processors]:
+    """The config and processors of a SmolVLA checkpoint folder (no weights read)."""
+    cfg = SmolVLAConfig.from_dict(read_config(folder, POLICY_TYPE), str(folder / "config.json"))
+    return cfg, read_processors(folder)
+
+
+def base_sources(folder: Path, cfg: SmolVLAConfig, processors: Processors) -> dict[str, Checkpoint]:
+    """The folders SmolVLA reads besides its checkpoint: the base VLM (its config, and its tokenizer
+    unless the tokenizer step names another, which is then ``tokenizer``)."""
+    base = resolve_base_vlm(cfg.vlm_model_name, folder)
+    tok_name = processors.tokenizer.name if processors.tokenizer and processors.tokenizer.name else cfg.vlm_model_name
+    if tok_name == cfg.vlm_model_name:
+        return {"base VLM": base}
+    return {"base VLM": base, "tokenizer": resolve_base_vlm(tok_name, folder)}
+
+
+def loaded_sources(folder: Path) -> dict[str, tuple[Checkpoint, tuple[str, ...]]]:
+    """``base_sources`` of a checkpoint folder with the files read from each, for the run's fingerprint."""
+    return {role: (source, BASE_VLM_FILES) for role, source in base_sources(folder, *read_settings(folder)).items()}
+
+
 def load_smolvla(folder: Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Loaded:
     """SmolVLA from a checkpoint folder, on ``device`` in ``dtype`` (default: ``model_dtype``)."""
     folder = Path(folder)
-    config_file = folder / "config.json"
-    cfg = SmolVLAConfig.from_dict(read_config(folder, POLICY_TYPE), str(config_file))
-    processors = read_processors(folder)  # before the weights: a missing file is found in milliseconds
-    base = resolve_base_vlm(cfg.vlm_model_name, folder)
+    cfg, processors = read_settings(folder)  # before the weights: a missing file is found in milliseconds
+    sources = base_sources(folder, cfg, processors)
+    base = sources["base VLM"].folder
     vlm_config = base_config(base, cfg)
-    tok_name = processors.tokenizer.name if processors.tokenizer and processors.tokenizer.name else cfg.vlm_model_name
-    tokenizer = load_tokenizer(base if tok_name == cfg.vlm_model_name else resolve_base_vlm(tok_name, folder))
+    tokenizer = load_tokenizer(sources.get("tokenizer", sources["base VLM"]).folder)
     device = resolve_device(device)
     with torch.device(device):
         model = build_on_meta(cfg, vlm_config)
