@@ -1,5 +1,7 @@
 """Errors a user can fix: the CLI prints them as one line and exits with status 2."""
 
+import traceback
+
 #: Longest value a message repeats in full; longer ones are cut (a 5,000-character name says nothing more).
 SHOWN_CHARS = 80
 
@@ -7,6 +9,13 @@ SHOWN_CHARS = 80
 def shorten(value: str, limit: int = SHOWN_CHARS) -> str:
     """``value`` as a message shows it: cut to ``limit`` characters, marking the cut."""
     return value if len(value) <= limit else f"{value[:limit - 3]}..."
+
+
+def describe(exc: BaseException) -> str:
+    """One line naming the exception and where it was raised."""
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
 
 
 class UserError(Exception):

@@ -15,7 +15,7 @@ import importlib
 from typing import TYPE_CHECKING
 
 from libero_ivra.checkpoints import locate_checkpoint
-from libero_ivra.errors import UserError
+from libero_ivra.errors import UserError, describe
 from libero_ivra.kinds import (CHECKPOINT_FILES, IMPORT_PATH_FORM, MODEL_KINDS, PLUMBING_KINDS, REMOTE_KIND, check_kind,
                                is_import_path,
                                kind_names, takes_ivra)
@@ -37,8 +37,12 @@ def policy_class(kind: str) -> type[Policy]:
     module_name, _, name = kind.partition(":")
     try:
         module = importlib.import_module(module_name)
-    except ImportError as e:
+    except ModuleNotFoundError as e:
         raise UserError(f"policy kind {kind!r}: cannot import {module_name!r} ({e}); is it on PYTHONPATH?") from None
+    except SyntaxError as e:
+        raise UserError(f"policy kind {kind!r}: {e.filename}:{e.lineno}: SyntaxError: {e.msg}") from None
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - one's own module: one line, not its traceback
+        raise UserError(f"policy kind {kind!r}: importing {module_name!r} raised {describe(e)}") from None
     cls = getattr(module, name, None)
     if not (isinstance(cls, type) and issubclass(cls, Policy)):
         raise UserError(f"policy kind {kind!r}: {module_name} has no Policy subclass {name!r}")
@@ -79,6 +83,11 @@ def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Poli
         if spec.ivra.enabled and not getattr(cls, "applies_ivra", False):
             raise UserError(f"policy {preset.kind} does not apply IVRA (its class sets no applies_ivra = True): "
                             "run it without --ivra")
-        return cls(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra, device=device)
+        try:
+            return cls(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra, device=device)
+        except UserError:
+            raise
+        except (Exception, SystemExit) as e:  # noqa: BLE001 - one's own class: one line, not its traceback
+            raise UserError(f"policy {preset.kind}: building it raised {describe(e)}") from None
     module = importlib.import_module(f"libero_ivra.policies.{preset.kind}")
     return module.build_policy(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra, device=device)

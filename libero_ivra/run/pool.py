@@ -16,12 +16,11 @@ failure would hit every episode, so it stops the run instead of being stored. An
 
 from __future__ import annotations
 
-import traceback
 from dataclasses import dataclass
 
 import numpy as np
 
-from libero_ivra.errors import UserError
+from libero_ivra.errors import UserError, describe
 from libero_ivra.presets import Protocol
 from libero_ivra.sim.libero_env import Frames, LiberoTaskEnv, frame_digest
 from libero_ivra.spec import EpisodeKey
@@ -47,13 +46,6 @@ class StepResult:
 
 class SetupFailure(UserError):
     """A slot could not be set up (see ``StartResult.setup``): the run stops with this one line."""
-
-
-def describe(exc: BaseException) -> str:
-    """One line naming the exception and where it was raised."""
-    tb = traceback.extract_tb(exc.__traceback__)
-    where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
-    return f"{type(exc).__name__}: {exc}{where}"
 
 
 class EnvSlot:

@@ -21,6 +21,7 @@ its episodes is stored without an error.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sqlite3
 import uuid
@@ -33,6 +34,7 @@ from libero_ivra.fingerprint import checkpoint_fingerprint, environment_fingerpr
 from libero_ivra.kinds import checkpoint_files
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy, loaded_sources, locate_checkpoint
+from libero_ivra.run.policy_deadline import policy_deadline_s
 from libero_ivra.run.scheduler import evaluate
 from libero_ivra.run.workers import ProcessPool, layout, step_deadline_s
 from libero_ivra.spec import EpisodeKey, RunSpec
@@ -161,13 +163,14 @@ def execute(
     """
     options = options or ExecutionOptions()
     step_deadline_s()  # a bad $LIBERO_IVRA_WORKER_TIMEOUT_S is refused before anything starts
+    policy_deadline_s()  # and so is a bad $LIBERO_IVRA_POLICY_TIMEOUT_S
     created = not out.exists()
     check_out_dir(out)
     try:
         return _execute_in(spec, out, options, fresh, wait, on_wait, on_start, on_episode)
     finally:
-        if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()  # a run that stopped before its first episode leaves no folder either
+        if created and out.is_dir() and not (out / STORE_NAME).exists():
+            shutil.rmtree(out, ignore_errors=True)  # made by this call, no episode stored: nothing is left behind
 
 
 def _execute_in(spec: RunSpec, out: Path, options: ExecutionOptions, fresh: bool, wait: bool,

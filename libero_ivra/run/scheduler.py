@@ -10,8 +10,11 @@ Frames are rendered only where someone reads them: the policy (``observes_next``
 recorder (a filmed episode keeps every frame) and the first-frame hash (rendered at every
 start). A step after which an episode ends for want of steps is never read by the policy.
 
-An action that is not finite (NaN or infinite: a broken checkpoint) never reaches the simulator:
-its episode is stored as an error naming the step and the first bad value.
+An action that is not finite (NaN or infinite: a broken checkpoint), or not a number at all
+(strings, objects, booleans, complex numbers), never reaches the simulator: its episode is stored as
+an error naming the step and the first bad value, or the dtype. ``SystemExit`` raised inside ``act``
+is such an error too, never a clean exit. A ``reset`` that raises stops the run with one line (every
+episode would meet it), and so does a policy call past its deadline (``run.policy_deadline``).
 
 An episode whose simulator process died is put back at the head of the queue and run again
 from its start (same seed, same initial state, so the retry reproduces what the lost attempt
@@ -31,7 +34,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from libero_ivra.policies.base import Policy
-from libero_ivra.run.pool import SetupFailure, describe
+from libero_ivra.errors import UserError, describe
+from libero_ivra.run.policy_deadline import PolicyTimeout, deadline, policy_deadline_s
+from libero_ivra.run.pool import SetupFailure
 from libero_ivra.sim.libero_env import Frames
 from libero_ivra.spec import EpisodeKey
 from libero_ivra.store import EpisodeRecord
@@ -94,6 +99,25 @@ class _Episode:
         )
 
 
+#: numpy dtype kinds an action may have: floats, signed and unsigned integers.
+NUMERIC_KINDS = "fiu"
+
+
+def batch_text(keys: Iterable[EpisodeKey]) -> str:
+    return ", ".join(f"{k.suite} task {k.task_id} trial {k.trial}" for k in keys)
+
+
+def as_actions(returned: object, n: int) -> np.ndarray:
+    """What ``act`` returned as ``[n, 7]`` float64; anything that is not numbers of that shape is a ValueError."""
+    raw = np.asarray(returned)
+    if raw.dtype.kind not in NUMERIC_KINDS:
+        raise ValueError(f"policy returned actions of dtype {raw.dtype} ({raw.dtype.kind!r}), expected real numbers")
+    actions = raw.astype(np.float64)
+    if actions.shape != (n, 7):
+        raise ValueError(f"policy returned actions of shape {actions.shape}, expected {(n, 7)}")
+    return actions
+
+
 def nonfinite_text(action: np.ndarray, step: int) -> str:
     """What a non-finite action is stored as: its step and its first bad value, e.g.
     ``non-finite action at step 0: dimension 0 is nan ([nan, 0, 0, 0, 0, 0, -1])``."""
@@ -122,6 +146,7 @@ def evaluate(
     the loop ends when the feed says no key will come again and every episode has ended.
     """
     stats = LoopStats()
+    seconds = policy_deadline_s()
     loop_started = time.monotonic()
     feed = keys if isinstance(keys, KeyFeed) else _ListFeed(keys)
     fed = True  # the feed may still give keys
@@ -164,7 +189,13 @@ def evaluate(
             episodes = {s: _Episode(k, k.seed(base_seed), started, filmed=recorder is not None and recorder.wants(k))
                         for s, k in assignments.items()}
             for slot, ep in episodes.items():
-                policy.reset(slot, ep.seed)
+                try:
+                    with deadline(seconds, f"reset for {batch_text([ep.key])}"):
+                        policy.reset(slot, ep.seed)
+                except PolicyTimeout:
+                    raise
+                except (Exception, SystemExit) as e:  # noqa: BLE001 - one's own policy: one line
+                    raise UserError(f"the policy's reset for {batch_text([ep.key])} raised {describe(e)}") from None
             results = pool.start(assignments, {s for s, ep in episodes.items() if ep.filmed or policy.observes_next(s)})
             stats.sim_s += time.monotonic() - started
             for slot, res in results.items():
@@ -188,14 +219,14 @@ def evaluate(
 
         slots = sorted(active)
         t0 = time.monotonic()
+        step = min(len(active[s].actions) for s in slots)
         try:
-            actions = np.asarray(
-                policy.act(slots, [active[s].frames for s in slots], [active[s].instruction for s in slots]),
-                dtype=np.float64,
-            )
-            if actions.shape != (len(slots), 7):
-                raise ValueError(f"policy returned actions of shape {actions.shape}, expected {(len(slots), 7)}")
-        except Exception as e:  # noqa: BLE001 - stored with every episode of the batch
+            with deadline(seconds, f"act at step {step} for the batch {batch_text(active[s].key for s in slots)}"):
+                returned = policy.act(slots, [active[s].frames for s in slots], [active[s].instruction for s in slots])
+            actions = as_actions(returned, len(slots))
+        except PolicyTimeout:
+            raise
+        except (Exception, SystemExit) as e:  # noqa: BLE001 - stored with every episode of the batch
             message = f"policy: {describe(e)}"
             for slot in slots:
                 finish(slot, False, message)
