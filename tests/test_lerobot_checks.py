@@ -178,3 +178,42 @@ def test_a_std_of_zero_in_some_dimensions_is_said_once_naming_them(tmp_path, cap
     assert notes == [f"LeRobot checkpoint {folder}: action.std is 0 in dimension(s) 1, 4: LeRobot divides by "
                      "std + 1e-08, so those dimensions are constant"]
     assert processors.unnormalizer.stats["action"]["std"][1].item() == 0.0  # kept as LeRobot keeps it
+
+
+# -- issue 35 point 9: fidelity found by an unseen LeRobot fixture ---------------------------------
+
+def test_smolvla_accepts_the_empty_camera_keys_lerobot_writes(tmp_path, torch_one_thread):
+    """LeRobot names ``observation.images.empty_camera_i`` in input_features when ``empty_cameras > 0``;
+    they are filled with -1 images and mask 0, after the cameras (modeling_smolvla.py:403-443)."""
+    import torch
+
+    folder = _copy("smolvla", tmp_path)
+    config = json.loads((folder / "config.json").read_text())
+    config["input_features"]["observation.images.empty_camera_0"] = {"type": "VISUAL", "shape": [3, 256, 256]}
+    _edit_config(folder, empty_cameras=1, input_features=config["input_features"])
+    policy = _build("smolvla", folder)
+    assert policy.views == ("agentview", "robot0_eye_in_hand") and policy.model.config.empty_cameras == 1
+    images, masks = policy.model.prepare_images([torch.rand(1, 3, 256, 256), torch.rand(1, 3, 256, 256)])
+    assert len(images) == 3 and (images[2] == -1).all() and [bool(m) for m in masks] == [True, True, False]
+
+
+def test_pi05_centres_a_non_square_frame_and_smolvla_pads_top_left():
+    """240x320 to 224x224: π0.5 resizes to 168x224 with 28 pad rows above and 28 below (-1 before 2x - 1:
+    -3); SmolVLA's padding of the same frame is all on top."""
+    import numpy as np
+    import torch
+
+    from libero_ivra.policies.lerobot import read_processors
+    from libero_ivra.policies.lerobot.images import resize_with_pad
+    from libero_ivra.policies.pi05.processing import Pi05Processor
+
+    config = _read_config("pi05", FIXTURES / "pi05_tiny")
+    processor = Pi05Processor(config, read_processors(FIXTURES / "pi05_tiny"), tokenizer=None)
+    white = np.full((1, 240, 320, 3), 255, dtype=np.uint8)
+    images, _ = processor.images({key: white for key in config.image_keys})
+    rows = images[0, 0, 0, :, 112]
+    assert (rows[:28] == -3).all() and (rows[28:196] == 1).all() and (rows[196:] == -3).all()
+    smolvla = resize_with_pad(torch.ones(1, 1, 240, 320), 224, 224, pad_value=0)[0, 0, :, 112]
+    assert (smolvla[:56] == 0).all() and (smolvla[56:] == 1).all()
+    odd = resize_with_pad(torch.ones(1, 1, 10, 21), 21, 21, pad_value=0, placement="centre")[0, 0, :, 10]
+    assert odd.tolist() == [0] * 5 + [1] * 10 + [0] * 6  # the odd row goes below (openpi's divmod)

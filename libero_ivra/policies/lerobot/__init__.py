@@ -21,7 +21,7 @@ Stable API (model packages import these names from the submodules or from here):
 ``observation``: ``image_tensor(frames)`` (uint8 HWC -> float32 CHW / 255), ``flip_180`` (the env step's turn),
     ``quat_to_axis_angle``, ``libero_state(eef_pos, eef_quat, gripper_qpos)`` (the 8-D float32
     LIBERO state), ``STATE_KEYS``.
-``images``: ``resize_with_pad(img, width, height, pad_value)``.
+``images``: ``resize_with_pad(img, width, height, pad_value, placement)`` (top-left or centred padding).
 ``masks``: ``make_att_2d_masks(pad_masks, att_markers)``, ``position_ids(pad_masks)``.
 ``sampling``: ``time_grid(steps)``, ``euler_sample(velocity, noise, steps)`` (t from 1 to 0),
     ``sinusoidal_time_embedding(time, dim, min_period, max_period)`` (float64).

@@ -4,7 +4,7 @@ Frames arrive already turned 180° (the LeRobot protocol's ``rotate_180``; ``obs
 is that step). Per step (``lerobot_eval.py:162-189``, ``processor_pi05.py:133-158``,
 ``modeling_pi05.py:1143-1193``):
 
-- images: uint8 -> float32 / 255; ``resize_with_pad(224, 224, pad -1)`` only when the size is not
+- images: uint8 -> float32 / 255; ``resize_with_pad(224, 224, pad -1)``, centred, only when the size is not
   224 (pads become -3 after the scaling), then ``2x - 1``. Slots in ``config.json`` order, present
   cameras first, then ``empty_cameras`` slots of -1 with mask False;
 - state: the 8-D LIBERO state (float32), normalised in float32 with the checkpoint's mode
@@ -53,7 +53,8 @@ class Pi05Processor:
         for key in self.config.image_keys:
             img = image_tensor(frames[key])
             if tuple(img.shape[-2:]) != tuple(size):
-                img = resize_with_pad(img, size[1], size[0], pad_value=-1.0)
+                # π0.5 centres the image (modeling_pi05.py resize_with_pad_torch); SmolVLA pads top-left
+                img = resize_with_pad(img, size[1], size[0], pad_value=-1.0, placement="centre")
             slots.append(img * 2.0 - 1.0)
         b = slots[0].shape[0]
         masks = [True] * len(slots)
