@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -27,7 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     command = typer.main.get_command(app)
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        _refuse_empty_out(sys.argv[1:] if argv is None else argv)
+        _refuse_unusable_arguments(sys.argv[1:] if argv is None else argv)
         with WARNED_FLOW_SOURCES.scope():  # a fallback warning once per command, not once per run
             command.main(args=argv, prog_name="libero-ivra", standalone_mode=False)
     except Stopped as e:
@@ -60,9 +61,16 @@ def main(argv: list[str] | None = None) -> None:
             signal.signal(s, handler)
 
 
-def _refuse_empty_out(argv: list[str]) -> None:
-    """``--out ""`` reaches a command as ``Path(".")``, the current folder: refuse it before parsing."""
+def _refuse_unusable_arguments(argv: list[str]) -> None:
+    """``--out ""`` reaches a command as ``Path(".")``, the current folder: refuse it before parsing.
+    An argument with bytes that are not UTF-8 (Python keeps them as lone surrogates) is refused too:
+    the store, the reports and the terminal all write names as UTF-8."""
     for i, arg in enumerate(argv):
+        try:
+            arg.encode("utf-8")
+        except UnicodeEncodeError:
+            raise UserError(f"argument {i + 1} ({str(os.fsencode(arg))[2:-1]}) is not valid UTF-8; "
+                            "name files and folders in UTF-8") from None
         if arg == "--":
             return
         if (arg == "--out" and i + 1 < len(argv) and not argv[i + 1].strip()) or arg.strip() == "--out=":

@@ -3,6 +3,7 @@ checking a table's keys, types, ranges and names (one-line errors naming the fil
 
 from __future__ import annotations
 
+import datetime
 import re
 import tomllib
 from collections.abc import Callable
@@ -33,14 +34,32 @@ def package_files(kind: str) -> dict[str, Any]:
 
 
 def read_toml(source: Any, what: str) -> dict[str, Any]:
+    """A TOML file as data; a date or time anywhere in it is refused (no setting takes one, and a
+    preset's values are hashed as JSON)."""
     try:
-        return tomllib.loads(source.read_text(encoding="utf-8"))
+        data = tomllib.loads(source.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"{what} {source} is not valid TOML: {e}") from None
     except UnicodeDecodeError:
         raise UserError(f"{what} {source} is not a UTF-8 text file") from None
     except OSError as e:
         raise UserError(f"cannot read {what} {source}: {e.strerror}") from None
+    dated = _first_date(data, "")
+    if dated:
+        raise UserError(f"{what} {source}: {dated[0]} is a TOML date or time ({dated[1]}); no setting takes one")
+    return data
+
+
+def _first_date(value: Any, key: str) -> tuple[str, str] | None:
+    """The dotted key and text of the first date, time or datetime in ``value``, or None."""
+    if isinstance(value, datetime.date | datetime.time):
+        return key, value.isoformat()
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for k, v in items:
+        found = _first_date(v, f"{key}.{k}" if key else str(k))
+        if found:
+            return found
+    return None
 
 
 def resolve(name_or_path: str, kind: str, what: str, order: Callable[[str], Any]) -> tuple[str, dict[str, Any]]:
