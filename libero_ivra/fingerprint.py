@@ -104,7 +104,9 @@ def fingerprint_changes(before: dict[str, Any], after: dict[str, Any]) -> list[F
 # run started (``checkpoint_fingerprint``), so a folder whose weights changed since is not resumed
 # as if it were the same model. A hub snapshot is named by its revision and the hashes the hub
 # gives its files (the blob names its cache links to); a local folder by each file's size and
-# BLAKE2b content hash, cached by size, mtime and inode so that only changed files are read again.
+# BLAKE2b content hash, cached by size, mtime, inode and ctime so that only changed files are read
+# again. The ctime is what make and rsync leave out: an edit in place that keeps the size and sets
+# the mtime back (``touch -r``, ``os.utime``) still moves it, and no user call can set it back.
 
 _HASH_CACHE_NAME = "checkpoint-hashes.json"
 _CHUNK = 1 << 22
@@ -161,7 +163,7 @@ def _folder_files(folder: Path, patterns: Sequence[str]) -> dict[str, list[Any]]
     for p in _wanted(folder, patterns):
         real = p.resolve()
         st = real.stat()
-        key, stamp = str(real), [st.st_size, st.st_mtime_ns, st.st_ino]
+        key, stamp = str(real), [st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
         entry = cache.get(key)
         if not (isinstance(entry, list) and len(entry) == 2 and entry[0] == stamp):
             if st.st_size > 1 << 30:

@@ -98,3 +98,21 @@ def test_the_pi05_tokenizer_from_its_repository_is_in_the_fingerprint(tmp_path, 
     first = _digest("pi05", folder)
     _hub_repo(cache, TOKENIZER_REPO, "d" * 40, {"tokenizer.json": tokenizer + b" "})
     assert _digest("pi05", folder) != first
+
+
+def test_an_edit_in_place_with_its_mtime_set_back_is_seen(tmp_path, hash_cache):
+    """Point 10: the hash cache's stamp holds the ctime, which no user call sets back (make and rsync miss this)."""
+    from libero_ivra.fingerprint import checkpoint_fingerprint
+
+    folder = tmp_path / "ckpt"
+    folder.mkdir()
+    weights = folder / "model.safetensors"
+    weights.write_bytes(b"\0" * 1000)
+    first = checkpoint_fingerprint(folder, True, ("*.safetensors",))
+    before = weights.stat()
+    with open(weights, "r+b") as f:  # same size, other bytes, same inode
+        f.write(b"\1")
+    os.utime(weights, ns=(before.st_atime_ns, before.st_mtime_ns))
+    after = weights.stat()
+    assert (after.st_size, after.st_mtime_ns, after.st_ino) == (before.st_size, before.st_mtime_ns, before.st_ino)
+    assert checkpoint_fingerprint(folder, True, ("*.safetensors",))["digest"] != first["digest"]
