@@ -45,8 +45,14 @@ class MisbehavesInAct(_Own):
     def reset(self, slot, seed) -> None:
         self.episodes += 1
 
+    def observes_next(self, slot) -> bool:
+        return True
+
     def act(self, slots, frames, instructions):
         if self.episodes == 1:
+            shape = frames[0]["agentview"].shape
+            if shape != (48, 64, 3):  # the test's preset renders 48 x 64 (image_size = [48, 64])
+                raise AssertionError(f"rendered {shape}")
             return np.array([["0.5"] * 7 for _ in slots])
         if self.episodes == 2:
             sys.exit(0)

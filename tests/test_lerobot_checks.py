@@ -217,3 +217,22 @@ def test_pi05_centres_a_non_square_frame_and_smolvla_pads_top_left():
     assert (smolvla[:56] == 0).all() and (smolvla[56:] == 1).all()
     odd = resize_with_pad(torch.ones(1, 1, 10, 21), 21, 21, pad_value=0, placement="centre")[0, 0, :, 10]
     assert odd.tolist() == [0] * 5 + [1] * 10 + [0] * 6  # the odd row goes below (openpi's divmod)
+
+
+def test_a_protocol_renders_height_by_width_where_it_asks(tmp_path):
+    """``image_size = [H, W]`` (LeRobot's observation_height / observation_width); a side stays a square and
+    keeps its stored form (so the protocol hashes of square presets do not move)."""
+    from libero_ivra.presets import Protocol, load_policy_preset
+
+    preset = tmp_path / "wide.toml"
+    preset.write_text('name = "wide"\nkind = "zero"\n\n[protocol]\nimage_size = [240, 320]\ncameras = ["agentview"]\n'
+                      'rotate_180 = true\nwait_steps = 0\nwait_action = [0, 0, 0, 0, 0, 0, -1]\n')
+    protocol = load_policy_preset(str(preset)).protocol
+    assert protocol.render_shape == (240, 320) and protocol.to_dict()["image_size"] == [240, 320]
+    assert Protocol.from_dict(protocol.to_dict()) == protocol
+    square = load_policy_preset("smolvla").protocol
+    assert square.render_shape == (256, 256) and square.to_dict()["image_size"] == 256
+    preset.write_text(preset.read_text().replace("[240, 320]", "[240, 0]"))
+    with pytest.raises(UserError, match=re.escape("image_size [height, width] must be two integers from 1 to 1024, "
+                                                  "got [240, 0]")):
+        load_policy_preset(str(preset))

@@ -11,8 +11,9 @@ from libero_ivra.store import STORE_NAME, Store
 
 
 def _preset(tmp_path: Path, kind: str) -> str:
+    """A preset of ``kind`` rendering agentview at 48 x 64 (H x W, issue 35 point 9), no settle steps."""
     path = tmp_path / f"{kind.replace(':', '-')}.toml"
-    path.write_text(f'name = "own"\nkind = "{kind}"\n\n[protocol]\nimage_size = 64\ncameras = ["agentview"]\n'
+    path.write_text(f'name = "own"\nkind = "{kind}"\n\n[protocol]\nimage_size = [48, 64]\ncameras = ["agentview"]\n'
                     'rotate_180 = true\nwait_steps = 0\nwait_action = [0, 0, 0, 0, 0, 0, -1]\n')
     return str(path)
 
@@ -66,7 +67,8 @@ def test_an_own_module_that_fails_to_import_is_one_line(tmp_path, capsys, monkey
 
 def test_an_act_that_returns_no_numbers_exits_or_hangs_never_ends_the_run_cleanly(tmp_path, capsys, monkeypatch):
     """Strings and ``sys.exit(0)`` are episode errors; an act past the policy-step deadline ends the run in
-    one line, keeping what is stored (a rerun resumes it: the run is not marked ended)."""
+    one line, keeping what is stored (a rerun resumes it: the run is not marked ended). The first episode
+    also checks that its frames are rendered 48 x 64 as the preset asks."""
     monkeypatch.setenv("LIBERO_IVRA_POLICY_TIMEOUT_S", "2")
     code, err, out = _run(capsys, tmp_path, "misbehaving_policies:MisbehavesInAct", "--trials", "3")
     with Store.open(out / STORE_NAME) as store:

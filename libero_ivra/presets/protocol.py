@@ -46,7 +46,9 @@ CONTROLS = ("delta", "absolute")
 class Protocol:
     """How the environment is presented to a policy (rendering, settle phase, limits)."""
 
-    image_size: int
+    #: The render size: a side (square, as every shipped protocol), or ``(height, width)`` where a
+    #: protocol renders H x W (LeRobot's ``observation_height`` / ``observation_width``).
+    image_size: int | tuple[int, int]
     cameras: tuple[str, ...]
     rotate_180: bool
     wait_steps: int
@@ -74,9 +76,14 @@ class Protocol:
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
+    @property
+    def render_shape(self) -> tuple[int, int]:
+        """The rendered frame's ``(height, width)``."""
+        return (self.image_size, self.image_size) if isinstance(self.image_size, int) else self.image_size
+
     def to_dict(self) -> dict[str, Any]:
         return {
-            "image_size": self.image_size,
+            "image_size": self.image_size if isinstance(self.image_size, int) else list(self.image_size),
             "cameras": list(self.cameras),
             "rotate_180": self.rotate_180,
             "wait_steps": self.wait_steps,
@@ -100,7 +107,9 @@ class Protocol:
     def from_dict(cls, d: dict[str, Any]) -> "Protocol":
         """The inverse of ``to_dict`` (a stored run's protocol; one stored before the layout and
         simulator settings existed ran as ``RECORDED_BEFORE_SETTINGS`` says)."""
-        return cls(**{**RECORDED_BEFORE_SETTINGS, **d, "cameras": tuple(d["cameras"]), "wait_action": tuple(d["wait_action"]),
+        size = d["image_size"]
+        return cls(**{**RECORDED_BEFORE_SETTINGS, **d, "image_size": size if isinstance(size, int) else tuple(size),
+                      "cameras": tuple(d["cameras"]), "wait_action": tuple(d["wait_action"]),
                       "state": tuple(d.get("state", ())),
                       "suite_max_steps": tuple(sorted(d.get("suite_max_steps", {}).items()))})
 
@@ -145,7 +154,7 @@ def read_protocol(p: dict[str, Any], what: str) -> Protocol:
     max_steps = p.get("max_steps")
     try:
         return Protocol(
-            image_size=check_range(typed(p, "image_size", int, what, minimum=1), 1, MAX_IMAGE_SIZE, "image_size"),
+            image_size=_image_size(p, what),
             cameras=tuple(cameras),
             rotate_180=typed(p, "rotate_180", bool, what),
             wait_steps=check_range(typed(p, "wait_steps", int, what, minimum=0), 0, MAX_WAIT_STEPS, "wait_steps"),
@@ -162,3 +171,17 @@ def read_protocol(p: dict[str, Any], what: str) -> Protocol:
         )
     except ValueError as e:
         raise UserError(f"{what}: {e}") from None
+
+
+def _image_size(p: dict[str, Any], what: str) -> int | tuple[int, int]:
+    """``image_size``: a side from 1 to ``MAX_IMAGE_SIZE``, or ``[height, width]`` of two such."""
+    value = p.get("image_size")
+    if not isinstance(value, list):
+        return check_range(typed(p, "image_size", int, what, minimum=1), 1, MAX_IMAGE_SIZE, "image_size")
+    try:
+        if len(value) != 2:
+            raise ValueError
+        return tuple(check_range(v, 1, MAX_IMAGE_SIZE, "image_size") for v in value)
+    except ValueError:
+        raise UserError(f"{what}: image_size [height, width] must be two integers from 1 to {MAX_IMAGE_SIZE}, "
+                        f"got {value!r}") from None

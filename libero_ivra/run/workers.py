@@ -126,7 +126,7 @@ def _death_cause(proc: mp.process.BaseProcess) -> str:
 
 
 def _frame_shape(protocol: Protocol, n_slots: int) -> tuple[int, ...]:
-    return (n_slots, len(protocol.cameras), protocol.image_size, protocol.image_size, 3)
+    return (n_slots, len(protocol.cameras), *protocol.render_shape, 3)
 
 
 def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, egl_device: int,

@@ -101,7 +101,7 @@ class CameraGate:
     def __init__(self, env, protocol: Protocol) -> None:
         self._env = env  # the robosuite environment inside LIBERO's wrapper
         self._names = [f"{cam}_image" for cam in protocol.cameras]
-        self._blank = np.zeros((protocol.image_size, protocol.image_size, 3), dtype=np.uint8)
+        self._blank = np.zeros((*protocol.render_shape, 3), dtype=np.uint8)
         self.open = False
         self.renders = 0
 
@@ -165,8 +165,8 @@ class LiberoTaskEnv:
         with simulator_models(protocol.simulator):
             self._env = OffScreenRenderEnv(
                 bddl_file_name=bddl,
-                camera_heights=protocol.image_size,
-                camera_widths=protocol.image_size,
+                camera_heights=protocol.render_shape[0],
+                camera_widths=protocol.render_shape[1],
                 camera_names=list(protocol.cameras),
             )
         self._resets = SceneResets(self._env, protocol.simulator)
