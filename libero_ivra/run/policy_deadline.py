@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -43,32 +44,55 @@ def policy_deadline_s() -> float:
     return seconds_from_env(TIMEOUT_ENV, DEFAULT_S, *RANGE_S)
 
 
+class _Watchdog:
+    """One thread per process that ends it once an armed deadline has passed. It looks once a
+    second, so arming and disarming set a number and cost no thread switch."""
+
+    def __init__(self) -> None:
+        self._due: tuple[float, str] | None = None
+        self._thread: threading.Thread | None = None
+
+    def arm(self, seconds: float, message: str) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._watch, name="policy-deadline", daemon=True)
+            self._thread.start()
+        self._due = (time.monotonic() + seconds, message)
+
+    def disarm(self) -> None:
+        self._due = None
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(1.0)
+            due = self._due  # one read: the loop may disarm it meanwhile
+            if due is not None and time.monotonic() >= due[0]:
+                _end_process(due[1])
+
+
+_WATCHDOG = _Watchdog()
+
+
 @contextmanager
 def deadline(seconds: float, what: str) -> Iterator[None]:
     """Run the block within ``seconds``, else raise ``PolicyTimeout`` (or end the process, see above)."""
     message = (f"the policy's {what} did not return within {seconds:g} s "
                f"(${TIMEOUT_ENV}); the run stops")
-    watchdog = threading.Timer(seconds + (GRACE_S if _in_main_thread() else 0.0), _end_process, (message,))
-    watchdog.daemon = True
+    main = threading.current_thread() is threading.main_thread()
     previous = None
-    if _in_main_thread():
+    if main:
         def interrupt(signum, frame):
             raise PolicyTimeout(message)
 
         previous = signal.signal(signal.SIGALRM, interrupt)
         signal.setitimer(signal.ITIMER_REAL, seconds)
-    watchdog.start()
+    _WATCHDOG.arm(seconds + (GRACE_S if main else 0.0), message)
     try:
         yield
     finally:
-        watchdog.cancel()
+        _WATCHDOG.disarm()
         if previous is not None:
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, previous)
-
-
-def _in_main_thread() -> bool:
-    return threading.current_thread() is threading.main_thread()
 
 
 def _end_process(message: str) -> None:
