@@ -135,7 +135,8 @@ def _set(index, value):
 @pytest.mark.parametrize("kind, key, edit, message", [
     ("smolvla", "action.std", _set(slice(None), 0.0), "action.std is 0 in every dimension"),
     ("smolvla", "action.std", _set(3, -0.5), "action.std[3] is -0.5: a std cannot be negative"),
-    ("smolvla", "observation.state.std", _set(2, float("nan")), "observation.state.std[2] must be a finite number, got nan"),
+    ("smolvla", "observation.state.std", _set(2, float("nan")),
+     "observation.state.std[2] must be a finite number, got nan"),
     ("smolvla", "action.mean", _set(0, float("inf")), "action.mean[0] must be a finite number, got inf"),
     ("smolvla", "action.std", lambda v: v[:5], "action.std has 5 values, the feature 7"),
     ("pi05", "action.q01", _set(1, 5.0), "action.q01[1] 5 exceeds q99[1]"),

@@ -54,7 +54,8 @@ def test_an_own_policy_that_raises_before_any_episode_is_one_line_and_leaves_not
 
 
 @pytest.mark.parametrize("source, message", [
-    ("raise RuntimeError('no GPU here')\n", "importing 'own_module' raised RuntimeError: no GPU here at own_module.py:1"),
+    ("raise RuntimeError('no GPU here')\n",
+     "importing 'own_module' raised RuntimeError: no GPU here at own_module.py:1"),
     ("def act(:\n", "own_module.py:1: SyntaxError: "),
 ])
 def test_an_own_module_that_fails_to_import_is_one_line(tmp_path, capsys, monkeypatch, source, message):
@@ -75,7 +76,8 @@ def test_an_act_that_returns_no_numbers_exits_or_hangs_never_ends_the_run_cleanl
         (run,) = store.runs()
         episodes = {e.key.trial: e.error for e in store.episodes(run.run)}
     assert set(episodes) == {0, 1} and run.ended_at is None
-    assert episodes[0].startswith("policy: ValueError: policy returned actions of dtype <U3 ('U'), expected real numbers")
+    assert episodes[0].startswith(
+        "policy: ValueError: policy returned actions of dtype <U3 ('U'), expected real numbers")
     assert episodes[1].startswith("policy: SystemExit: 0 at misbehaving_policies.py:")
     assert code == 2 and err == [
         "error: the policy's act at step 0 for the batch libero_goal task 0 trial 2 did not return within 2 s "
