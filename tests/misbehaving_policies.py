@@ -35,8 +35,8 @@ class RaisesInReset(_Own):
 
 
 class MisbehavesInAct(_Own):
-    """One slot, episodes in order: the first gets strings for actions, the second ``sys.exit(0)``, and
-    in the third ``act`` never returns."""
+    """One slot, episodes in order: the first gets strings for actions, the second ``sys.exit(0)``, the
+    third's ``reset`` raises, and in the fourth ``act`` never returns."""
 
     def __init__(self, preset, *, suite, checkpoint, ivra, device) -> None:
         super().__init__(preset, suite=suite, checkpoint=checkpoint, ivra=ivra, device=device)
@@ -44,6 +44,8 @@ class MisbehavesInAct(_Own):
 
     def reset(self, slot, seed) -> None:
         self.episodes += 1
+        if self.episodes == 3:
+            raise RuntimeError("reset is broken")
 
     def observes_next(self, slot) -> bool:
         return True

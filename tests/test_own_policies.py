@@ -67,18 +67,20 @@ def test_an_own_module_that_fails_to_import_is_one_line(tmp_path, capsys, monkey
 
 
 def test_an_act_that_returns_no_numbers_exits_or_hangs_never_ends_the_run_cleanly(tmp_path, capsys, monkeypatch):
-    """Strings and ``sys.exit(0)`` are episode errors; an act past the policy-step deadline ends the run in
+    """Strings, ``sys.exit(0)`` and a reset that raises mid-run are episode errors; an act past the policy-step deadline ends the run in
     one line, keeping what is stored (a rerun resumes it: the run is not marked ended). The first episode
     also checks that its frames are rendered 48 x 64 as the preset asks."""
     monkeypatch.setenv("LIBERO_IVRA_POLICY_TIMEOUT_S", "2")
-    code, err, out = _run(capsys, tmp_path, "misbehaving_policies:MisbehavesInAct", "--trials", "3")
+    code, err, out = _run(capsys, tmp_path, "misbehaving_policies:MisbehavesInAct", "--trials", "4")
     with Store.open(out / STORE_NAME) as store:
         (run,) = store.runs()
         episodes = {e.key.trial: e.error for e in store.episodes(run.run)}
-    assert set(episodes) == {0, 1} and run.ended_at is None
+    assert set(episodes) == {0, 1, 2} and run.ended_at is None
     assert episodes[0].startswith(
         "policy: ValueError: policy returned actions of dtype <U3 ('U'), expected real numbers")
     assert episodes[1].startswith("policy: SystemExit: 0 at misbehaving_policies.py:")
+    assert episodes[2].startswith("policy: the policy's reset for libero_goal task 0 trial 2 raised RuntimeError: "
+                                  "reset is broken at misbehaving_policies.py:")  # during a run: an episode error
     assert code == 2 and err == [
-        "error: the policy's act at step 0 for the batch libero_goal task 0 trial 2 did not return within 2 s "
-        f"($LIBERO_IVRA_POLICY_TIMEOUT_S); the run stops (2 episodes of run {run.run} stored; rerunning resumes)"], err
+        "error: the policy's act at step 0 for the batch libero_goal task 0 trial 3 did not return within 2 s "
+        f"($LIBERO_IVRA_POLICY_TIMEOUT_S); the run stops (3 episodes of run {run.run} stored; rerunning resumes)"], err

@@ -13,8 +13,9 @@ start). A step after which an episode ends for want of steps is never read by th
 An action that is not finite (NaN or infinite: a broken checkpoint), or not a number at all
 (strings, objects, booleans, complex numbers), never reaches the simulator: its episode is stored as
 an error naming the step and the first bad value, or the dtype. ``SystemExit`` raised inside ``act``
-is such an error too, never a clean exit. A ``reset`` that raises stops the run with one line (every
-episode would meet it), and so does a policy call past its deadline (``run.policy_deadline``).
+is such an error too, never a clean exit. A ``reset`` that raises before any episode has ended stops
+the run with one line (every episode would meet it), later it is that episode's error; a policy call
+past its deadline stops the run with one line (``run.policy_deadline``).
 
 An episode whose simulator process died is put back at the head of the queue and run again
 from its start (same seed, same initial state, so the retry reproduces what the lost attempt
@@ -154,9 +155,12 @@ def evaluate(
     free = list(range(pool.n_slots))
     active: dict[int, _Episode] = {}
     attempts: dict[EpisodeKey, int] = {}
+    ended = 0  # episodes handed to on_episode
 
     def finish(slot: int, success: bool, error: str | None = None) -> None:
+        nonlocal ended
         on_episode(active.pop(slot).record(success, error))
+        ended += 1
         free.append(slot)
 
     def lose(slot: int, cause: str) -> None:
@@ -188,14 +192,21 @@ def evaluate(
             started = time.monotonic()
             episodes = {s: _Episode(k, k.seed(base_seed), started, filmed=recorder is not None and recorder.wants(k))
                         for s, k in assignments.items()}
-            for slot, ep in episodes.items():
+            for slot, ep in list(episodes.items()):
                 try:
                     with deadline(seconds, f"reset for {batch_text([ep.key])}"):
                         policy.reset(slot, ep.seed)
                 except PolicyTimeout:
                     raise
                 except (Exception, SystemExit) as e:  # noqa: BLE001 - one's own policy: one line
-                    raise UserError(f"the policy's reset for {batch_text([ep.key])} raised {describe(e)}") from None
+                    message = f"the policy's reset for {batch_text([ep.key])} raised {describe(e)}"
+                    if not ended:  # before any episode: the run stops, nothing is stored
+                        raise UserError(message) from None
+                    del episodes[slot], assignments[slot]  # during a run: this episode's error
+                    active[slot] = ep
+                    finish(slot, False, f"policy: {message}")
+            if not assignments:
+                continue
             results = pool.start(assignments, {s for s, ep in episodes.items() if ep.filmed or policy.observes_next(s)})
             stats.sim_s += time.monotonic() - started
             for slot, res in results.items():
