@@ -55,12 +55,18 @@ def _hub_repo(cache: Path, repo: str, revision: str, files: dict[str, bytes]) ->
         os.symlink(f"../../blobs/{blob}", snapshot / name)
 
 
-def test_a_base_vlm_from_the_hub_is_in_the_fingerprint_by_its_revision(tmp_path, hash_cache, tiny_checkpoints,
-                                                                       monkeypatch):
+@pytest.fixture
+def hub_cache(tmp_path, monkeypatch):
+    """An empty Hugging Face cache for this test (offline, as every test is)."""
     from huggingface_hub import constants
 
-    cache = tmp_path / "hub"
-    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(cache))
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    return tmp_path / "hub"
+
+
+def test_a_base_vlm_from_the_hub_is_in_the_fingerprint_by_its_revision(tmp_path, hash_cache, hub_cache,
+                                                                       tiny_checkpoints):
+    cache = hub_cache
     folder = tmp_path / "smolvla"
     shutil.copytree(tiny_checkpoints / "smolvla", folder)
     base = folder / "smolvlm2_tiny"
@@ -82,14 +88,11 @@ def test_a_base_vlm_from_the_hub_is_in_the_fingerprint_by_its_revision(tmp_path,
     assert _digest("smolvla", folder) != first
 
 
-def test_the_pi05_tokenizer_from_its_repository_is_in_the_fingerprint(tmp_path, hash_cache, tiny_checkpoints,
-                                                                      monkeypatch):
-    from huggingface_hub import constants
-
+def test_the_pi05_tokenizer_from_its_repository_is_in_the_fingerprint(tmp_path, hash_cache, hub_cache,
+                                                                      tiny_checkpoints):
     from libero_ivra.policies.pi05.tokenizer import TOKENIZER_REPO
 
-    cache = tmp_path / "hub"
-    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(cache))
+    cache = hub_cache
     folder = tmp_path / "pi05"
     shutil.copytree(tiny_checkpoints / "pi05", folder)
     tokenizer = (folder / "tokenizer.json").read_bytes()
