@@ -20,6 +20,10 @@ CAMERAS = ("agentview", "galleryview", "robot0_eye_in_hand", "robot0_robotview")
 LAYOUTS = ("reference", "first")  # see libero_ivra/sim/layouts.py
 REFERENCE_LOOPS = ("openvla", "flower", "lerobot")
 SIMULATORS = ("robosuite-1.4.1", "robosuite-1.4.0")  # see libero_ivra/sim/simulator.py
+#: Where a LIBERO-Plus task's instruction comes from (libero_ivra/sim/liberoplus.py): its BDDL's
+#: ``(:language ...)`` (clean), or the words of its file name, as the reference's task list builds
+#: it for every non-language task (upstream issues #46 and #64: "... view 0 0 100 2 352 initstate 0").
+INSTRUCTION_SOURCES = ("bddl", "file_name")
 #: How ``reference`` layouts are replayed (sim/resets.py): revision 2 counts LIBERO's scene loads,
 #: each of which adds one more set of property samplers that every later reset draws from; revision
 #: 1 drew one set per reset, which gives other layouts from trial 1 on wherever a scene has such
@@ -67,10 +71,13 @@ class Protocol:
     suite_max_steps: tuple[tuple[str, int], ...] = ()
     #: ``CONTROLS``: the arm's action interpretation after the settle phase.
     control: str = "delta"
+    #: A LIBERO-Plus task's instruction: ``INSTRUCTION_SOURCES``; other suites ignore it.
+    instruction_source: str = "bddl"
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("layouts", self.layouts, LAYOUTS), ("reference_loop", self.reference_loop, REFERENCE_LOOPS),
-                                     ("simulator", self.simulator, SIMULATORS), ("control", self.control, CONTROLS)):
+                                     ("simulator", self.simulator, SIMULATORS), ("control", self.control, CONTROLS),
+                                     ("instruction_source", self.instruction_source, INSTRUCTION_SOURCES)):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
@@ -94,6 +101,7 @@ class Protocol:
             **({"suite_max_steps": {k: v for k, v in self.suite_max_steps}} if self.suite_max_steps else {}),
             # Stated only when absolute, so delta protocols keep their hashes.
             **({"control": self.control} if self.control != "delta" else {}),
+            **({"instruction_source": self.instruction_source} if self.instruction_source != "bddl" else {}),
         }
 
     @classmethod
@@ -159,6 +167,7 @@ def read_protocol(p: dict[str, Any], what: str) -> Protocol:
             state=tuple(state),
             suite_max_steps=tuple(sorted(suite_steps.items())),
             control=typed(p, "control", str, what, default="delta"),
+            instruction_source=typed(p, "instruction_source", str, what, default="bddl"),
         )
     except ValueError as e:
         raise UserError(f"{what}: {e}") from None
