@@ -25,6 +25,7 @@ from libero_ivra.errors import UserError, shorten
 from libero_ivra.hub import Unavailable, is_hub_id, locate_weights
 from libero_ivra.kinds import MODEL_KINDS, REMOTE_KIND, takes_ivra
 from libero_ivra.presets import MAX_STEPS, PLUMBING_KINDS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
+from libero_ivra.presets.plus import is_plus, plus_selection
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +103,8 @@ class RunSpec:
             "protocol": self.preset.protocol.to_dict(),
             "max_steps": self.max_steps,
             "seed": self.seed,
+            # A LIBERO-Plus run states its instruction source, the default included.
+            **({"instruction_source": self.preset.protocol.instruction_source} if is_plus(self.suite.benchmark) else {}),
         }
 
     def to_dict(self) -> dict[str, Any]:
@@ -310,6 +313,7 @@ def build_spec(
     ivra_spans: str | None = None,
     flow_embedding_source: str | None = None,
     numerics: str | None = None,
+    instruction_source: str | None = None,
     seed: int = BASE_SEED,
     server: str | None = None,
 ) -> RunSpec:
@@ -324,6 +328,10 @@ def build_spec(
 
     server: a policy server (``ws://HOST:PORT``) that answers the policy steps; it loads the
     checkpoint, so none is located here and ``checkpoint`` must not be given.
+
+    instruction_source: a LIBERO-Plus task's instruction (``bddl`` or ``file_name``), overriding the
+    preset's ``[protocol] instruction_source``. A LIBERO-Plus suite runs, by default, the tasks that
+    build here (``presets.plus.plus_selection``); a selected task that does not build is refused.
     """
     from libero_ivra.sim.benchmarks import check_suite
     from libero_ivra.sim.layouts import check_layout_stream
@@ -334,6 +342,13 @@ def build_spec(
     check_layout_stream(preset.protocol, suite_p.benchmark, suite_p.n_tasks)
     if numerics is not None:
         preset = preset.with_numerics(numerics)
+    if instruction_source is not None:
+        try:
+            preset = replace(preset, protocol=replace(preset.protocol, instruction_source=instruction_source))
+        except ValueError as e:
+            raise UserError(f"--instruction-source: {e}") from None
+    if is_plus(suite_p.benchmark):
+        tasks = plus_selection(suite_p.benchmark, suite_p.name, tasks)
     if ivra_source is not None and not ivra_source.strip():
         raise UserError("--ivra-source must name the affinity features (e.g. dino:-2), got ''")
     given = {"--ivra-layer": ivra_layers, "--ivra-lambda": ivra_lambda, "--ivra-position": ivra_position,

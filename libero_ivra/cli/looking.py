@@ -16,20 +16,24 @@ from libero_ivra.errors import UserError
 def suites(
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
     pro: bool = typer.Option(False, "--pro", help="Also list the 16 LIBERO-PRO robustness variants."),
+    plus: bool = typer.Option(False, "--plus", help="List the 28 LIBERO-Plus suites instead: every classified "
+                                                    "task with its category, difficulty and whether it builds here."),
 ) -> None:
     """List the suites with their task ids, instructions and step limits."""
     from libero_ivra.presets import STANDARD_SUITES, load_suite, suite_names
+    from libero_ivra.presets.plus import is_plus, plus_tasks
     from libero_ivra.sim.libero_env import task_infos
 
     listing = []
     for name in suite_names():
-        if not pro and name not in STANDARD_SUITES:
-            continue
         s = load_suite(name)
+        if is_plus(s.benchmark) != plus or (not plus and not pro and name not in STANDARD_SUITES):
+            continue
+        tasks = ([t.to_dict() for t in plus_tasks(s.benchmark)] if plus else
+                 [{"task_id": t.task_id, "name": t.name, "instruction": t.instruction} for t in task_infos(s.benchmark)])
         listing.append({
             "name": s.name, "benchmark": s.benchmark, "base": s.base or None, "n_tasks": s.n_tasks,
-            "max_steps": s.max_steps, "trials": s.trials,
-            "tasks": [{"task_id": t.task_id, "name": t.name, "instruction": t.instruction} for t in task_infos(s.benchmark)],
+            "max_steps": s.max_steps, "trials": s.trials, "tasks": tasks,
         })
     if as_json:
         print(json.dumps(listing, indent=2))
@@ -37,11 +41,20 @@ def suites(
     from rich.table import Table
 
     for s in listing:
-        table = Table(title=f"{s['name']} ({s['benchmark']}): {s['n_tasks']} tasks, max {s['max_steps']} steps, {s['trials']} trials")
+        title = f"{s['name']} ({s['benchmark']}): {s['n_tasks']} tasks, max {s['max_steps']} steps, {s['trials']} trials"
+        if plus:
+            title += f", {sum(t['buildable'] for t in s['tasks'])} build here"
+        table = Table(title=title)
         table.add_column("task", justify="right")
-        table.add_column("instruction")
-        for t in s["tasks"]:
-            table.add_row(str(t["task_id"]), t["instruction"])
+        if plus:
+            for column in ("name", "difficulty", "needs"):
+                table.add_column(column)
+            for t in s["tasks"]:
+                table.add_row(str(t["task_id"]), t["name"], str(t["difficulty"] or "-"), t.get("needs", ""))
+        else:
+            table.add_column("instruction")
+            for t in s["tasks"]:
+                table.add_row(str(t["task_id"]), t["instruction"])
         console.print(table)
 
 

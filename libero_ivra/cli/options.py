@@ -100,6 +100,9 @@ Numerics = Annotated[Optional[str], typer.Option(
 Server = Annotated[Optional[str], typer.Option(
     "--server", help="A policy server ws://HOST:PORT (libero-ivra serve) answers the policy steps; protocol, "
                      "store and reports stay as they are (docs/serving.md).")]
+InstructionSource = Annotated[Optional[str], typer.Option(
+    "--instruction-source", help="A LIBERO-Plus task's instruction: bddl (its BDDL's clean language; the default) "
+                                 "or file_name (the reference's words of the file name, upstream issues #46, #64).")]
 Device = Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")]
 Workers = Annotated[str, typer.Option(help="Simulator processes (N or auto: one per usable core), per actor with Ray.")]
 BatchSize = Annotated[Optional[int], typer.Option(

@@ -9,10 +9,19 @@ import typer
 
 from libero_ivra.cli.console import console
 from libero_ivra.cli.executor import Executor
-from libero_ivra.cli.options import (EXECUTION, IVRA_OVERRIDES, PRESETS, Checkpoint, Fresh, IvraClip, IvraSource,
-                                     MaxSteps, Numerics, Server, Tasks, Trials, Wait, FlowEmbeddingSource, listed,
+from libero_ivra.cli.options import (EXECUTION, IVRA_OVERRIDES, PRESETS, Checkpoint, Fresh, InstructionSource,
+                                     IvraClip, IvraSource, MaxSteps, Numerics, Server, Tasks, Trials, Wait,
+                                     FlowEmbeddingSource, listed,
                                      parse_floats, parse_ints, parse_names, whole_run_names, with_options)
 from libero_ivra.errors import UserError
+
+def print_coverage(spec) -> None:
+    """Say which of a LIBERO-Plus suite's tasks run, when not all of them do."""
+    from libero_ivra.presets.plus import coverage_note
+
+    if note := coverage_note(spec.suite.name, spec.suite.benchmark, spec.tasks):
+        console.print(note, highlight=False, markup=False, soft_wrap=True)
+
 
 @with_options(IVRA_OVERRIDES, EXECUTION)
 def run(
@@ -29,6 +38,7 @@ def run(
     flow_embedding_source: FlowEmbeddingSource = None,
     numerics: Numerics = None,
     server: Server = None,
+    instruction_source: InstructionSource = None,
     fresh: Fresh = False,
     wait: Wait = False,
     ivra_overrides: dict = None,
@@ -41,7 +51,9 @@ def run(
 
     spec = build_spec(suite=suite, model=model, tasks=parse_ints(tasks, "--tasks"), trials=trials,
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
-                      flow_embedding_source=flow_embedding_source, server=server, **ivra_overrides)
+                      flow_embedding_source=flow_embedding_source, server=server,
+                      instruction_source=instruction_source, **ivra_overrides)
+    print_coverage(spec)
     with Executor(options, fresh=fresh, wait=wait) as execute:
         run_name = execute(spec, out)
         print_run_table(console, out / STORE_NAME, run_name, spec)
@@ -61,6 +73,7 @@ def compare(
     checkpoint: Checkpoint = None,
     numerics: Numerics = None,
     server: Server = None,
+    instruction_source: InstructionSource = None,
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
@@ -85,7 +98,9 @@ def compare(
         else:
             specs = ab_specs(list(parse_names(suite, "--suite")), model, tasks=parse_ints(tasks, "--tasks"),
                              trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
-                             server=server, **ivra_overrides)
+                             server=server, instruction_source=instruction_source, **ivra_overrides)
+            for a, _ in specs:
+                print_coverage(a)
             pairs = run_ab(specs, out, execute)
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:

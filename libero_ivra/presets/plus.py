@@ -152,3 +152,31 @@ def plus_task(benchmark: str, task_id: int) -> PlusTask:
     if not 0 <= task_id < len(tasks):
         raise UserError(f"{benchmark} has tasks 0..{len(tasks) - 1}, got task {task_id}")
     return tasks[task_id]
+
+
+def plus_selection(benchmark: str, suite: str, tasks: tuple[int, ...] | None) -> tuple[int, ...]:
+    """The tasks a run of a LIBERO-Plus suite runs: those given, each of which must build, or else
+    every task that builds; a task that does not build is one line naming what it needs."""
+    every = plus_tasks(benchmark)
+    if tasks is None:
+        tasks = tuple(t.task_id for t in every if t.buildable)
+        if not tasks:
+            raise UserError(f"no task of {suite} builds here: they need {every[0].needs}")
+        return tasks
+    for t in tasks:
+        if 0 <= t < len(every) and not every[t].buildable:
+            raise UserError(f"{suite} task {t} ({every[t].name}) does not build here: it needs {every[t].needs}")
+    return tasks
+
+
+def coverage_note(suite: str, benchmark: str, tasks: tuple[int, ...]) -> str:
+    """E.g. ``goal_plus_layout: 246 of its 425 tasks run (179 need ...)``; "" for a suite that runs whole."""
+    if not is_plus(benchmark):
+        return ""
+    every = plus_tasks(benchmark)
+    if len(tasks) == len(every):
+        return ""
+    needs = sorted({t.needs for t in every if not t.buildable})
+    left = len(every) - sum(1 for t in every if t.buildable)
+    why = f"; {left} do not build here: they need " + " or ".join(needs) if left else ""
+    return f"{suite}: {len(tasks)} of its {len(every)} tasks run{why}"

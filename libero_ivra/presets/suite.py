@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from libero_ivra.errors import UserError, shorten
+from libero_ivra.presets.plus import DIMENSIONS, MARK
 from libero_ivra.presets.reading import (MAX_STEPS, check_keys, check_name, check_range, package_files, resolve,
                                          typed)
 
@@ -31,9 +32,11 @@ STANDARD_SUITES = ("spatial", "object", "goal", "long", "90")
 
 
 def natural_order(name: str) -> tuple:
-    """Standard suites first in the usual order, then the LIBERO-PRO variants."""
+    """Standard suites first in the usual order, then the LIBERO-PRO variants, then LIBERO-Plus's by dimension."""
     base = name.split("_")[0]
-    return ("_" in name, STANDARD_SUITES.index(base) if base in STANDARD_SUITES else len(STANDARD_SUITES), name)
+    dimension = name.partition(MARK)[2]
+    return ("_" in name, bool(dimension), STANDARD_SUITES.index(base) if base in STANDARD_SUITES else len(STANDARD_SUITES),
+            list(DIMENSIONS).index(dimension) if dimension in DIMENSIONS else 0, name)
 
 
 def suite_names() -> list[str]:
