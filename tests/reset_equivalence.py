@@ -98,15 +98,16 @@ def snapshot(env: LiberoTaskEnv, frames: dict[str, np.ndarray] | None, dones: li
     return Snapshot({name: _digest(a) for name, a in arrays.items()})
 
 
-def episode(env: LiberoTaskEnv, trial: int, start: Callable[[], dict[str, np.ndarray]]) -> tuple[Snapshot, Snapshot]:
-    """Snapshots after ``start()`` (the reset, returning its frames) and after the trial's fixed actions."""
+def episode(env: LiberoTaskEnv, trial: int, start: Callable[[], dict[str, np.ndarray]], steps: int = STEPS
+            ) -> tuple[Snapshot, Snapshot]:
+    """Snapshots after ``start()`` (the reset, returning its frames) and after the trial's first ``steps`` fixed actions."""
     with placement_probe() as placement:
         reset_frames = start()
     after_reset = snapshot(env, reset_frames)
     after_reset.digests.update(placement)
     dones, frames = [], None
-    for i, action in enumerate(actions(trial)):
-        frames, done = env.step(action, render=i == STEPS - 1)
+    for i, action in enumerate(actions(trial)[:steps]):
+        frames, done = env.step(action, render=i == steps - 1)
         dones.append(done)
     return after_reset, snapshot(env, frames, dones)
 
