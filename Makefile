@@ -16,7 +16,7 @@ RUN_ARGS = --suite $(SUITE) --model $(MODEL) --out $(OUT) \
 	$(if $(MAX_STEPS),--max-steps $(MAX_STEPS)) $(if $(DEVICE),--device $(DEVICE)) \
 	$(if $(WORKERS),--workers $(WORKERS)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
-.PHONY: venv openpi-client test test-kernels libero sweep bench demo nightly chromium clean
+.PHONY: venv openpi-client test test-kernels libero sweep bench demo nightly chromium imagemagick clean
 
 venv: $(STAMP)
 
@@ -49,10 +49,16 @@ chromium:
 		echo "installing Debian's chromium for the HTML report test (apt-get, needs root; LIBERO_IVRA_SKIP_BROWSER=1 skips it)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
+# LIBERO-Plus's motion-blur sensor noise (noise 1-10) is ImageMagick's MotionBlurImage (Debian's package).
+imagemagick:
+	@command -v convert >/dev/null 2>&1 && convert -version 2>/dev/null | grep -q ImageMagick || { \
+		echo "installing Debian's imagemagick for LIBERO-Plus's motion-blur noise (apt-get, needs root)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq imagemagick >/dev/null; }
+
 # Two pytest-xdist workers, each file whole on one of them (tests/conftest.py): on 2 cores the suite
 # takes about half the time of one process. TEST_WORKERS=0 runs it in one process.
 TEST_WORKERS ?= 2
-test: $(STAMP) chromium $(OPENPI_STAMP)
+test: $(STAMP) chromium imagemagick $(OPENPI_STAMP)
 	$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 
 # The golden parity tests once per ATen CPU kernel family this CPU runs (default, AVX2, AVX-512):

@@ -14,6 +14,7 @@ import math
 import pickle
 import zipfile
 from dataclasses import replace
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -24,16 +25,18 @@ from libero_ivra.errors import UserError
 from libero_ivra.presets import load_policy_preset, load_suite, suite_names
 from libero_ivra.presets.plus import BASE_SUITES, DIMENSIONS, coverage_note, plus_selection, plus_tasks
 from libero_ivra.sim.libero_env import LiberoTaskEnv
+from libero_ivra.sim import libero_env
 from libero_ivra.sim.liberoplus import (UNPERTURBED_VIEW, agentview_pose, read_init_states, robot_init_qpos,
                                         wheel_root)
+from libero_ivra.sim.noise import add_noise, check_noise_tools, noise_kind, noise_rng
 from libero_ivra.spec import build_spec
 
 #: Upstream's classification (the reference facts): tasks per category and per base suite.
 CATEGORY_COUNTS = {"camera": 1599, "robot": 1550, "language": 1537, "noise": 1601, "layout": 1525, "light": 1142,
                    "background": 1076}
 SUITE_COUNTS = {"libero_spatial": 2402, "libero_object": 2518, "libero_goal": 2591, "libero_10": 2519}
-#: What this version builds: every camera, robot and language task, and the layout "level" tasks.
-BUILDABLE = {"camera": 1599, "robot": 1550, "language": 1537, "layout": 696, "noise": 0, "light": 0, "background": 0}
+#: What this version builds: every camera, robot, language and noise task, and the layout "level" tasks.
+BUILDABLE = {"camera": 1599, "robot": 1550, "language": 1537, "layout": 696, "noise": 1601, "light": 0, "background": 0}
 
 
 def test_classification_counts_and_suites():
@@ -79,8 +82,8 @@ def test_unbuildable_tasks_are_one_line_and_never_skipped_silently():
     with pytest.raises(UserError, match=r"goal_plus_light task 3 \(.*_light_.*\) does not build here: it needs "
                                         r"LIBERO-Plus's light scenes"):
         plus_selection("libero_goal_plus_light", "goal_plus_light", (3,))
-    with pytest.raises(UserError, match="no task of goal_plus_noise builds here"):
-        build_spec(suite="goal_plus_noise", model="zero")
+    with pytest.raises(UserError, match="no task of goal_plus_light builds here"):
+        build_spec(suite="goal_plus_light", model="zero")
     spec = build_spec(suite="goal_plus_layout", model="zero")
     layout = plus_tasks("libero_goal_plus_layout")
     assert spec.tasks == tuple(t.task_id for t in layout if "_level" in t.name)
@@ -157,20 +160,50 @@ EPISODE_STEPS = 10  # short episodes: the env builds dominate
 PROTOCOL = replace(load_policy_preset("openvla").protocol, cameras=("agentview", "robot0_eye_in_hand"), image_size=64)
 #: One buildable task per dimension (goal): the first of each.
 DIMENSION_TASKS = {d: next(t for t in plus_tasks(f"libero_goal_plus_{d}") if t.buildable)
-                   for d in ("camera", "robot", "language", "layout")}
+                   for d in ("camera", "robot", "language", "layout", "noise")}
+
+
+def test_noise_kinds_act_and_are_reproducible_per_key():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, size=(GLASS_SIZE, GLASS_SIZE, 3), dtype=np.uint8)
+    img[100:140] = 255  # an edge every blur moves
+    for n in (1, 13, 22, 35, 50):
+        kind, severity = noise_kind(n)
+        small = img if kind == "glass blur" else img[:64, :64]
+        first = add_noise(small, n, noise_rng("libero_goal_plus_noise", 3, 0, 7))
+        assert first.dtype == np.uint8 and first.shape == small.shape
+        assert np.abs(first.astype(int) - small).mean() > 5, kind
+        assert np.array_equal(first, add_noise(small, n, noise_rng("libero_goal_plus_noise", 3, 0, 7))), kind
+        if kind not in ("gaussian blur", "zoom blur"):  # the others draw: another step, another noise
+            assert not np.array_equal(first, add_noise(small, n, noise_rng("libero_goal_plus_noise", 3, 0, 8))), kind
+    assert noise_kind(40) == ("fog", 10) and noise_kind(41) == ("glass blur", 1)
+    with pytest.raises(UserError, match="glass-blur noise .* needs frames of at least 224 px"):
+        check_noise_tools(41, 64)
+
+
+GLASS_SIZE = 224
 
 
 @pytest.fixture(scope="module")
 def episodes():
     """Per dimension: the env, and its task's episode after LIBERO's hard reset and after the fast reset."""
     out = {}
+    noised = []
+    original = libero_env.add_noise
+
+    def recording(img, n, rng):
+        noised.append((img.copy(), original(img, n, rng)))
+        return noised[-1][1]
+
     for dimension, task in DIMENSION_TASKS.items():
         env = LiberoTaskEnv(f"libero_goal_plus_{dimension}", task.task_id, PROTOCOL, hard_reset=True)
         try:
-            hard = episode(env, 0, lambda: env.start(0), steps=EPISODE_STEPS)
-            env.hard_reset = False
-            fast = episode(env, 0, lambda: env.start(0), steps=EPISODE_STEPS)
-            out[dimension] = (env, hard, fast)
+            with mock.patch.object(libero_env, "add_noise", recording):
+                hard = episode(env, 0, lambda: env.start(0), steps=EPISODE_STEPS)
+                env.hard_reset = False
+                fast = episode(env, 0, lambda: env.start(0), steps=EPISODE_STEPS)
+            out[dimension] = (env, hard, fast, list(noised))
+            noised.clear()
         except BaseException:
             env.close()
             raise
@@ -184,7 +217,7 @@ def test_fast_reset_carries_the_perturbation(episodes, dimension):
     """The fast reset's episode is bit-identical to the hard reset's (sim, model, frames, RNG), and the
     perturbation is in the env: the camera's pose, the robot variant's null-space target, the
     BDDL's instruction, the layout's own initial state."""
-    env, (hard_reset, hard_steps), (fast_reset, fast_steps) = episodes[dimension]
+    env, (hard_reset, hard_steps), (fast_reset, fast_steps), noised = episodes[dimension]
     assert hard_reset.differences(fast_reset) == [] and hard_steps.differences(fast_steps) == []
     inner, task = env._env.env, DIMENSION_TASKS[dimension]
     camera = inner.sim.model.camera_name2id("agentview")
@@ -201,6 +234,11 @@ def test_fast_reset_carries_the_perturbation(episodes, dimension):
         assert type(inner.robots[0].robot_model).__name__ == "MountedPanda"
     if dimension == "language":
         assert env.instruction == "please make sure the middle drawer of the cabinet is open"
+    # Noise: the agent view of the one rendered step of each episode, the same both times (one key).
+    assert len(noised) == (2 if dimension == "noise" else 0)
+    if noised:
+        (raw, out), (raw_again, out_again) = noised
+        assert np.array_equal(raw, raw_again) and np.array_equal(out, out_again) and not np.array_equal(raw, out)
     if dimension == "layout":
         own = read_init_states(wheel_root() / "init_files" / "libero_newobj" / "libero_goal" / f"{task.name}.pruned_init")
         assert np.array_equal(env.init_states, own.reshape(1, -1))

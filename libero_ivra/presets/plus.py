@@ -77,8 +77,6 @@ class PlusTask:
             return _NEEDS["add"]
         if self.dimension == "background":
             return _NEEDS["tb" if "_tb_" in self.name else "table"]
-        if self.dimension == "noise":
-            return "LIBERO-Plus's sensor-noise post-processing, not built by this version"
         return ""
 
     @property

@@ -22,6 +22,7 @@ from libero_ivra.presets import Protocol
 from libero_ivra.presets.plus import is_plus
 from libero_ivra.sim.layouts import place_rng
 from libero_ivra.sim.liberoplus import plus_scene
+from libero_ivra.sim.noise import add_noise, check_noise_tools, noise_rng
 from libero_ivra.sim.rendering import configure_headless
 from libero_ivra.sim.resets import SceneResets
 from libero_ivra.sim.simulator import simulator_models
@@ -169,10 +170,14 @@ class LiberoTaskEnv:
         self.protocol = protocol
         self.benchmark, self.task_id = benchmark, task_id
         building, robots = contextlib.nullcontext(), {}
+        self.noise = 0  # LIBERO-Plus's sensor noise on the agent view (sim/noise.py), 0: none
         if is_plus(benchmark):  # LIBERO-Plus: the task's own scene, on the pinned wheel's files
             scene = plus_scene(benchmark, task_id, protocol.instruction_source, base_init_states)
             bddl, self.instruction, self.init_states = scene.bddl, scene.instruction, scene.init_states
             building, robots = scene.building(), {"robots": list(scene.robots)}
+            if scene.task.noise:
+                check_noise_tools(scene.task.noise, protocol.image_size)
+                self.noise = scene.task.noise
         else:
             suite = _benchmark(benchmark)
             task = suite.get_task(task_id)
@@ -231,6 +236,7 @@ class LiberoTaskEnv:
         episode depends on which ran before it in this env, so results do not depend on scheduling.
         """
         place_rng(self._resets, self.protocol, self.benchmark, self.task_id, trial)
+        self._trial, self._steps = trial, 0
         self._resets.reset(hard=self.hard_reset)
         self._cameras.install()  # a hard reset gives the cameras new sensors
         return self.frames(self._cameras.run(lambda: self._env.set_init_state(self.init_states[trial]), True))
@@ -243,6 +249,10 @@ class LiberoTaskEnv:
         """One control step; the frames are rendered and returned only when ``render`` is set."""
         action = np.asarray(action, dtype=np.float64).tolist()
         obs, _reward, done, _info = self._cameras.run(lambda: self._env.step(action), render)
+        step, self._steps = self._steps, self._steps + 1
+        if render and self.noise and "agentview" in self.protocol.cameras:  # as rendered; the wrist camera stays clean
+            rng = noise_rng(self.benchmark, self.task_id, self._trial, step)
+            obs["agentview_image"] = add_noise(obs["agentview_image"], self.noise, rng)
         return (self.frames(obs) if render else None), bool(done)
 
     def close(self) -> None:
