@@ -19,7 +19,7 @@ def test_five_standard_suites_with_reference_limits():
 
 
 def test_libero_pro_variants_use_their_base_suite():
-    variants = [n for n in suite_names() if "_" in n]
+    variants = [n for n in suite_names() if "_" in n and "_plus_" not in n]  # LIBERO-Plus: test_liberoplus.py
     assert len(variants) == 16
     for base, benchmark, steps in [("spatial", "libero_spatial", 220), ("object", "libero_object", 280),
                                    ("goal", "libero_goal", 300), ("long", "libero_10", 520)]:
