@@ -18,18 +18,22 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from planted_stores import add_run, open_store, spec
 from reset_equivalence import episode
 
 from libero_ivra.cli import main
 from libero_ivra.errors import UserError
 from libero_ivra.presets import load_policy_preset, load_suite, suite_names
 from libero_ivra.presets.plus import BASE_SUITES, DIMENSIONS, coverage_note, plus_selection, plus_tasks
+from libero_ivra.report.compare import compare
+from libero_ivra.report.writer import write_comparison
 from libero_ivra.sim.libero_env import LiberoTaskEnv
 from libero_ivra.sim import libero_env
 from libero_ivra.sim.liberoplus import (UNPERTURBED_VIEW, agentview_pose, read_init_states, robot_init_qpos,
                                         wheel_root)
 from libero_ivra.sim.noise import add_noise, check_noise_tools, noise_kind, noise_rng
 from libero_ivra.spec import build_spec
+from libero_ivra.store import STORE_NAME
 
 #: Upstream's classification (the reference facts): tasks per category and per base suite.
 CATEGORY_COUNTS = {"camera": 1599, "robot": 1550, "language": 1537, "noise": 1601, "layout": 1525, "light": 1142,
@@ -97,6 +101,31 @@ def test_unbuildable_tasks_are_one_line_and_never_skipped_silently():
     assert "instruction_source" not in build_spec(suite="goal", model="zero").protocol_config()
     with pytest.raises(UserError, match="instruction_source must be one of bddl, file_name"):
         build_spec(suite="goal_plus_camera", model="zero", instruction_source="name")
+
+
+def test_comparison_reports_a_column_per_dimension(tmp_path):
+    """Camera on two base suites (pooled), robot on one; A solves the even tasks, B every task."""
+    store = open_store(tmp_path)
+    pairs = []
+    for suite in ("goal_plus_camera", "spatial_plus_camera", "goal_plus_robot"):
+        common = dict(suite=suite, tasks=(0, 1, 2, 3), trials=1, max_steps=5)
+        pairs.append((add_run(store, spec(**common), lambda k: k.task_id % 2 == 0),
+                      add_run(store, spec(**common, ivra=True), lambda k: True)))
+    html = write_comparison(tmp_path / "report", tmp_path / STORE_NAME, compare(store, pairs))
+    store.close()
+    doc = json.loads((html.parent / "report.json").read_text())
+    camera, robot = doc["liberoplus"]
+    assert (camera["dimension"], camera["episodes"], camera["successes_a"], camera["successes_b"]) == ("camera", 8, 4, 8)
+    assert (camera["tasks_run"], camera["tasks_total"]) == (8, 1599) and robot["tasks_total"] == 1550
+    goal = plus_tasks("libero_goal_plus_camera")[:4] + plus_tasks("libero_spatial_plus_camera")[:4]
+    assert sum(v["episodes"] for v in camera["by_difficulty"].values()) == 8
+    assert set(camera["by_difficulty"]) == {str(t.difficulty) for t in goal}
+    md = (html.parent / "report.md").read_text()
+    assert "## LIBERO-Plus per dimension" in md and "| delta (pts) | +50.0 | +50.0 |" in md
+    assert "| tasks run | 8 of 1599 (0.5%) | 4 of 1550 (0.3%) |" in md
+    assert "◆ OpenVLA (published, full protocol) | 0.8% (not comparable: coverage 0.5%)" in md
+    page = html.read_text()
+    assert "LIBERO-Plus per dimension" in page and "not comparable: coverage 0.3%" in page
 
 
 def _reference_setup_camera():

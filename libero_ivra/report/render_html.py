@@ -35,8 +35,9 @@ from libero_ivra.report.plots import (
     rate_plot,
     success_plot,
 )
+from libero_ivra.report.plus import dimension_results, dimension_table
 from libero_ivra.report.published import PUBLISHED_NOTE
-from libero_ivra.report.render_md import sweep_detectable, sweep_method
+from libero_ivra.report.render_md import PLUS_METHOD, sweep_detectable, sweep_method
 from libero_ivra.report.single import RunReport
 from libero_ivra.report.sweep import MULTIPLE_COMPARISONS, SuiteSweep, Sweep
 from libero_ivra.report.verdict import NightlyReport
@@ -117,7 +118,16 @@ def _comparison(c: Comparison, link: VideoLink) -> dict[str, Any]:
                           "Bars: measured success of A and B; whiskers: Wilson 95% intervals."),
         "suites": Table(["suite", *fmt.SUMMARY_HEADERS, f"A {PUBLISHED_NOTE}", f"B {PUBLISHED_NOTE}"], rows),
         "pairs": [_pair_section(p, c.label_a, c.label_b, link) for p in c.pairs],
+        "plus": _plus_table(c), "plus_method": PLUS_METHOD,
     }
+
+
+def _plus_table(c: Comparison) -> Table | None:
+    """The LIBERO-Plus table, a column per dimension (None without LIBERO-Plus suites)."""
+    if not (dimensions := dimension_results(c)):
+        return None
+    headers, rows = dimension_table(dimensions, c.label_a, c.label_b)
+    return Table(headers, [Row(r) for r in rows])
 
 
 def comparison_html(c: Comparison, link: VideoLink) -> str:

@@ -13,6 +13,7 @@ from libero_ivra.report.compare import (
     Comparison,
     PairComparison,
 )
+from libero_ivra.report.plus import dimension_results, dimension_table
 from libero_ivra.report.published import PUBLISHED_NOTE
 from libero_ivra.report.single import RunReport
 from libero_ivra.report.sweep import MULTIPLE_COMPARISONS, SuiteSweep, Sweep, SweepCell
@@ -73,8 +74,15 @@ def _runs(pair: PairComparison, label_a: str, label_b: str) -> list[str]:
     return _table(["", f"A: {label_a}", f"B: {label_b}"], [[n, va, vb] for (n, va), (_, vb) in zip(a, b)])
 
 
+PLUS_METHOD = ("Each dimension pooled over its base suites, as the leaderboard scores it; in parentheses the "
+               "episodes. The published rows are the upstream leaderboard's, on every task of the dimension.")
+
+
 def comparison_body(c: Comparison, heading: str = "##") -> list[str]:
     out = _method(c.label_a, c.label_b, c.alpha) + [f"{heading} Per suite", ""] + _summary(c)
+    if dimensions := dimension_results(c):
+        out += [f"{heading} LIBERO-Plus per dimension", "", PLUS_METHOD, ""]
+        out += _table(*dimension_table(dimensions, c.label_a, c.label_b))
     for pair in c.pairs:
         out += _tasks(pair, heading + "#")
     out += [f"{heading} Runs", ""]

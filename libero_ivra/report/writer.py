@@ -20,6 +20,7 @@ from urllib.parse import quote
 from libero_ivra.errors import UserError
 from libero_ivra.report.compare import Comparison
 from libero_ivra.report.history import Series
+from libero_ivra.report.plus import dimension_results
 from libero_ivra.report.render_html import VideoLink, comparison_html, history_html, nightly_html, run_html, sweep_html
 from libero_ivra.report.render_md import comparison_markdown, nightly_markdown, run_markdown, sweep_markdown
 from libero_ivra.report.single import RunReport
@@ -112,7 +113,8 @@ def write_comparison(report_dir: Path, store_path: Path, comparison: Comparison)
     link = _video_link(store_path.parent, report_dir)
     _write(report_dir, {
         "report.md": comparison_markdown(comparison),
-        "report.json": _json("compare", source, comparison.to_dict(), comparison.warnings()),
+        "report.json": _json("compare", source, {**comparison.to_dict(), "liberoplus": [
+            d.to_dict() for d in dimension_results(comparison)]}, comparison.warnings()),
         "report.html": comparison_html(comparison, link),
     })
     return report_dir / "report.html"
