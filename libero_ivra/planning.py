@@ -14,6 +14,7 @@ from typing import Any
 
 from libero_ivra.errors import UserError
 from libero_ivra.presets import load_suite
+from libero_ivra.presets.plus import BASE_SUITES, DIMENSIONS, plus_tasks
 from libero_ivra.stats import mcnemar_power, mcnemar_sample_size
 
 
@@ -91,10 +92,22 @@ def check_given_points(effect_points: float, discordance_points: float | None) -
                         "is refused)")
 
 
+def plus_plans(episodes: int) -> list[SuitePlan]:
+    """The plan per LIBERO-Plus dimension that builds here: its buildable tasks over the four base suites,
+    each of which the official protocol runs once (one initial state)."""
+    plans = []
+    for dimension in DIMENSIONS:
+        tasks = sum(t.buildable for b in BASE_SUITES for t in plus_tasks(f"{b}_plus_{dimension}"))
+        if tasks:
+            plans.append(SuitePlan(f"LIBERO-Plus {dimension}", tasks, math.ceil(episodes / tasks), 1))
+    return plans
+
+
 def make_plan(effect_points: float, discordance_points: float, alpha: float, power: float, suites: list[str],
-              discordance_source: str = "given") -> Plan:
+              discordance_source: str = "given", plus: bool = False) -> Plan:
     """The smallest paired sample whose two-sided exact McNemar test detects ``effect_points`` with ``power``,
-    at ``discordance_points`` percent of discordant pairs."""
+    at ``discordance_points`` percent of discordant pairs; in terms of ``suites``, or (``plus``) of the
+    LIBERO-Plus dimensions."""
     if not (math.isfinite(discordance_points) and 0 < discordance_points <= 100):
         raise UserError(f"the discordance must lie in (0, 100] points, got {discordance_points:g}")
     if math.isfinite(effect_points) and abs(effect_points) > discordance_points:
@@ -103,8 +116,8 @@ def make_plan(effect_points: float, discordance_points: float, alpha: float, pow
                         f"{discordance_points:g}")
     effect, discordance = effect_points / 100, discordance_points / 100
     episodes = mcnemar_sample_size(effect, discordance, alpha, power)
-    per_suite = []
-    for name in suites:
+    per_suite = plus_plans(episodes) if plus else []
+    for name in [] if plus else suites:
         s = load_suite(name)
         per_suite.append(SuitePlan(s.name, s.n_tasks, math.ceil(episodes / s.n_tasks), s.trials))
     return Plan(effect, discordance, discordance_source, alpha, power, episodes,

@@ -271,3 +271,14 @@ def test_fast_reset_carries_the_perturbation(episodes, dimension):
     if dimension == "layout":
         own = read_init_states(wheel_root() / "init_files" / "libero_newobj" / "libero_goal" / f"{task.name}.pruned_init")
         assert np.array_equal(env.init_states, own.reshape(1, -1))
+
+
+def test_plan_per_dimension():
+    from libero_ivra.planning import make_plan
+
+    plan = make_plan(1.0, 10.0, 0.05, 0.8, [], plus=True)
+    by_name = {s.suite: s for s in plan.suites}
+    assert list(by_name) == [f"LIBERO-Plus {d}" for d in ("camera", "robot", "language", "noise", "layout")]
+    assert (by_name["LIBERO-Plus layout"].tasks, by_name["LIBERO-Plus layout"].initial_states) == (696, 1)
+    assert by_name["LIBERO-Plus camera"].trials_per_task == math.ceil(plan.episodes / 1599)
+    assert not by_name["LIBERO-Plus camera"].fits  # one trial per task cannot detect a 1-point effect

@@ -42,6 +42,8 @@ def plan(
         None, help="Suite(s) to express the plan in (default: the runs' suite, else the standard suites)."),
     alpha: float = typer.Option(0.05, help="Significance level of the two-sided exact McNemar test."),
     power: float = typer.Option(0.8, help="Power to reach."),
+    plus: bool = typer.Option(False, "--plus", help="Express the plan per LIBERO-Plus dimension (its tasks that "
+                                                    "build here, over the four suites, one trial each)."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """How many paired episodes an exact McNemar test needs to detect an effect, in LIBERO terms.
@@ -72,7 +74,9 @@ def plan(
         source = f"{discordant} of {pooled.n} shared episodes of {from_runs[0]} and {from_runs[1]}"
         if suite is None:
             suites = [pair.suite_name]
-    result = make_plan(effect, discordance, alpha, power, suites, source)
+    if plus and suite is not None:
+        raise UserError("give either --suite or --plus, not both")
+    result = make_plan(effect, discordance, alpha, power, suites, source, plus=plus)
     if as_json:
         print(json.dumps(result.to_dict(), indent=2))
     else:
