@@ -9,11 +9,13 @@ runs one short episode after LIBERO's hard reset, then one after the fast reset.
 from __future__ import annotations
 
 import ast
+import hashlib
 import json
 import math
 import pickle
 import zipfile
 from dataclasses import replace
+from pathlib import Path
 from unittest import mock
 
 import numpy as np
@@ -186,7 +188,33 @@ def test_layout_init_states_read_without_torch_and_nothing_else(tmp_path):
 
 
 EPISODE_STEPS = 10  # short episodes: the env builds dominate
-PROTOCOL = replace(load_policy_preset("openvla").protocol, cameras=("agentview", "robot0_eye_in_hand"), image_size=64)
+#: As benchmarks/liberoplus_reference.py runs the wheel: both cameras at 128 px as rendered, seed(0)
+#: before every reset, robosuite 1.4.0, no settle phase.
+PROTOCOL = replace(load_policy_preset("openvla").protocol, cameras=("agentview", "robot0_eye_in_hand"), image_size=128,
+                   rotate_180=False, layouts="first", simulator="robosuite-1.4.0", wait_steps=0)
+GOLDEN = json.loads((Path(__file__).parent / "fixtures" / "liberoplus_reference.json").read_text())
+SETTLE = [0, 0, 0, 0, 0, 0, -1]
+
+
+def digest(a) -> str:
+    """As benchmarks/liberoplus_reference.py digests the wheel's arrays."""
+    a = np.ascontiguousarray(a)
+    return hashlib.sha256(f"{a.dtype.str}{a.shape}".encode() + a.tobytes()).hexdigest()[:16]
+
+
+def golden_record(env: LiberoTaskEnv, noise: bool) -> dict:
+    """The reference script's record of ``env``'s task, from a start of trial 0 and ``GOLDEN["steps"]`` settle steps."""
+    frames = env.start(0)
+    inner = env._env.env
+    camera = inner.sim.model.camera_name2id("agentview")
+    out = {"agentview": digest(frames["agentview"]), "wrist": digest(frames["robot0_eye_in_hand"]),
+           "state": digest(env._env.get_sim_state()), "cam_pos": inner.sim.model.cam_pos[camera].tolist(),
+           "cam_quat": inner.sim.model.cam_quat[camera].tolist(), "robot": type(inner.robots[0].robot_model).__name__}
+    if not noise:
+        for _ in range(GOLDEN["steps"]):
+            env.step(np.array(SETTLE), render=False)
+        out["state_after_steps"] = digest(env._env.get_sim_state())
+    return out
 #: One buildable task per dimension (goal): the first of each.
 DIMENSION_TASKS = {d: next(t for t in plus_tasks(f"libero_goal_plus_{d}") if t.buildable)
                    for d in ("camera", "robot", "language", "layout", "noise")}
@@ -231,7 +259,7 @@ def episodes():
                 hard = episode(env, 0, lambda: env.start(0), steps=EPISODE_STEPS)
                 env.hard_reset = False
                 fast = episode(env, 0, lambda: env.start(0), steps=EPISODE_STEPS)
-            out[dimension] = (env, hard, fast, list(noised))
+            out[dimension] = (env, hard, fast, list(noised), golden_record(env, dimension == "noise"))
             noised.clear()
         except BaseException:
             env.close()
@@ -246,7 +274,7 @@ def test_fast_reset_carries_the_perturbation(episodes, dimension):
     """The fast reset's episode is bit-identical to the hard reset's (sim, model, frames, RNG), and the
     perturbation is in the env: the camera's pose, the robot variant's null-space target, the
     BDDL's instruction, the layout's own initial state."""
-    env, (hard_reset, hard_steps), (fast_reset, fast_steps), noised = episodes[dimension]
+    env, (hard_reset, hard_steps), (fast_reset, fast_steps), noised, _ = episodes[dimension]
     assert hard_reset.differences(fast_reset) == [] and hard_steps.differences(fast_steps) == []
     inner, task = env._env.env, DIMENSION_TASKS[dimension]
     camera = inner.sim.model.camera_name2id("agentview")
@@ -282,3 +310,27 @@ def test_plan_per_dimension():
     assert (by_name["LIBERO-Plus layout"].tasks, by_name["LIBERO-Plus layout"].initial_states) == (696, 1)
     assert by_name["LIBERO-Plus camera"].trials_per_task == math.ceil(plan.episodes / 1599)
     assert not by_name["LIBERO-Plus camera"].fits  # one trial per task cannot detect a 1-point effect
+
+
+def _golden(benchmark: str, task_id: int) -> dict:
+    (record,) = [r for r in GOLDEN["tasks"] if (r["benchmark"], r["task_id"]) == (benchmark, task_id)]
+    return {k: v for k, v in record.items() if k not in ("benchmark", "task_id", "name")}
+
+
+@pytest.mark.parametrize("dimension", list(DIMENSION_TASKS))
+def test_first_frames_and_states_equal_the_wheels(episodes, dimension):
+    """Frames, sim state (after the initial state, and after the settle steps) and camera pose equal the
+    reference wheel's own env's (benchmarks/liberoplus_reference.py, run in the wheel's environment)."""
+    assert GOLDEN["size"] == PROTOCOL.image_size
+    assert episodes[dimension][4] == _golden(f"libero_goal_plus_{dimension}", DIMENSION_TASKS[dimension].task_id)
+
+
+def test_a_living_room_robot_variant_equals_the_wheels():
+    task = next(t for t in plus_tasks("libero_10_plus_robot") if t.buildable)
+    env = LiberoTaskEnv("libero_10_plus_robot", task.task_id, PROTOCOL)
+    try:
+        record = golden_record(env, noise=False)
+    finally:
+        env.close()
+    assert record["robot"] == f"OnTheGroundPanda{task.robot_state}"
+    assert record == _golden("libero_10_plus_robot", task.task_id)

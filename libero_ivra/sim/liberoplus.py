@@ -189,7 +189,10 @@ class _ArrayUnpickler(pickle.Unpickler):
         if (module, name) not in self.ALLOWED:
             raise pickle.UnpicklingError(f"{module}.{name} is not part of a NumPy array")
         if module.startswith("numpy") and module.endswith("multiarray"):
-            return importlib.import_module("numpy._core.multiarray")._reconstruct
+            try:  # NumPy 2 (NumPy 1 names it numpy.core: the reference environment's)
+                return importlib.import_module("numpy._core.multiarray")._reconstruct
+            except ImportError:
+                return importlib.import_module("numpy.core.multiarray")._reconstruct
         return getattr(importlib.import_module(module), name)
 
     def persistent_load(self, pid):
