@@ -43,7 +43,8 @@ def main(steps: int = 20) -> None:
         step_s[dimension] = (time.perf_counter() - t0) / steps
         frame = frames["agentview"]
         env.close()
-        print(f"{dimension:>9}: build + start {start_s[dimension]:.2f} s, rendered step {1000 * step_s[dimension]:.1f} ms",
+        print(f"{dimension:>9}: build + start {start_s[dimension]:.2f} s, "
+              f"rendered step {1000 * step_s[dimension]:.1f} ms",
               flush=True)
     noise_s = {}
     for n in range(1, 51, 10):  # one severity per kind: the kinds' costs differ far more than their severities'

@@ -334,3 +334,23 @@ def test_a_living_room_robot_variant_equals_the_wheels():
         env.close()
     assert record["robot"] == f"OnTheGroundPanda{task.robot_state}"
     assert record == _golden("libero_10_plus_robot", task.task_id)
+
+
+class GlobalDraws:
+    """A generator drawing from NumPy's global RNG as the wheel's noise functions do."""
+
+    def uniform(self, low, high, size=None):
+        return np.random.uniform(low, high, size)
+
+    def integers(self, low, high, size=None):
+        return np.random.randint(low, high, size=size)
+
+
+def test_noise_equals_the_wheels_given_its_draws():
+    """Every kind (ImageMagick's motion blur included) equals the wheel's output on the same frame when
+    drawn from the same numbers: this project's noise differs from the reference only in its stream."""
+    img = np.random.default_rng(0).integers(0, 256, size=(256, 256, 3), dtype=np.uint8)
+    img[100:140] = 255
+    for level, expected in GOLDEN["noise"].items():
+        np.random.seed(int(level))
+        assert digest(add_noise(img, int(level), GlobalDraws())) == expected, noise_kind(int(level))
