@@ -102,6 +102,25 @@ def test_comparison_html_renders_with_plots(tmp_path):
     assert len(image.getcolors(maxcolors=256 * 256) or range(256)) > 50
 
 
+def test_liberoplus_per_dimension_table_renders(tmp_path):
+    """A comparison on LIBERO-Plus suites: its per-dimension table, published rows marked, in the browser."""
+    store = open_store(tmp_path / "runs")
+    pairs = []
+    for suite in ("goal_plus_camera", "goal_plus_noise"):
+        common = dict(suite=suite, model="openvla", checkpoint=PLANTED_CHECKPOINT, tasks=(0, 1, 2, 3), trials=1)
+        pairs.append((add_run(store, spec(**common), lambda k: k.task_id < 2),
+                      add_run(store, spec(**common, ivra=True), lambda k: k.task_id < 3)))
+    html_path = write_comparison(tmp_path / "runs" / "report", tmp_path / "runs" / STORE_NAME, compare(store, pairs))
+    store.close()
+    dom = _run_chromium(tmp_path, html_path, "--dump-dom").stdout
+    table = dom[dom.index("LIBERO-Plus per dimension"):]
+    table = table[:table.index("</table>")]
+    headers = re.findall(r"<th>([^<]*)</th>", table)
+    assert headers == ["", "camera", "noise (published unverified)"]
+    assert "+25.0" in table and "4 of 1599 (0.3%)" in table and "4 of 1601 (0.2%)" in table
+    assert "◆ OpenVLA-OFT (published, full protocol)" in table and "56.4% (not comparable: coverage 0.3%)" in table
+
+
 def test_nightly_and_history_html_render(tmp_path):
     path = tmp_path / "nightly.toml"
     path.write_text(f'suites = ["goal"]\nmodels = ["{STAND_IN}"]\ntasks = [0, 1]\ntrials = 10\nmax_steps = 20\n')
