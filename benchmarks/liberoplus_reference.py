@@ -38,11 +38,12 @@ from libero_ivra.sim.liberoplus import read_init_states, wheel_root
 SIZE, STEPS = 128, 10
 SETTLE = [0, 0, 0, 0, 0, 0, -1]
 FIXTURE = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "liberoplus_reference.json"
-#: (benchmark, task id): the first buildable task of each dimension on LIBERO-Goal (the tasks of
-#: tests/test_liberoplus.py's envs), and LIBERO-10's first robot task (a living-room scene, where the
-#: robot stands on the ground: ``OnTheGroundPandaK``).
+#: (benchmark, task id): the first buildable task of each dimension on LIBERO-Goal (background:
+#: LIBERO-Object; the tasks of tests/test_liberoplus.py's envs), and LIBERO-10's first robot task
+#: (a living-room scene, where the robot stands on the ground: ``OnTheGroundPandaK``).
 SAMPLE = [("libero_goal_plus_camera", None), ("libero_goal_plus_robot", None), ("libero_goal_plus_language", None),
-          ("libero_goal_plus_layout", None), ("libero_goal_plus_noise", None), ("libero_10_plus_robot", None)]
+          ("libero_goal_plus_layout", None), ("libero_goal_plus_noise", None), ("libero_object_plus_background", None),
+          ("libero_10_plus_robot", None)]
 
 
 def digest(a) -> str:
