@@ -32,13 +32,13 @@ def torch_one_thread():
 @pytest.fixture(scope="session")
 def tiny_checkpoints(tmp_path_factory):
     """Tiny random checkpoints (seed 0) of every model kind, in ``<root>/openvla``, ``<root>/flower``, ``<root>/oft``,
-    ``<root>/smolvla`` and ``<root>/pi05``.
+    ``<root>/smolvla``, ``<root>/pi05`` and ``<root>/xvla``.
 
     Written once per test session: the pytest-xdist workers of one session share the folder (the first
     to arrive writes it under a lock; the others wait and read it)."""
     from filelock import FileLock
 
-    from libero_ivra.policies import flower, oft, openvla, pi05, smolvla
+    from libero_ivra.policies import flower, oft, openvla, pi05, smolvla, xvla
 
     shared = tmp_path_factory.getbasetemp().parent if os.environ.get("PYTEST_XDIST_WORKER") else \
         tmp_path_factory.getbasetemp()
@@ -50,6 +50,7 @@ def tiny_checkpoints(tmp_path_factory):
             oft.make_tiny_checkpoint(root / "oft", seed=0)
             smolvla.make_tiny_checkpoint(root / "smolvla", seed=0)
             pi05.make_tiny_checkpoint(root / "pi05", seed=0)
+            xvla.make_tiny_checkpoint(root / "xvla", seed=0)
             done.touch()
     return root
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-KINDS = ("openvla", "oft", "flower", "smolvla", "pi05")
+KINDS = ("openvla", "oft", "flower", "smolvla", "pi05", "xvla")
 
 
 @pytest.fixture
@@ -31,6 +31,7 @@ def test_each_file_a_kind_loads_is_in_its_fingerprint(tmp_path, hash_cache, tiny
     shutil.copytree(tiny_checkpoints / kind, folder)
     files = sorted(p for p in folder.rglob("*") if p.is_file())  # a tiny checkpoint holds only what is loaded
     assert kind != "smolvla" or folder / "smolvlm2_tiny" / "config.json" in files
+    assert kind != "xvla" or folder / "bart_tiny" / "tokenizer.json" in files
     seen = [_digest(kind, folder)]
     for path in files:  # one file at a time, each still readable: text gains a space, a weight's last byte flips
         data = path.read_bytes()

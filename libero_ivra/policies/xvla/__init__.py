@@ -7,7 +7,7 @@ runs it on LIBERO, with IVRA.
 checkpoint in LeRobot's layout.
 """
 
-from libero_ivra.policies.xvla.loading import load_xvla
+from libero_ivra.policies.xvla.loading import load_xvla, loaded_sources
 from libero_ivra.policies.xvla.modeling import XVLA
 from libero_ivra.policies.xvla.policy import XVLAPolicy, build_policy
 from libero_ivra.policies.xvla.tiny import make_tiny_checkpoint

@@ -42,13 +42,27 @@ class Loaded:
     folder: Path
 
 
-def tokenizer_folder(name: str, checkpoint: Path) -> Path:
-    """The tokenizer ``name`` names: next to the checkpoint, as given, or a hub id (cache first)."""
-    path = Path(name).expanduser()
-    for candidate in ([checkpoint / path] if not path.is_absolute() else []) + [path]:
-        if candidate.is_dir():
-            return candidate.resolve()
-    return hub.resolve(name, TOKENIZER_FILES, "X-VLA tokenizer").folder
+def tokenizer_source(name: str, checkpoint: Path) -> hub.Checkpoint:
+    """The tokenizer ``name`` names: a folder next to the checkpoint, a folder as given, or a hub id (cache first)."""
+    beside = checkpoint / Path(name).expanduser()
+    if not Path(name).expanduser().is_absolute() and beside.is_dir():
+        return hub.Checkpoint(beside.resolve(), True)
+    return hub.resolve(name, TOKENIZER_FILES, "X-VLA tokenizer")
+
+
+def tokenizer_name(cfg: XVLAConfig, processors: Processors) -> str:
+    """The tokenizer step's name, else the config's ``tokenizer_name`` (default facebook/bart-large)."""
+    return processors.tokenizer.name if processors.tokenizer and processors.tokenizer.name else cfg.tokenizer_name
+
+
+def read_settings(folder: Path) -> tuple[XVLAConfig, Processors]:
+    """The config and both processor pipelines of a checkpoint folder (JSON only, no weights)."""
+    return xvla_config(read_config(folder, POLICY_TYPE), f"X-VLA checkpoint {folder}"), read_processors(folder)
+
+
+def loaded_sources(folder: Path) -> dict[str, tuple[hub.Checkpoint, tuple[str, ...]]]:
+    """The tokenizer folder X-VLA reads besides its checkpoint, with its files, for the run's fingerprint."""
+    return {"tokenizer": (tokenizer_source(tokenizer_name(*read_settings(folder)), folder), TOKENIZER_FILES)}
 
 
 def load_tokenizer(folder: Path):
@@ -85,11 +99,8 @@ def load_model(folder: Path, cfg: XVLAConfig, device: torch.device, dtype: torch
 def load_xvla(folder: Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Loaded:
     """X-VLA from a LeRobot checkpoint folder, on ``device`` in ``dtype`` (default: the config's)."""
     folder = Path(folder)
-    cfg = xvla_config(read_config(folder, POLICY_TYPE), f"X-VLA checkpoint {folder}")
-    processors = read_processors(folder)  # before the weights: a missing file is found in milliseconds
-    # The tokenizer step's name, else the config's tokenizer_name (default facebook/bart-large).
-    name = processors.tokenizer.name if processors.tokenizer and processors.tokenizer.name else cfg.tokenizer_name
-    tokenizer = load_tokenizer(tokenizer_folder(name, folder))
+    cfg, processors = read_settings(folder)  # before the weights: a missing file is found in milliseconds
+    tokenizer = load_tokenizer(tokenizer_source(tokenizer_name(cfg, processors), folder).folder)
     processor = XVLAProcessor(cfg, processors, tokenizer, domain_id(folder))
     model = load_model(folder, cfg, resolve_device(device), dtype)
     return Loaded(model, processor, processors, folder)
