@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 from planted_stores import add_run, open_store
 
+from libero_ivra.kinds import REMOTE_KIND
 from libero_ivra.policies import CHECKPOINT_FILES
 from libero_ivra.presets import PLUMBING_KINDS, load_policy_preset, policy_names
 from libero_ivra.spec import build_spec
@@ -164,6 +165,7 @@ def test_the_first_failed_request_is_the_only_one(tmp_path, planted_flower_pair)
 
 
 def test_every_model_preset_declares_the_files_its_checkpoints_need():
-    """Checkpoints resolve before any model code is imported, from this declaration alone."""
-    kinds = {load_policy_preset(name).kind for name in policy_names()} - set(PLUMBING_KINDS)
+    """Checkpoints resolve before any model code is imported, from this declaration alone (the plumbing
+    policies and the presets of foreign servers load none)."""
+    kinds = {load_policy_preset(name).kind for name in policy_names()} - set(PLUMBING_KINDS) - {REMOTE_KIND}
     assert kinds and kinds <= set(CHECKPOINT_FILES)

@@ -171,6 +171,7 @@ class LiberoTaskEnv:
         self.benchmark, self.task_id = benchmark, task_id
         building, robots = contextlib.nullcontext(), {}
         self.noise = 0  # LIBERO-Plus's sensor noise on the agent view (sim/noise.py), 0: none
+        self._trial, self._steps = 0, 0  # the episode's trial and steps taken: the noise stream's key (start sets them)
         if is_plus(benchmark):  # LIBERO-Plus: the task's own scene, on the pinned wheel's files
             scene = plus_scene(benchmark, task_id, protocol.instruction_source, base_init_states)
             bddl, self.instruction, self.init_states = scene.bddl, scene.instruction, scene.init_states
