@@ -441,15 +441,17 @@ class Store:
     # -- runs ---------------------------------------------------------------------------------
 
     def create_run(self, run: str, spec: dict[str, Any], spec_hash: str, policy_hash: str, protocol_hash: str,
-                   fingerprint: dict[str, Any], first: EpisodeRecord | None = None) -> None:
+                   fingerprint: dict[str, Any], first: EpisodeRecord | None = None,
+                   started_at: float | None = None) -> None:
         """Add a run; with ``first``, together with its first episode (one transaction: a run row
-        never exists without an episode when the first commit fails)."""
+        never exists without an episode when the first commit fails). ``started_at`` is when the run
+        itself started (the command's start, before its set-up and first episode); default now."""
         with self._conn:
             self._conn.execute(
                 "INSERT INTO runs (run, spec, spec_hash, policy_hash, protocol_hash, fingerprint, started_at)"
                 " VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (run, json.dumps(spec, sort_keys=True), spec_hash, policy_hash, protocol_hash,
-                 json.dumps(fingerprint, sort_keys=True), time.time()),
+                 json.dumps(fingerprint, sort_keys=True), time.time() if started_at is None else started_at),
             )
             if first is not None:
                 self._insert_episode(run, first)

@@ -19,7 +19,7 @@ from libero_ivra.campaigns.baselines import load_baselines
 from libero_ivra.campaigns.history import history, record_night
 from libero_ivra.errors import UserError
 from libero_ivra.options import ExecutionOptions
-from libero_ivra.report.compare import Comparison, compare, compare_runs
+from libero_ivra.report.compare import Comparison, RunInfo, compare, compare_runs
 from libero_ivra.report.writer import write_nightly
 from libero_ivra.report.verdict import (
     NO_BASELINE,
@@ -175,15 +175,19 @@ def run_matrix(config: NightlyConfig, execute: Executor) -> list[str]:
 
 
 def _check(store: Store, run: str, baseline: str | None, thresholds: Thresholds) -> ConfigCheck:
-    label = store.get_run(run).stored_spec.label
+    row, episodes = store.get_run(run), store.episodes(run)
+    label = row.stored_spec.label
+    tonight = dict(tonight=RunInfo.of(row, episodes), successes=sum(e.success and not e.error for e in episodes))
     if baseline is None:
         hint = f"libero-ivra baseline accept {run} --store {store.path.parent}"
-        return ConfigCheck(label, run, None, None, Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`"))
+        return ConfigCheck(label, run, None, None, Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`"),
+                           **tonight)
     try:
         pair = compare_runs(store, baseline, run, exclude_errors=False)  # errors count as failures
     except UserError as e:
-        return ConfigCheck(label, run, baseline, None, Verdict(NOT_COMPARABLE, f"not comparable with its baseline: {e}"))
-    return ConfigCheck(label, run, baseline, pair, judge(pair.pooled, thresholds))
+        return ConfigCheck(label, run, baseline, None, Verdict(NOT_COMPARABLE, f"not comparable with its baseline: {e}"),
+                           **tonight)
+    return ConfigCheck(label, run, baseline, pair, judge(pair.pooled, thresholds), **tonight)
 
 
 def _ivra_pairs(store: Store, runs: list[str]) -> dict[str, list[tuple[str, str]]]:

@@ -115,6 +115,12 @@ def protocol_departures(spec_dict: dict[str, Any], spec: Any) -> list[str]:
     return out
 
 
+def departure_note(label: str, departures: tuple[str, ...] | list[str]) -> str:
+    """The note beside a run that departs from the full protocol, e.g. ``goal: not the full protocol (...)``."""
+    return (f"{label}: not the full protocol ({', '.join(departures)}); published rates, measured on the full "
+            "protocol, are not comparable")
+
+
 def _suite_steps(name: str) -> int | None:
     from libero_ivra.presets import load_suite
 
@@ -237,8 +243,7 @@ class PairComparison:
         lines = [f"run {r.run} is {r.status}" for r in (self.a, self.b) if not r.finished]
         departed = self.a.departures or self.b.departures
         if departed:
-            lines.append(f"{self.suite_name}: not the full protocol ({', '.join(departed)}); published rates, "
-                         "measured on the full protocol, are not comparable")
+            lines.append(departure_note(self.suite_name, departed))
         return lines
 
     def warnings(self, label_a: str, label_b: str) -> list[str]:

@@ -132,8 +132,10 @@ VERDICT_HEADER = ["configuration", "baseline run", "tonight's run", "baseline", 
 
 def verdict_row(c: ConfigCheck) -> list[str]:
     """One nightly configuration's cells under ``VERDICT_HEADER``."""
-    if c.comparison is None:
-        return [c.label, "-", c.run, "-", "-", "-", "-", "-", "-", c.verdict.text]
+    if c.comparison is None:  # no baseline (or none comparable): tonight's rate is still known
+        tonight = (f"{pct(c.tonight_rate)} ({c.successes}/{c.tonight.episodes})" if c.tonight_rate is not None
+                   else "-")
+        return [c.label, c.baseline or "-", c.run, "-", tonight, "-", "-", "-", "-", c.verdict.text]
     p = c.comparison.pooled
     return [c.label, c.baseline or "-", c.run, f"{pct(p.rate_a)} ({p.table.successes_a}/{p.table.n})",
             f"{pct(p.rate_b)} ({p.table.successes_b}/{p.table.n})", pts(p.table.delta),

@@ -166,7 +166,7 @@ def nightly_html(r: NightlyReport, link: VideoLink) -> str:
     verdicts = [Row(fmt.verdict_row(c), c.verdict.status.replace(" ", "") if c.comparison else "nobaseline")
                 for c in r.checks]
     return _render(
-        "nightly.html", f"Nightly regression report: {r.night}", warnings=r.warnings(),
+        "nightly.html", f"Nightly regression report: {r.night}", warnings=r.warnings(), notes=r.notes(),
         counts={s: sum(c.verdict.status == s for c in r.checks) for s in ("regressed", "improved", "unchanged")},
         configurations=len(r.checks), exit_code=r.exit_code, store=r.store, thresholds=r.thresholds.describe(),
         success=success, verdicts=Table(fmt.VERDICT_HEADER, verdicts),

@@ -112,7 +112,7 @@ def run_markdown(r: RunReport) -> str:
 
 def nightly_markdown(r: NightlyReport) -> str:
     counts = {s: sum(c.verdict.status == s for c in r.checks) for s in ("regressed", "improved", "unchanged")}
-    out = [f"# Nightly regression report: {r.night}", ""] + _warnings(r.warnings())
+    out = [f"# Nightly regression report: {r.night}", ""] + _warnings(r.warnings()) + _notes(r.notes())
     out += [f"**{counts['regressed']} regressed, {counts['improved']} improved, {counts['unchanged']} unchanged** "
             f"of {len(r.checks)} configurations (exit code {r.exit_code}). Store: `{r.store}`.", "",
             f"Each configuration is compared with its accepted baseline on the shared episodes. Regression: "

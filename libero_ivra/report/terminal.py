@@ -41,13 +41,15 @@ def print_comparison(console: Console, c: Comparison, html: Path) -> None:
 
 def print_nightly(console: Console, r: NightlyReport, html: Path) -> None:
     _warn(console, r.warnings())
+    for n in r.notes():
+        console.print(Text.assemble(("NOTE ", "bold"), n))
     table = Table(title=f"nightly {r.night}")
     for h in ("configuration", "baseline", "tonight", "verdict"):
         table.add_column(h)
     for c in r.checks:
         p = c.comparison.pooled if c.comparison else None
         style = _STYLE.get(c.verdict.status, "")
-        table.add_row(c.label, fmt.pct(p.rate_a) if p else "-", fmt.pct(p.rate_b) if p else "-",
+        table.add_row(c.label, fmt.pct(p.rate_a) if p else "-", fmt.pct(p.rate_b if p else c.tonight_rate),
                       Text(c.verdict.text, style=style))
     console.print(table)
     console.print(f"report: {html}  (exit code {r.exit_code})", highlight=False)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from libero_ivra.errors import UserError
-from libero_ivra.report.compare import Comparison, PairComparison, PairedResult
+from libero_ivra.report.compare import Comparison, PairComparison, PairedResult, RunInfo, departure_note
 
 REGRESSED, IMPROVED, UNCHANGED, NO_BASELINE, NOT_COMPARABLE = (
     "regressed", "improved", "unchanged", "no baseline", "not comparable")
@@ -38,7 +38,7 @@ class Thresholds:
     def describe(self) -> str:
         return (f"one-sided exact McNemar test at alpha = {self.alpha:g} on the paired episodes, "
                 f"and a change of at least {self.min_effect:g} percentage points; or a paired 95% interval "
-                f"wholly beyond {self.min_effect:g} points")
+                f"wholly below -{self.min_effect:g} or above +{self.min_effect:g} points")
 
     def smallest_detectable_drop(self, n: int) -> float | None:
         """The smallest drop (in points) the exact test can call significant on ``n`` paired episodes, or None.
@@ -55,9 +55,10 @@ class Thresholds:
         if drop is not None and drop <= self.min_effect:
             return None
         can = (f"the smallest drop it can detect is {drop:.1f} pts" if drop is not None
-               else "no drop can reach it; only a 95% interval wholly below the minimum effect flags a regression")
-        return (f"{label}: {n} paired episodes are too few for the exact test at alpha = {self.alpha:g} to detect "
-                f"a {self.min_effect:g}-pt drop: {can}")
+               else f"no drop can reach it; only a 95% interval wholly below -{self.min_effect:g} pts flags a regression")
+        episodes = f"{n} paired episodes are" if n != 1 else "1 paired episode is"
+        return (f"{label}: {episodes} too few for the exact test at alpha = {self.alpha:g} to detect a"
+                f" {self.min_effect:g}-pt drop: {can}")
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,21 @@ class ConfigCheck:
     baseline: str | None
     comparison: PairComparison | None
     verdict: Verdict
+    tonight: RunInfo | None = None  # tonight's run, known with or without a baseline
+    successes: int | None = None  # tonight's successes over its ``tonight.episodes`` (errors count as failures)
+
+    @property
+    def tonight_rate(self) -> float | None:
+        """Tonight's success rate on all its episodes (with no baseline there are no shared ones to pool)."""
+        if self.tonight is None or self.successes is None or not self.tonight.episodes:
+            return None
+        return self.successes / self.tonight.episodes
+
+    def notes(self) -> list[str]:
+        """Tonight's run when it departs from the full protocol (fewer tasks, trials or steps)."""
+        if self.tonight is None or not self.tonight.departures:
+            return []
+        return [departure_note(self.label, self.tonight.departures)]
 
     def warnings(self) -> list[str]:
         if self.comparison is None:
@@ -106,6 +122,9 @@ class ConfigCheck:
         return {
             "label": self.label, "run": self.run, "baseline": self.baseline, "status": self.verdict.status,
             "verdict": self.verdict.text, "comparison": self.comparison.to_dict() if self.comparison else None,
+            "tonight_success": self.tonight_rate, "tonight_successes": self.successes,
+            "tonight_episodes": self.tonight.episodes if self.tonight else None,
+            "departures": list(self.tonight.departures) if self.tonight else [],
         }
 
 
@@ -126,6 +145,9 @@ class NightlyReport:
         missing = [f"{c.label}: {c.verdict.text}" for c in self.checks if c.verdict.status in (NO_BASELINE, NOT_COMPARABLE)]
         return drift + power + missing
 
+    def notes(self) -> list[str]:
+        return [n for c in self.checks for n in c.notes()]
+
     @property
     def drifted(self) -> bool:
         return any(c.warnings() for c in self.checks)
@@ -142,5 +164,6 @@ class NightlyReport:
             "night": self.night, "store": self.store, "alpha": self.thresholds.alpha,
             "min_effect_pts": self.thresholds.min_effect, "test": self.thresholds.describe(),
             "fail_on_drift": self.fail_on_drift, "exit_code": self.exit_code, "warnings": self.warnings(),
+            "notes": self.notes(),
             "checks": [c.to_dict() for c in self.checks], "ivra_effect": [c.to_dict() for c in self.ivra_effect],
         }

@@ -73,6 +73,7 @@ class RunProgress:
         self._task = None
         self._run = ""
         self._total = 0
+        self._already = 0  # episodes the run held before this command: counted in done/total, not in the rates
         self._started = self._last_summary = time.monotonic()
         self._done = self._successes = self._errors = 0
         self._nodes: Counter[str] = Counter()  # episodes per Ray node label (Ray backend only)
@@ -99,12 +100,12 @@ class RunProgress:
         else:
             first = f"run {run}: {plan.total} episodes"
         self._console.print(first, highlight=False, markup=False)
-        self._run, self._total = run, len(plan.todo)
+        self._run, self._total, self._already = run, plan.total, already
         self._started = self._last_summary = time.monotonic()
         self._open_log(run)
         self._write_log(first)
         self._progress.start()
-        self._task = self._progress.add_task(run, total=len(plan.todo), success="-", nodes="")
+        self._task = self._progress.add_task(run, total=plan.total, completed=already, success="-", nodes="")
 
     def _open_log(self, run: str) -> None:
         if self._log_dir is None:
@@ -123,8 +124,10 @@ class RunProgress:
     def _summary(self) -> str:
         elapsed = time.monotonic() - self._started
         rate = f"{self._successes / self._done:.1%}" if self._done else "-"
-        eta = _clock(elapsed / self._done * (self._total - self._done)) if self._done else "-"
-        return (f"{self._run}: {self._done}/{self._total} episodes, success {self._successes}/{self._done} ({rate})"
+        eta = _clock(elapsed / self._done * (self._total - self._already - self._done)) if self._done else "-"
+        new = f" ({self._done} new)" if self._already else ""
+        return (f"{self._run}: {self._already + self._done}/{self._total} episodes{new}, "
+                f"success {self._successes}/{self._done}{' new' if self._already else ''} ({rate})"
                 + (f", {self._errors} errors" if self._errors else "") + f", elapsed {_clock(elapsed)}, ETA {eta}"
                 + (f", nodes {nodes}" if (nodes := self._node_counts()) else ""))
 
@@ -143,11 +146,12 @@ class RunProgress:
         if self._lines:
             self._console.print(line, highlight=False, markup=False, soft_wrap=True)
             now = time.monotonic()
-            if now - self._last_summary >= self._every_s or self._done == self._total:
+            if now - self._last_summary >= self._every_s or self._already + self._done == self._total:
                 self._last_summary = now
                 self._console.print(self._summary(), highlight=False, markup=False, soft_wrap=True)
             return
-        text = f"{self._successes}/{self._done}" + (f" ({self._errors} errors)" if self._errors else "")
+        text = (f"{self._successes}/{self._done}" + (" new" if self._already else "")
+                + (f" ({self._errors} errors)" if self._errors else ""))
         nodes = self._node_counts()
         self._progress.update(self._task, advance=1, success=text, nodes=f"nodes {nodes}" if nodes else "")
         if rec.error:

@@ -24,6 +24,7 @@ import os
 import shutil
 import signal
 import sqlite3
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -161,6 +162,7 @@ def execute(
     process writing the same store is a UserError naming it, or with ``wait`` is waited for
     (``on_wait`` hears whom for). An interrupt raises ``Stopped`` saying what the run has stored.
     """
+    started = time.time()  # the run's own start, recorded with its first episode
     options = options or ExecutionOptions()
     step_deadline_s()  # a bad $LIBERO_IVRA_WORKER_TIMEOUT_S is refused before anything starts
     policy_deadline_s()  # and so is a bad $LIBERO_IVRA_POLICY_TIMEOUT_S
@@ -186,7 +188,7 @@ def _execute_in(spec: RunSpec, out: Path, options: ExecutionOptions, fresh: bool
                 on_start(run, todo)
             return run, todo
         try:
-            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content, served))
+            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content, served), started)
         except (KeyboardInterrupt, Stopped) as e:
             signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
             held = stored_text(out / STORE_NAME, [run])
@@ -203,14 +205,17 @@ def _execute(
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
     fingerprint: dict,
+    started: float,
 ) -> None:
     if options.backend == "ray":
         from libero_ivra.run import ray_backend
 
         cluster = ray_backend.connect(options.ray_address)
         try:
-            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, lambda commit: ray_backend.run_pulled(
-                cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run)))
+            def pulled(commit: Callable[[EpisodeRecord], None]) -> None:
+                ray_backend.run_pulled(cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run))
+
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, started, pulled)
         finally:
             cluster.shutdown()
         return
@@ -226,7 +231,7 @@ def _execute(
                 evaluate(pool, policy, todo.todo, max_steps=spec.max_steps, base_seed=spec.seed,
                          on_episode=commit, recorder=recorder)
 
-            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, local)
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, started, local)
         finally:
             policy.close()
     finally:
@@ -241,6 +246,7 @@ def _run_and_commit(
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
     fingerprint: dict,
+    started: float,
     body: Callable[[Callable[[EpisodeRecord], None]], None],
 ) -> None:
     """Open (or create) the store and let ``body`` feed it finished episodes; a new run's row comes with its first.
@@ -257,7 +263,7 @@ def _run_and_commit(
             store.add_episode(run, rec)
         else:
             store.create_run(run, spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash,
-                             fingerprint, first=rec)
+                             fingerprint, first=rec, started_at=started)
             exists = True
         if on_episode:
             on_episode(rec)
