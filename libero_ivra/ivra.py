@@ -86,8 +86,9 @@ def _block_layout(layer: nn.Module) -> str:
     return "generic"
 
 
-def _resolve_layers(n_layers: int, requested: tuple[int, ...]) -> tuple[int, ...]:
-    """Map possibly negative indices onto ``range(n_layers)``; they must stay consecutive."""
+def resolve_layers(n_layers: int, requested: tuple[int, ...]) -> tuple[int, ...]:
+    """Map possibly negative indices onto ``range(n_layers)``; they must stay consecutive. A policy's
+    check before any episode (``check_policy``) calls it with the layer count its checkpoint config names."""
     resolved = []
     for index in requested:
         if not -n_layers <= index < n_layers:
@@ -195,7 +196,7 @@ class IVRAInjector:
         self._removed = False
         if not config.enabled:
             return
-        self.layer_indices = _resolve_layers(len(layers), config.layers)
+        self.layer_indices = resolve_layers(len(layers), config.layers)
         attachers = [(index, self._attacher(layers[index])) for index in self.layer_indices]
         for index, attach in attachers:
             attach(index, layers[index])

@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 
+from libero_ivra.cli.arms import DryRun, checked
 from libero_ivra.cli.console import console
 from libero_ivra.cli.executor import NIGHTLY, Executor
 from libero_ivra.cli.options import Server, Wait
@@ -21,6 +22,7 @@ def nightly(
                                                     "~/.cache/libero-ivra/nightly)."),
     server: Server = None,
     wait: Wait = False,
+    dry_run: DryRun = False,
 ) -> None:
     """Run the nightly matrix, judge each configuration against its baseline; exit 1 on a regression.
 
@@ -30,6 +32,8 @@ def nightly(
     from libero_ivra.report.terminal import print_nightly
 
     cfg = load_config(config, store, server)
+    if checked(cfg.specs(), cfg.execution, cfg.store, True, dry_run):
+        return
     with Executor(cfg.execution, fresh=True, wait=wait, hints=NIGHTLY) as execute:
         result = night(cfg, execute)
         print_nightly(console, result, write_night(cfg.report, result))

@@ -7,6 +7,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
+from libero_ivra.cli.arms import DryRun, checked
 from libero_ivra.cli.console import console
 from libero_ivra.cli.executor import Executor
 from libero_ivra.cli.options import (EXECUTION, IVRA_OVERRIDES, PRESETS, Checkpoint, Fresh, InstructionSource,
@@ -78,6 +79,7 @@ def compare(
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
                                                          "OUT/reports/A_vs_B/, listed in OUT/reports/index.html."),
+    dry_run: DryRun = False,
     ivra_overrides: dict = None,
     options: Any = None,
 ) -> None:
@@ -92,16 +94,18 @@ def compare(
         raise UserError("give either --runs A B or --suite and --model, not both")
     if not runs and not (suite and model):
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
+    if runs and dry_run:
+        raise UserError("--dry-run plans the A/B runs of --suite and --model; --runs compares stored runs")
+    specs = None if runs else ab_specs(list(parse_names(suite, "--suite")), model, tasks=parse_ints(tasks, "--tasks"),
+                                        trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
+                                        server=server, instruction_source=instruction_source, **ivra_overrides)
+    if specs and checked([s for pair in specs for s in pair], options, out, fresh, dry_run):
+        return
     with Executor(options, fresh=fresh, wait=wait) as execute:
-        if runs:
-            pairs = [whole_run_names(out / STORE_NAME, runs)]
-        else:
-            specs = ab_specs(list(parse_names(suite, "--suite")), model, tasks=parse_ints(tasks, "--tasks"),
-                             trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
-                             server=server, instruction_source=instruction_source, **ivra_overrides)
+        if not runs:
             for a, _ in specs:
                 print_coverage(a)
-            pairs = run_ab(specs, out, execute)
+        pairs = [whole_run_names(out / STORE_NAME, runs)] if runs else run_ab(specs, out, execute)
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:
             comparison = compare_pairs(store, pairs)
@@ -136,6 +140,7 @@ def sweep(
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
     yes: bool = typer.Option(False, "--yes", help="Run a grid over the cap of 1000 grid points."),
+    dry_run: DryRun = False,
     options: Any = None,
 ) -> None:
     """Sweep IVRA settings: one baseline (IVRA off) and one paired run per grid point; a heatmap per suite."""
@@ -160,6 +165,8 @@ def sweep(
     plans = sweep_specs(list(parse_names(suite, "--suite")), model, grid, tasks=parse_ints(tasks, "--tasks"),
                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
                         ivra_clip=ivra_clip, server=server, on_suite=announce)
+    if checked([s for p in plans for s in (p.baseline, *p.cells)], options, out, fresh, dry_run):
+        return
     with Executor(options, fresh=fresh, wait=wait) as execute:
         runs = run_sweep(plans, out, execute)
         store_path = out / STORE_NAME

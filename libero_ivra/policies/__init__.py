@@ -22,8 +22,9 @@ from libero_ivra.kinds import (CHECKPOINT_FILES, IMPORT_PATH_FORM, MODEL_KINDS, 
 from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies.base import Policy
 
-__all__ = ["CHECKPOINT_FILES", "IMPORT_PATH_FORM", "MODEL_KINDS", "Policy", "build_policy", "check_kind", "is_import_path",
-           "kind_names", "loaded_sources", "locate_checkpoint", "policy_class", "takes_ivra"]
+__all__ = ["CHECKPOINT_FILES", "IMPORT_PATH_FORM", "MODEL_KINDS", "Policy", "build_policy", "check_kind",
+           "check_policy", "is_import_path", "kind_names", "loaded_sources", "locate_checkpoint", "policy_class",
+           "takes_ivra"]
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -58,6 +59,41 @@ def loaded_sources(kind: str, folder: Path) -> dict[str, tuple[Checkpoint, tuple
     return sources(folder) if sources else {}
 
 
+def _device(preset, device_name: str):
+    """The torch device a policy runs on; a named device must exist, for every policy (plumbing ones
+    included, which run on the CPU whatever is named)."""
+    from libero_ivra.policies.device import resolve_device
+
+    if preset.kind in PLUMBING_KINDS and device_name in ("auto", "cpu"):
+        return None
+    return resolve_device(device_name)
+
+
+def _own_class(spec: RunSpec) -> type[Policy]:
+    """The class an import-path kind names, refused with IVRA on when it does not apply it."""
+    cls = policy_class(spec.preset.kind)
+    if spec.ivra.enabled and not getattr(cls, "applies_ivra", False):
+        raise UserError(f"policy {spec.preset.kind} does not apply IVRA (its class sets no applies_ivra = True): "
+                        "run it without --ivra")
+    return cls
+
+
+def check_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> None:
+    """Everything ``build_policy`` would refuse that is known without loading weights: the device, the
+    checkpoint, the model's config files and IVRA against the model's layer count (the model package's
+    ``check_policy``), one's own class. A campaign calls it on every arm before its first episode."""
+    preset = spec.preset
+    _device(preset, (options or ExecutionOptions()).device)
+    if preset.kind in PLUMBING_KINDS:
+        return
+    checkpoint = locate_checkpoint(preset, spec.suite, spec.checkpoint)
+    if is_import_path(preset.kind):
+        _own_class(spec)
+        return
+    module = importlib.import_module(f"libero_ivra.policies.{preset.kind}")
+    module.check_policy(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra)
+
+
 def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Policy:
     """Instantiate the policy a run spec names, on the device the execution options name."""
     preset = spec.preset
@@ -69,20 +105,12 @@ def build_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> Poli
     if preset.kind in PLUMBING_KINDS:
         from libero_ivra.policies.plumbing import RandomPolicy, ZeroPolicy
 
-        if device_name not in ("auto", "cpu"):  # the same rule for every policy: a named device must exist
-            from libero_ivra.policies.device import resolve_device
-
-            resolve_device(device_name)
+        _device(preset, device_name)
         return (ZeroPolicy if preset.kind == "zero" else RandomPolicy)(preset.protocol)
     checkpoint = locate_checkpoint(preset, spec.suite, spec.checkpoint)
-    from libero_ivra.policies.device import resolve_device
-
-    device = resolve_device(device_name)
+    device = _device(preset, device_name)
     if is_import_path(preset.kind):
-        cls = policy_class(preset.kind)
-        if spec.ivra.enabled and not getattr(cls, "applies_ivra", False):
-            raise UserError(f"policy {preset.kind} does not apply IVRA (its class sets no applies_ivra = True): "
-                            "run it without --ivra")
+        cls = _own_class(spec)
         try:
             return cls(preset, suite=spec.suite, checkpoint=checkpoint, ivra=spec.ivra, device=device)
         except UserError:

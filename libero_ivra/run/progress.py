@@ -42,7 +42,8 @@ def episode_line(run: str, rec: EpisodeRecord) -> str:
             f"{rec.steps} steps, {rec.wall_s:.1f} s" + (f" ({shorten(' '.join(rec.error.split()), 160)})" if rec.error else ""))
 
 
-def _clock(seconds: float) -> str:
+def clock(seconds: float) -> str:
+    """E.g. ``0:02:05``."""
     s = int(round(seconds))
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
@@ -124,11 +125,11 @@ class RunProgress:
     def _summary(self) -> str:
         elapsed = time.monotonic() - self._started
         rate = f"{self._successes / self._done:.1%}" if self._done else "-"
-        eta = _clock(elapsed / self._done * (self._total - self._already - self._done)) if self._done else "-"
+        eta = clock(elapsed / self._done * (self._total - self._already - self._done)) if self._done else "-"
         new = f" ({self._done} new)" if self._already else ""
         return (f"{self._run}: {self._already + self._done}/{self._total} episodes{new}, "
                 f"success {self._successes}/{self._done}{' new' if self._already else ''} ({rate})"
-                + (f", {self._errors} errors" if self._errors else "") + f", elapsed {_clock(elapsed)}, ETA {eta}"
+                + (f", {self._errors} errors" if self._errors else "") + f", elapsed {clock(elapsed)}, ETA {eta}"
                 + (f", nodes {nodes}" if (nodes := self._node_counts()) else ""))
 
     def _node_counts(self) -> str:

@@ -9,7 +9,7 @@ checkpoint in the released layout.
 from libero_ivra.policies.flower.config import FlowerConfig
 from libero_ivra.policies.flower.loading import HUB_PATTERNS, load_flower, load_tokenizer
 from libero_ivra.policies.flower.modeling import FLOWER, visual_patch_starts
-from libero_ivra.policies.flower.policy import FLOWERPolicy, build_policy
+from libero_ivra.policies.flower.policy import FLOWERPolicy, build_policy, check_policy
 from libero_ivra.policies.flower.tiny import make_tiny_checkpoint
 
 __all__ = [
@@ -17,7 +17,7 @@ __all__ = [
     "FLOWER",
     "FLOWERPolicy",
     "FlowerConfig",
-    "build_policy",
+    "build_policy", "check_policy",
     "load_flower",
     "load_tokenizer",
     "make_tiny_checkpoint",

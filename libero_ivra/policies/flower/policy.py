@@ -142,13 +142,19 @@ def flow_table(source: str) -> Path | None:
         raise UserError(f"<Flow> embedding source {source}: {e}") from None
 
 
+def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
+    """What ``build_policy`` refuses before it reads weights: unknown settings. FLOWER's encoder depth is
+    read from its weights, so its IVRA settings are checked when the policy is built."""
+    unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
+    if unknown:
+        raise UserError(f"model preset {preset.name!r}: unknown FLOWER settings {', '.join(unknown)}")
+
+
 def build_policy(
     preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> FLOWERPolicy:
     """FLOWER for a suite from a resolved checkpoint folder."""
-    unknown = sorted(set(preset.model) - set(_MODEL_SETTINGS))
-    if unknown:
-        raise UserError(f"model preset {preset.name!r}: unknown FLOWER settings {', '.join(unknown)}")
+    check_policy(preset, suite=suite, checkpoint=checkpoint, ivra=ivra)
     table = flow_table(str(preset.model.get(FLOW_EMBEDDING_SETTING, FLOW_EMBEDDING_STAND_IN)))
     model, report = load_flower(checkpoint.folder, device=device, flow_table=table)
     try:

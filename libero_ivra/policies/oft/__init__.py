@@ -10,7 +10,7 @@ the released checkpoints, on the Prismatic network it shares with OpenVLA (``pol
 
 from libero_ivra.policies.oft.loading import HUB_PATTERNS, load_oft
 from libero_ivra.policies.oft.modeling import OpenVLAOFT
-from libero_ivra.policies.oft.policy import OFTPolicy, build_policy
+from libero_ivra.policies.oft.policy import OFTPolicy, build_policy, check_policy
 from libero_ivra.policies.oft.tiny import make_tiny_checkpoint
 
-__all__ = ["HUB_PATTERNS", "OFTPolicy", "OpenVLAOFT", "build_policy", "load_oft", "make_tiny_checkpoint"]
+__all__ = ["HUB_PATTERNS", "OFTPolicy", "OpenVLAOFT", "build_policy", "check_policy", "load_oft", "make_tiny_checkpoint"]

@@ -27,7 +27,8 @@ from libero_ivra.policies.oft.loading import load_oft, load_processor, load_stat
 from libero_ivra.policies.oft.modeling import NUM_ACTIONS_CHUNK, OpenVLAOFT
 from libero_ivra.policies.openvla.actions import postprocess_gripper, resolve_unnorm_key
 from libero_ivra.policies.prismatic.observation import libero_preprocess
-from libero_ivra.policies.prismatic.policy import check_settings, release_model
+from libero_ivra.policies.prismatic.loading import read_config
+from libero_ivra.policies.prismatic.policy import check_llm_layers, check_settings, release_model
 from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 
 #: num_images_in_input: the third-person camera, then the wrist camera.
@@ -111,17 +112,30 @@ class OFTPolicy(ChunkingPolicy):
         release_model(self)
 
 
+def _checked(preset: PolicyPreset, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig):
+    """The chunk, the statistics key and the suite's statistics, once settings, set-up, statistics and
+    IVRA's layers (against the config's Llama depth) pass."""
+    check_settings(preset, ivra, _MODEL_SETTINGS, "OpenVLA-OFT")
+    chunk = preset.model.get("chunk", NUM_ACTIONS_CHUNK)
+    check_setup(preset.protocol, chunk)
+    statistics = load_statistics(checkpoint.folder)
+    key = resolve_unnorm_key(statistics, suite.checkpoint_suite)
+    stats = suite_statistics(statistics, key)
+    check_llm_layers(read_config(checkpoint.folder), ivra)
+    return chunk, key, stats
+
+
+def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
+    """What ``build_policy`` refuses before it reads weights."""
+    _checked(preset, suite, checkpoint, ivra)
+
+
 def build_policy(
     preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> OFTPolicy:
     """The OpenVLA-OFT policy for a suite: bf16 on CUDA, float32 on CPU, in the preset's numerics mode."""
-    check_settings(preset, ivra, _MODEL_SETTINGS, "OpenVLA-OFT")
-    chunk = preset.model.get("chunk", NUM_ACTIONS_CHUNK)
-    check_setup(preset.protocol, chunk)
+    chunk, key, (action_stats, proprio_stats) = _checked(preset, suite, checkpoint, ivra)
     folder = checkpoint.folder
-    statistics = load_statistics(folder)
-    key = resolve_unnorm_key(statistics, suite.checkpoint_suite)
-    action_stats, proprio_stats = suite_statistics(statistics, key)
     processor = load_processor(folder)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     model = load_oft(folder, device=device, dtype=dtype)

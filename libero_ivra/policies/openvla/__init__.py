@@ -11,7 +11,7 @@ Prismatic's, shared with OpenVLA-OFT: ``policies.prismatic.processing`` and ``.o
 
 from libero_ivra.policies.openvla.loading import HUB_PATTERNS, load_openvla
 from libero_ivra.policies.openvla.modeling import OpenVLA
-from libero_ivra.policies.openvla.policy import OpenVLAPolicy, build_policy
+from libero_ivra.policies.openvla.policy import OpenVLAPolicy, build_policy, check_policy
 from libero_ivra.policies.openvla.tiny import make_tiny_checkpoint
 
-__all__ = ["HUB_PATTERNS", "OpenVLA", "OpenVLAPolicy", "build_policy", "load_openvla", "make_tiny_checkpoint"]
+__all__ = ["HUB_PATTERNS", "OpenVLA", "OpenVLAPolicy", "build_policy", "check_policy", "load_openvla", "make_tiny_checkpoint"]

@@ -21,7 +21,7 @@ from libero_ivra.policies.openvla.actions import check_bounds, postprocess_gripp
 from libero_ivra.policies.openvla.loading import load_config, load_from_folder
 from libero_ivra.policies.openvla.modeling import OpenVLA
 from libero_ivra.policies.prismatic.observation import libero_preprocess
-from libero_ivra.policies.prismatic.policy import check_settings, release_model
+from libero_ivra.policies.prismatic.policy import check_llm_layers, check_settings, release_model
 from libero_ivra.policies.prismatic.processing import PrismaticProcessor
 
 _MODEL_SETTINGS = ("center_crop", "numerics")
@@ -69,16 +69,28 @@ class OpenVLAPolicy(Policy):
         release_model(self)
 
 
+def _checked_config(preset: PolicyPreset, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig):
+    """The config and the suite's action-statistics key, once the settings, statistics and IVRA layers pass."""
+    check_settings(preset, ivra, _MODEL_SETTINGS, "OpenVLA")
+    config = load_config(checkpoint.folder, checkpoint.local)
+    unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
+    entry = config.norm_stats[unnorm_key]
+    check_bounds(entry.get("action") if isinstance(entry, dict) else None, 7, f"action statistics {unnorm_key!r}")
+    check_llm_layers(config, ivra)
+    return config, unnorm_key
+
+
+def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
+    """What ``build_policy`` refuses before it reads weights: settings, statistics, IVRA against the depth."""
+    _checked_config(preset, suite, checkpoint, ivra)
+
+
 def build_policy(
     preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig, device: torch.device
 ) -> OpenVLAPolicy:
     """The OpenVLA policy for a suite: bf16 on CUDA, float32 on CPU, in the preset's numerics mode."""
-    check_settings(preset, ivra, _MODEL_SETTINGS, "OpenVLA")
+    config, unnorm_key = _checked_config(preset, suite, checkpoint, ivra)
     folder = checkpoint.folder
-    config = load_config(folder, checkpoint.local)
-    unnorm_key = resolve_unnorm_key(config.norm_stats, suite.checkpoint_suite)
-    entry = config.norm_stats[unnorm_key]
-    check_bounds(entry.get("action") if isinstance(entry, dict) else None, 7, f"action statistics {unnorm_key!r}")
     processor = PrismaticProcessor.from_pretrained(folder)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     model = load_from_folder(folder, config, device=device, dtype=dtype, attn_implementation="sdpa")

@@ -38,9 +38,7 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
     from libero_ivra.policies.pi05.processing import Pi05Processor
     from libero_ivra.policies.pi05.tokenizer import load_tokenizer
 
-    unknown = sorted(set(preset.model) - set(MODEL_SETTINGS))
-    if unknown:
-        raise UserError(f"model preset {preset.name!r}: unknown π0.5 settings {', '.join(unknown)}")
+    _check_settings(preset)
     folder = checkpoint.folder
     config = read_config(folder)
     chosen = config.with_settings({k: v for k, v in preset.model.items() if k == "n_action_steps"},
@@ -65,6 +63,29 @@ def loaded_sources(folder) -> dict[str, tuple[Checkpoint, tuple[str, ...]]]:
 
     source = tokenizer_source(folder)
     return {} if source is None else {"tokenizer": (source, (TOKENIZER_FILE,))}
+
+
+def _check_settings(preset: PolicyPreset) -> None:
+    unknown = sorted(set(preset.model) - set(MODEL_SETTINGS))
+    if unknown:
+        raise UserError(f"model preset {preset.name!r}: unknown π0.5 settings {', '.join(unknown)}")
+
+
+def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
+    """What ``build_policy`` refuses in the settings, the config and IVRA against the VLM's depth, read
+    from ``config.json`` alone (no weights): every arm of a campaign is checked before its first episode."""
+    from libero_ivra.ivra import resolve_layers
+    from libero_ivra.policies.pi05.config import read_config
+    from libero_ivra.policies.pi05.policy import check_ivra
+
+    _check_settings(preset)
+    config = read_config(checkpoint.folder)
+    check_ivra(ivra)
+    if ivra.enabled:
+        try:
+            resolve_layers(config.shape.vlm.depth, ivra.layers)
+        except ValueError as e:
+            raise UserError(f"π0.5 IVRA settings: {e}") from None
 
 
 def make_tiny_checkpoint(directory, seed: int = 0):

@@ -62,10 +62,7 @@ class Pi05Policy(LeRobotChunkingPolicy):
         return self.model.model.action_in_proj.weight.device
 
     def configure_ivra(self, ivra: IVRAConfig) -> None:
-        if ivra.source and ivra.source not in IVRA_SOURCES:
-            raise UserError(f"unknown π0.5 IVRA source {ivra.source!r}; use {', '.join(IVRA_SOURCES)}")
-        if ivra.enabled and ivra.spans != "patches":
-            raise UserError("π0.5 IVRA mixes each camera's 256 patch tokens (spans = 'patches')")
+        check_ivra(ivra)
         if self.injector is not None:
             self.injector.remove()
             self.injector = None
@@ -93,3 +90,11 @@ class Pi05Policy(LeRobotChunkingPolicy):
 
     def close(self) -> None:
         self.configure_ivra(IVRAConfig())
+
+
+def check_ivra(ivra: IVRAConfig) -> None:
+    """The IVRA settings π0.5 takes (the layers are checked against the VLM's depth by the injector)."""
+    if ivra.source and ivra.source not in IVRA_SOURCES:
+        raise UserError(f"unknown π0.5 IVRA source {ivra.source!r}; use {', '.join(IVRA_SOURCES)}")
+    if ivra.enabled and ivra.spans != "patches":
+        raise UserError("π0.5 IVRA mixes each camera's 256 patch tokens (spans = 'patches')")

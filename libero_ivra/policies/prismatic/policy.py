@@ -8,6 +8,8 @@ from collections.abc import Iterable
 import torch
 
 from libero_ivra.errors import UserError
+from libero_ivra.ivra import resolve_layers
+from libero_ivra.policies.prismatic.config import OpenVLAConfig, text_config_effective
 from libero_ivra.presets import IVRAConfig, PolicyPreset
 
 
@@ -20,6 +22,16 @@ def check_settings(preset: PolicyPreset, ivra: IVRAConfig, known: Iterable[str],
         # "released" names the span layout of FLOWER's released IVRA code; a Prismatic image is one
         # block of patch tokens, so only "patches" means anything here.
         raise UserError(f"{family} IVRA spans must be 'patches' (its image tokens are all patches), got {ivra.spans!r}")
+
+
+def check_llm_layers(config: OpenVLAConfig, ivra: IVRAConfig) -> None:
+    """IVRA's layers against the Llama depth the checkpoint's ``text_config`` names (no weights read)."""
+    if not ivra.enabled:
+        return
+    try:
+        resolve_layers(text_config_effective(config.text_config)["num_hidden_layers"], ivra.layers)
+    except ValueError as e:
+        raise UserError(str(e)) from None
 
 
 def release_model(policy) -> None:

@@ -9,8 +9,8 @@ random checkpoint in the released layout.
 from libero_ivra.policies.smolvla.config import SmolVLAConfig
 from libero_ivra.policies.smolvla.loading import load_smolvla, loaded_sources
 from libero_ivra.policies.smolvla.modeling import SmolVLA
-from libero_ivra.policies.smolvla.policy import SmolVLAPolicy, build_policy
+from libero_ivra.policies.smolvla.policy import SmolVLAPolicy, build_policy, check_policy
 from libero_ivra.policies.smolvla.tiny import make_tiny_checkpoint
 
-__all__ = ["SmolVLA", "SmolVLAConfig", "SmolVLAPolicy", "build_policy", "load_smolvla", "loaded_sources",
-           "make_tiny_checkpoint"]
+__all__ = ["SmolVLA", "SmolVLAConfig", "SmolVLAPolicy", "build_policy", "check_policy", "load_smolvla",
+           "loaded_sources", "make_tiny_checkpoint"]

@@ -67,10 +67,14 @@ def load_tokenizer(folder: Path):
         raise UserError(f"the SmolVLA tokenizer in {folder} cannot be read: {str(e).splitlines()[0]}") from None
 
 
+def policy_config(folder: Path) -> SmolVLAConfig:
+    """The checkpoint's ``config.json`` as a ``SmolVLAConfig`` (checked as it is read)."""
+    return SmolVLAConfig.from_dict(read_config(folder, POLICY_TYPE), str(folder / "config.json"))
+
+
 def read_settings(folder: Path) -> tuple[SmolVLAConfig, Processors]:
     """The config and processors of a SmolVLA checkpoint folder (no weights read)."""
-    cfg = SmolVLAConfig.from_dict(read_config(folder, POLICY_TYPE), str(folder / "config.json"))
-    return cfg, read_processors(folder)
+    return policy_config(folder), read_processors(folder)
 
 
 def base_sources(folder: Path, cfg: SmolVLAConfig, processors: Processors) -> dict[str, Checkpoint]:
@@ -86,6 +90,13 @@ def base_sources(folder: Path, cfg: SmolVLAConfig, processors: Processors) -> di
 def loaded_sources(folder: Path) -> dict[str, tuple[Checkpoint, tuple[str, ...]]]:
     """``base_sources`` of a checkpoint folder with the files read from each, for the run's fingerprint."""
     return {role: (source, BASE_VLM_FILES) for role, source in base_sources(folder, *read_settings(folder)).items()}
+
+
+def vlm_layer_count(folder: Path) -> int:
+    """The layers of the VLM the checkpoint runs (its ``num_vlm_layers``), from the config files alone."""
+    folder = Path(folder)
+    cfg, processors = read_settings(folder)
+    return base_config(base_sources(folder, cfg, processors)["base VLM"].folder, cfg).text_config.num_hidden_layers
 
 
 def load_smolvla(folder: Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Loaded:

@@ -27,7 +27,7 @@ from libero_ivra.policies.lerobot.config import ACTION_KEY, STATE_KEY
 from libero_ivra.policies.lerobot.policy import LeRobotChunkingPolicy, check_model_settings
 from libero_ivra.policies.smolvla import ivra as smolvla_ivra
 from libero_ivra.policies.smolvla.config import CAMERA_KEYS
-from libero_ivra.policies.smolvla.loading import Loaded, load_smolvla
+from libero_ivra.policies.smolvla.loading import Loaded, load_smolvla, vlm_layer_count
 
 #: Model settings of the preset (``[model]``) this package reads.
 MODEL_SETTINGS = ("numerics", "n_action_steps", "num_steps")
@@ -129,3 +129,14 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
     settings = loaded.model.config.with_settings(steps, f"model preset {preset.name!r}")
     return SmolVLAPolicy(loaded, preset.protocol, numerics=preset.numerics, ivra=ivra,
                          n_action_steps=settings.n_action_steps, num_steps=settings.num_steps)
+
+
+def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
+    """What ``build_policy`` refuses in the settings, the configs and IVRA against the VLM's layer count,
+    read from the checkpoint's and the base VLM's config files (no weights)."""
+    check_model_settings(preset, MODEL_SETTINGS, "SmolVLA")
+    if ivra.enabled:
+        try:
+            smolvla_ivra.resolve_layers(ivra, vlm_layer_count(checkpoint.folder))
+        except ValueError as e:
+            raise UserError(f"SmolVLA IVRA settings: {e}") from None
