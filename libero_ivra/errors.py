@@ -1,6 +1,8 @@
 """Errors a user can fix: the CLI prints them as one line and exits with status 2."""
 
+import difflib
 import traceback
+from collections.abc import Iterable
 
 #: Longest value a message repeats in full; longer ones are cut (a 5,000-character name says nothing more).
 SHOWN_CHARS = 80
@@ -16,6 +18,13 @@ def describe(exc: BaseException) -> str:
     tb = traceback.extract_tb(exc.__traceback__)
     where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
     return f"{type(exc).__name__}: {exc}{where}"
+
+
+def did_you_mean(value: str, choices: Iterable[str]) -> str:
+    """`` (did you mean 'goal'?)`` for the choice closest to a mistyped ``value`` (as click offers one for a
+    mistyped command), or ``""`` when none is close."""
+    close = difflib.get_close_matches(value, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 class UserError(Exception):

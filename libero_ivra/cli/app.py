@@ -8,6 +8,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="LIBERO bench
 
 app.command()(runs.run)
 app.command()(looking.suites)
+app.add_typer(looking.preset_app, name="preset")
 app.command()(looking.results)
 app.command("make-tiny")(tools.make_tiny)
 app.command()(runs.compare)

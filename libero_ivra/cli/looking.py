@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 
 from libero_ivra.cli.console import console
-from libero_ivra.cli.options import IVRA_OVERRIDES, KINDS, Checkpoint, Device, listed, whole_run_names, with_options
+from libero_ivra.cli.options import IVRA_OVERRIDES, KINDS, PRESETS, Checkpoint, Device, listed, whole_run_names, with_options
 from libero_ivra.errors import UserError
 
 def suites(
@@ -56,6 +56,19 @@ def suites(
             for t in s["tasks"]:
                 table.add_row(str(t["task_id"]), t["instruction"])
         console.print(table)
+
+
+preset_app = typer.Typer(no_args_is_help=True, help="The policy presets (policies/*.toml).")
+
+
+@preset_app.command("show")
+def preset_show(
+    name: str = typer.Argument(..., help=f"Preset ({listed(PRESETS)}) or a preset TOML file."),
+) -> None:
+    """Print a preset whole, every default written out: a starting point for one's own (docs/policies.md)."""
+    from libero_ivra.presets import load_policy_preset, preset_toml
+
+    print(preset_toml(load_policy_preset(name)), end="")
 
 
 def results(

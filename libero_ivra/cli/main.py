@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     from libero_ivra.spec import WARNED_FLOW_SOURCES
 
     command = typer.main.get_command(app)
+    _no_flag_metavars(command)
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         _refuse_unusable_arguments(sys.argv[1:] if argv is None else argv)
@@ -59,6 +60,25 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+def _no_flag_metavars(command) -> None:
+    """typer's help shows a flag's type, ``<bool>``, as if it took a value (``--json true`` is refused):
+    flags show none."""
+    for param in command.params:
+        if getattr(param, "is_flag", False):
+            param.metavar = ""
+    help_option = command.get_help_option
+
+    def without_metavar(ctx):
+        option = help_option(ctx)  # click makes --help per context
+        if option is not None:
+            option.metavar = ""
+        return option
+
+    command.get_help_option = without_metavar
+    for sub in getattr(command, "commands", {}).values():
+        _no_flag_metavars(sub)
 
 
 def _refuse_unusable_arguments(argv: list[str]) -> None:

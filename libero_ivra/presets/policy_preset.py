@@ -3,13 +3,14 @@ per suite, IVRA defaults and model settings."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import json
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from libero_ivra.errors import UserError, shorten
 from libero_ivra.kinds import PLUMBING_KINDS, check_kind
 from libero_ivra.presets.ivra_config import IVRAConfig
-from libero_ivra.presets.protocol import Protocol, read_protocol
+from libero_ivra.presets.protocol import PRESET_FIELDS, Protocol, read_protocol
 from libero_ivra.presets.reading import check_keys, check_name, package_files, resolve, typed
 from libero_ivra.presets.suite import Suite, natural_order
 
@@ -88,3 +89,26 @@ def load_policy_preset(name_or_path: str) -> PolicyPreset:
         )
     except (TypeError, ValueError) as e:
         raise UserError(f"{what}: {e}") from None
+
+
+def _value(v: Any) -> str:
+    """A TOML value: strings, numbers, booleans and lists of them are written as JSON writes them."""
+    return json.dumps(list(v) if isinstance(v, tuple) else v)
+
+
+def preset_toml(preset: PolicyPreset) -> str:
+    """The whole preset as a TOML file, every default written out: ``load_policy_preset`` reads it back
+    as the same preset (``libero-ivra preset show NAME``, a starting point for one's own)."""
+    protocol = {f.name: getattr(preset.protocol, f.name) for f in fields(Protocol) if f.name in PRESET_FIELDS}
+    steps = dict(protocol.pop("suite_max_steps"))
+    lines = [f"name = {_value(preset.name)}", f"kind = {_value(preset.kind)}", "", "[protocol]"]
+    for key, v in protocol.items():
+        unset = "the limits of [protocol.suite_max_steps] apply, else the suite's" if steps else "the suite's applies"
+        lines.append(f"{key} = {_value(v)}" if v is not None else f"# {key} is unset: {unset}")
+    if steps:
+        lines += ["", "[protocol.suite_max_steps]"] + [f"{k} = {v}" for k, v in steps.items()]
+    lines += ["", "[checkpoints]"] + [f"{k} = {_value(v)}" for k, v in preset.checkpoints.items()]
+    lines += ["", "[model]"] + [f"{k} = {_value(v)}" for k, v in preset.model.items()]
+    ivra = {k: v for k, v in preset.ivra.to_dict().items() if k != "enabled"}  # --ivra turns it on, never a preset
+    lines += ["", "[ivra]"] + [f"{k} = {_value(v)}" for k, v in ivra.items()]
+    return "\n".join(lines) + "\n"

@@ -4,7 +4,7 @@ scene layouts, simulator version, robot state), read from a preset's ``[protocol
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from typing import TYPE_CHECKING, Any
 
 from libero_ivra.errors import UserError
@@ -141,9 +141,20 @@ class Protocol:
         return f"layouts {self.layouts}{loop}, simulator {self.simulator}"
 
 
+#: The ``[protocol]`` fields a preset must give; every other field has a default (``Protocol``'s).
+REQUIRED_FIELDS = tuple(f.name for f in fields(Protocol) if f.default is MISSING)
+#: The ``[protocol]`` fields a preset may give (``layout_replay`` is this version's, never a preset's).
+PRESET_FIELDS = tuple(f.name for f in fields(Protocol) if f.name != "layout_replay")
+
+
 def read_protocol(p: dict[str, Any], what: str) -> Protocol:
-    """A preset's ``[protocol]`` table, every field type-checked (and its values by ``Protocol``)."""
-    check_keys(p, [f.name for f in fields(Protocol) if f.name != "layout_replay"], f"{what}: [protocol]")
+    """A preset's ``[protocol]`` table, every field type-checked (and its values by ``Protocol``); the
+    required fields it lacks are named all at once."""
+    check_keys(p, PRESET_FIELDS, f"{what}: [protocol]")
+    missing = [name for name in REQUIRED_FIELDS if name not in p]
+    if missing:
+        raise UserError(f"{what}: [protocol] lacks {', '.join(missing)} (required: {', '.join(REQUIRED_FIELDS)}; "
+                        "`libero-ivra preset show openvla` prints a whole preset to start from)")
     suite_steps = typed(p, "suite_max_steps", dict, what, default={})
     for bench, steps in suite_steps.items():
         if not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= MAX_STEPS:

@@ -11,7 +11,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from libero_ivra.errors import UserError, shorten
+from libero_ivra.errors import UserError, did_you_mean, shorten
 
 #: Bounds of the protocol values, so that a value no run can use is refused when the spec is built
 #: rather than inside every simulator worker. The reference protocols render 224-256 px, settle for
@@ -74,7 +74,8 @@ def resolve(name_or_path: str, kind: str, what: str, order: Callable[[str], Any]
         return path.stem, read_toml(path, what)
     files = package_files(kind)
     if name_or_path not in files:
-        raise UserError(f"unknown {what} {shorten(name_or_path)!r}; known: {', '.join(sorted(files, key=order))}")
+        raise UserError(f"unknown {what} {shorten(name_or_path)!r}{did_you_mean(name_or_path, files)}; known: "
+                        f"{', '.join(sorted(files, key=order))}")
     return name_or_path, read_toml(files[name_or_path], what)
 
 
