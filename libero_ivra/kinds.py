@@ -33,6 +33,12 @@ MODEL_KINDS = tuple(CHECKPOINT_FILES)
 REMOTE_KIND = "remote"
 #: A policy class of one's own may read anything in the checkpoint it is given.
 OWN_POLICY_FILES = ("*",)
+#: The kinds that execute ``n_action_steps`` actions of each predicted chunk (LeRobot's chunking policies:
+#: ``--policy.n_action_steps``), read from the checkpoint's ``config.json`` unless a preset or
+#: ``--n-action-steps`` sets it; LeRobot's own default when the file names none (configuration_smolvla.py,
+#: configuration_pi05.py: ``n_action_steps: int = 50``).
+ACTION_STEPS_KINDS = ("smolvla", "pi05")
+CHECKPOINT_ACTION_STEPS_DEFAULT = 50
 #: A preset may also name its own policy class by import path, ``module.path:ClassName`` (docs/policies.md).
 IMPORT_PATH_FORM = "module.path:ClassName"
 

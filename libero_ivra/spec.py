@@ -23,7 +23,7 @@ from typing import Any
 from libero_ivra.checkpoints import locate_checkpoint
 from libero_ivra.errors import UserError, shorten
 from libero_ivra.hub import Unavailable, is_hub_id, locate_weights
-from libero_ivra.kinds import MODEL_KINDS, REMOTE_KIND, takes_ivra
+from libero_ivra.kinds import ACTION_STEPS_KINDS, CHECKPOINT_ACTION_STEPS_DEFAULT, MODEL_KINDS, REMOTE_KIND, takes_ivra
 from libero_ivra.presets import MAX_STEPS, PLUMBING_KINDS, IVRAConfig, PolicyPreset, Protocol, Suite, load_policy_preset, load_suite
 from libero_ivra.presets.plus import is_plus, plus_selection
 
@@ -53,6 +53,25 @@ def _hash(obj: Any) -> str:
 
 
 @dataclass(frozen=True)
+class ActionSteps:
+    """``n_action_steps`` in effect for a run, and its source, e.g. ``10 (preset pi05)``."""
+
+    value: int
+    source: str  # "--n-action-steps", "preset NAME" or "checkpoint config.json"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"value": self.value, "source": self.source}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> "ActionSteps | None":
+        return None if d is None else cls(int(d["value"]), str(d["source"]))
+
+    @property
+    def text(self) -> str:
+        return f"{self.value} ({self.source})"
+
+
+@dataclass(frozen=True)
 class RunSpec:
     suite: Suite
     preset: PolicyPreset
@@ -65,6 +84,10 @@ class RunSpec:
     #: A policy server (``ws://HOST:PORT``) that answers the policy steps; None: the policy runs here.
     #: Not hashed: the run records the served model's identity and resumes only against the same.
     server: str | None = None
+    #: The actions executed per predicted chunk and where the value comes from (``--n-action-steps``,
+    #: the preset, the checkpoint's config.json); None for kinds without it (or served). Shown, not hashed:
+    #: a set value is a model setting (in the policy hash), a checkpoint's follows the checkpoint content.
+    action_steps: ActionSteps | None = None
 
     def __post_init__(self) -> None:
         bad = [t for t in self.tasks if not 0 <= t < self.suite.n_tasks]
@@ -114,6 +137,7 @@ class RunSpec:
             "policy": self.policy_config(),
             "tasks": list(self.tasks),
             "trials": self.trials,
+            **({"n_action_steps": self.action_steps.to_dict()} if self.action_steps else {}),
         }
 
     @property
@@ -179,6 +203,7 @@ class StoredSpec:
     ivra: IVRAConfig
     tasks: tuple[int, ...]
     trials: int
+    action_steps: ActionSteps | None = None  # None: a kind without it, or a run stored before it was recorded
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "StoredSpec":
@@ -189,6 +214,7 @@ class StoredSpec:
                 max_steps=int(d["max_steps"]), seed=int(d["seed"]), model=policy["model"], kind=policy["kind"],
                 checkpoint=policy.get("checkpoint"), model_settings=dict(policy.get("model_settings", {})),
                 ivra=IVRAConfig.from_dict(policy["ivra"]), tasks=tuple(d["tasks"]), trials=int(d["trials"]),
+                action_steps=ActionSteps.from_dict(d.get("n_action_steps")),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise UserError(f"a stored run spec is not in this version's layout ({type(e).__name__}: {e})") from None
@@ -285,15 +311,40 @@ def _with_flow_embedding_source(preset: PolicyPreset, flow_embedding_source: str
     return replace(preset, model={**preset.model, FLOW_EMBEDDING_SETTING: flow_embedding_source})
 
 
-def _with_sources_located(spec: RunSpec) -> RunSpec:
+def _with_sources_located(spec: RunSpec, steps_source: str) -> RunSpec:
     """``spec`` once what it loads is there: its checkpoint first (a missing one is the first and only
-    error), then the ``<Flow>`` embedding source, named by the table it locates."""
-    locate_checkpoint(spec.preset, spec.suite, spec.checkpoint)
+    error), then the ``n_action_steps`` in effect (``steps_source`` names who set one), then the
+    ``<Flow>`` embedding source, named by the table it locates."""
+    located = locate_checkpoint(spec.preset, spec.suite, spec.checkpoint)
+    if spec.preset.kind in ACTION_STEPS_KINDS:
+        steps = spec.preset.model.get("n_action_steps")
+        spec = replace(spec, action_steps=ActionSteps(int(steps), steps_source) if steps is not None
+                       else ActionSteps(_checkpoint_action_steps(located.folder), "checkpoint config.json"))
     settings = spec.preset.model
     if FLOW_EMBEDDING_SETTING not in settings:
         return spec
     source = resolve_flow_embedding_source(str(settings[FLOW_EMBEDDING_SETTING]))
     return replace(spec, preset=replace(spec.preset, model={**settings, FLOW_EMBEDDING_SETTING: source}))
+
+
+def _checkpoint_action_steps(folder: Path) -> int:
+    """``n_action_steps`` of a LeRobot checkpoint's ``config.json`` (the policy reads the same value);
+    the model package refuses a malformed file when it loads."""
+    try:
+        value = json.loads((Path(folder) / "config.json").read_text(encoding="utf-8")).get("n_action_steps")
+    except (OSError, ValueError, AttributeError):
+        return CHECKPOINT_ACTION_STEPS_DEFAULT
+    return value if isinstance(value, int) and not isinstance(value, bool) else CHECKPOINT_ACTION_STEPS_DEFAULT
+
+
+def _with_action_steps(preset: PolicyPreset, n_action_steps: int | None) -> PolicyPreset:
+    if n_action_steps is None:
+        return preset
+    if preset.kind not in ACTION_STEPS_KINDS:
+        raise UserError(f"--n-action-steps applies to {' and '.join(ACTION_STEPS_KINDS)}, not to {preset.kind!r}")
+    if n_action_steps < 1:
+        raise UserError(f"--n-action-steps must be at least 1, got {n_action_steps}")
+    return replace(preset, model={**preset.model, "n_action_steps": n_action_steps})
 
 
 def build_spec(
@@ -314,6 +365,7 @@ def build_spec(
     flow_embedding_source: str | None = None,
     numerics: str | None = None,
     instruction_source: str | None = None,
+    n_action_steps: int | None = None,
     seed: int = BASE_SEED,
     server: str | None = None,
 ) -> RunSpec:
@@ -325,6 +377,8 @@ def build_spec(
 
     numerics: ``strict`` or ``fast``, overriding the preset's ``[model] numerics`` (a policy
     setting, so it is in the policy hash); plumbing policies have no numerics and ignore it.
+    n_action_steps: actions executed per predicted chunk (SmolVLA, π0.5: lerobot-eval's
+    ``--policy.n_action_steps``), overriding the preset's and the checkpoint's (in the policy hash).
 
     server: a policy server (``ws://HOST:PORT``) that answers the policy steps; it loads the
     checkpoint, so none is located here and ``checkpoint`` must not be given.
@@ -338,7 +392,9 @@ def build_spec(
 
     suite_p = load_suite(suite)
     check_suite(suite_p)
-    preset = _with_flow_embedding_source(load_policy_preset(model), flow_embedding_source)
+    loaded = load_policy_preset(model)
+    steps_source = "--n-action-steps" if n_action_steps is not None else f"preset {loaded.name}"
+    preset = _with_action_steps(_with_flow_embedding_source(loaded, flow_embedding_source), n_action_steps)
     check_layout_stream(preset.protocol, suite_p.benchmark, suite_p.n_tasks)
     if numerics is not None:
         preset = preset.with_numerics(numerics)
@@ -399,4 +455,4 @@ def build_spec(
         seed=seed,
         server=server,
     )
-    return spec if server else _with_sources_located(spec)
+    return spec if server else _with_sources_located(spec, steps_source)

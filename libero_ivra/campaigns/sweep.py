@@ -89,6 +89,7 @@ class SuiteSweepPlan:
 def sweep_specs(suites: list[str], model: str, grid: SweepGrid, *, tasks: tuple[int, ...] | None,
                 trials: int | None, max_steps: int | None, checkpoint: str | None,
                 ivra_source: str | None = None, ivra_clip: bool | None = None, server: str | None = None,
+                n_action_steps: int | None = None,
                 on_suite: Callable[[RunSpec, int], None] | None = None) -> list[SuiteSweepPlan]:
     """One plan per suite; ``ivra_source`` and ``ivra_clip`` apply to every grid point, ``server`` (a policy
     server answering the policy steps, IVRA settings sent per request) to every run.
@@ -99,7 +100,7 @@ def sweep_specs(suites: list[str], model: str, grid: SweepGrid, *, tasks: tuple[
     plans = []
     for suite in suites:
         common = dict(suite=suite, model=model, tasks=tasks, trials=trials, max_steps=max_steps, checkpoint=checkpoint,
-                      server=server)
+                      server=server, n_action_steps=n_action_steps)
         baseline = build_spec(**common, ivra=False)
         if on_suite:
             on_suite(baseline, grid.size)

@@ -103,6 +103,9 @@ Server = Annotated[Optional[str], typer.Option(
 InstructionSource = Annotated[Optional[str], typer.Option(
     "--instruction-source", help="A LIBERO-Plus task's instruction: bddl (its BDDL's clean language; the default) "
                                  "or file_name (the reference's words of the file name, upstream issues #46, #64).")]
+NActionSteps = Annotated[Optional[int], typer.Option(
+    "--n-action-steps", help="SmolVLA and π0.5: actions executed per predicted chunk (lerobot-eval's "
+                             "--policy.n_action_steps; default: the preset's, else the checkpoint's config.json).")]
 Device = Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")]
 Workers = Annotated[str, typer.Option(help="Simulator processes (N or auto: one per usable core), per actor with Ray.")]
 BatchSize = Annotated[Optional[int], typer.Option(

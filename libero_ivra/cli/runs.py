@@ -11,7 +11,7 @@ from libero_ivra.cli.arms import DryRun, checked
 from libero_ivra.cli.console import console
 from libero_ivra.cli.executor import Executor
 from libero_ivra.cli.options import (EXECUTION, IVRA_OVERRIDES, PRESETS, Checkpoint, Fresh, InstructionSource,
-                                     IvraClip, IvraSource, MaxSteps, Numerics, Server, Tasks, Trials, Wait,
+                                     IvraClip, IvraSource, MaxSteps, NActionSteps, Numerics, Server, Tasks, Trials, Wait,
                                      FlowEmbeddingSource, listed,
                                      parse_floats, parse_ints, parse_names, whole_run_names, with_options)
 from libero_ivra.errors import UserError
@@ -40,24 +40,29 @@ def run(
     numerics: Numerics = None,
     server: Server = None,
     instruction_source: InstructionSource = None,
+    n_action_steps: NActionSteps = None,
     fresh: Fresh = False,
     wait: Wait = False,
     ivra_overrides: dict = None,
     options: Any = None,
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
+    from libero_ivra.report.eval_info import write_eval_info
     from libero_ivra.report.tables import print_run_table
     from libero_ivra.spec import build_spec
     from libero_ivra.store import STORE_NAME
 
     spec = build_spec(suite=suite, model=model, tasks=parse_ints(tasks, "--tasks"), trials=trials,
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
-                      flow_embedding_source=flow_embedding_source, server=server,
+                      n_action_steps=n_action_steps, flow_embedding_source=flow_embedding_source, server=server,
                       instruction_source=instruction_source, **ivra_overrides)
     print_coverage(spec)
     with Executor(options, fresh=fresh, wait=wait) as execute:
         run_name = execute(spec, out)
         print_run_table(console, out / STORE_NAME, run_name, spec)
+        if (out / STORE_NAME).exists():
+            info = write_eval_info(out / STORE_NAME, run_name)
+            console.print(f"eval_info: {info} (lerobot-eval's layout)", highlight=False, markup=False, soft_wrap=True)
     execute.exit_on_errors()
 
 
@@ -75,6 +80,7 @@ def compare(
     numerics: Numerics = None,
     server: Server = None,
     instruction_source: InstructionSource = None,
+    n_action_steps: NActionSteps = None,
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
@@ -98,7 +104,8 @@ def compare(
         raise UserError("--dry-run plans the A/B runs of --suite and --model; --runs compares stored runs")
     specs = None if runs else ab_specs(list(parse_names(suite, "--suite")), model, tasks=parse_ints(tasks, "--tasks"),
                                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
-                                        server=server, instruction_source=instruction_source, **ivra_overrides)
+                                        server=server, instruction_source=instruction_source,
+                                        n_action_steps=n_action_steps, **ivra_overrides)
     if specs and checked([s for pair in specs for s in pair], options, out, fresh, dry_run):
         return
     with Executor(options, fresh=fresh, wait=wait) as execute:
@@ -136,6 +143,7 @@ def sweep(
     max_steps: MaxSteps = None,
     checkpoint: Checkpoint = None,
     server: Server = None,
+    n_action_steps: NActionSteps = None,
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
@@ -164,7 +172,7 @@ def sweep(
 
     plans = sweep_specs(list(parse_names(suite, "--suite")), model, grid, tasks=parse_ints(tasks, "--tasks"),
                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
-                        ivra_clip=ivra_clip, server=server, on_suite=announce)
+                        ivra_clip=ivra_clip, server=server, n_action_steps=n_action_steps, on_suite=announce)
     if checked([s for p in plans for s in (p.baseline, *p.cells)], options, out, fresh, dry_run):
         return
     with Executor(options, fresh=fresh, wait=wait) as execute:

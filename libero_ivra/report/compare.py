@@ -20,7 +20,7 @@ from libero_ivra.report.drift import drift_warnings, frame_mismatches
 from libero_ivra.report.published import published_rate
 from libero_ivra.presets import IVRAConfig
 from libero_ivra.sim.benchmarks import task_instruction
-from libero_ivra.spec import EpisodeKey, policy_text
+from libero_ivra.spec import ActionSteps, EpisodeKey, policy_text
 from libero_ivra.stats import (
     PairedTable,
     mcnemar_exact,
@@ -155,6 +155,7 @@ class RunInfo:
     settings: str  # layouts and simulator, e.g. "layouts reference (openvla loop), simulator robosuite-1.4.1"
     asked: int = 0  # episodes the run's spec asks for (tasks x trials)
     departures: tuple[str, ...] = ()  # how the run departs from the full protocol (see ``protocol_departures``)
+    action_steps: ActionSteps | None = None  # n_action_steps in effect and its source (chunking LeRobot kinds)
 
     @classmethod
     def of(cls, row: RunRow, episodes: list[EpisodeRow]) -> "RunInfo":
@@ -167,6 +168,7 @@ class RunInfo:
             policy_hash=row.policy_hash, protocol_hash=row.protocol_hash, fingerprint=row.fingerprint,
             started_at=row.started_at, ended_at=row.ended_at, episodes=len(episodes),
             errors=sum(e.error is not None for e in episodes), settings=spec.protocol.settings_text,
+            action_steps=spec.action_steps,
         )
 
     @property
@@ -202,6 +204,7 @@ class RunInfo:
             "published_success": self.published, "settings": self.settings,
             "finished": self.finished, "episodes_asked": self.asked, "full_protocol": not self.departures,
             "departures": list(self.departures),
+            "n_action_steps": self.action_steps.to_dict() if self.action_steps else None,
         }
 
 

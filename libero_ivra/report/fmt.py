@@ -116,6 +116,7 @@ def run_rows(info: RunInfo) -> list[tuple[str, str]]:
     """What identifies a run: configuration, hashes, times and the environment fingerprint."""
     rows = [("run", info.run), ("policy", info.policy_text), ("checkpoint", info.checkpoint or "-"),
             ("numerics", info.numerics or "-"),
+            ("n_action_steps", info.action_steps.text if info.action_steps else "-"),
             ("suite", f"{info.suite_name} ({info.benchmark})"), ("max steps", str(info.max_steps)),
             ("episodes", f"{info.episodes} of {info.asked} ({info.errors} with errors)"),
             ("protocol", "full" if not info.departures else "not full: " + ", ".join(info.departures)),

@@ -52,6 +52,7 @@ def run_summary(store: Store, run: str) -> dict[str, Any]:
         "label": meta.stored_spec.label,
         "policy": meta.stored_spec.policy_text,
         "numerics": meta.stored_spec.numerics,
+        "n_action_steps": spec.action_steps.to_dict() if spec.action_steps else None,
         "spec": meta.spec,
         "spec_hash": meta.spec_hash,
         "settings": meta.stored_spec.protocol.settings,
@@ -84,6 +85,8 @@ def _pct(x: float | None) -> str:
 
 def _task_table(summary: dict[str, Any]) -> Table:
     numerics = f", {summary['numerics']} numerics" if summary["numerics"] else ""
+    steps = summary["n_action_steps"]
+    numerics += f", n_action_steps {steps['value']} ({steps['source']})" if steps else ""
     title = f"{summary['run']}  ({summary['policy']}{numerics})"
     if not summary["finished"]:
         title += f"  UNFINISHED: {summary['episodes_stored']} of {summary['episodes_asked']} episodes"
