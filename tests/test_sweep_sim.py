@@ -20,7 +20,9 @@ def test_sweep_runs_a_paired_grid_and_resumes(tmp_path, capsys):
             "--max-steps", "3", "--ivra-lambda", "0.2,0.4", "--out", str(tmp_path)]
     main(args)
     assert "2 episodes x (2 cells + 1 baseline) = 6 episodes" in capsys.readouterr().out
-    doc = json.loads((tmp_path / "sweep" / "report.json").read_text())
+    (folder,) = (tmp_path / "reports").glob("sweep_*")  # a report among the others, on their index page
+    assert f'href="{folder.name}/report.html"' in (tmp_path / "reports" / "index.html").read_text()
+    doc = json.loads((folder / "report.json").read_text())
     assert doc["kind"] == "sweep" and doc["warnings"] == []
     ((baseline, cells),) = doc["source"]["suites"]
     (suite,) = doc["suites"]
@@ -34,10 +36,13 @@ def test_sweep_runs_a_paired_grid_and_resumes(tmp_path, capsys):
             assert {e.key for e in eps} == set(base)
             assert all(e.seed == base[e.key].seed and e.first_frame_hash == base[e.key].first_frame_hash
                        for e in eps)
-    assert (tmp_path / "sweep" / "report.html").read_text().count("data:image/png;base64,") == 1
+    assert (folder / "report.html").read_text().count("data:image/png;base64,") == 1
+    (folder / "report.html").unlink()
+    main(["report", str(tmp_path)])  # `report OUT` re-renders the sweep with the other reports
+    assert f"re-rendered {folder / 'report.html'}" in capsys.readouterr().out and (folder / "report.html").is_file()
 
     main(args)  # everything is stored: the sweep resumes its runs and only rewrites the report
-    assert json.loads((tmp_path / "sweep" / "report.json").read_text())["source"]["suites"] == [[baseline, cells]]
+    assert json.loads((folder / "report.json").read_text())["source"]["suites"] == [[baseline, cells]]
     with Store.open(tmp_path / STORE_NAME) as store:
         assert len(store.run_names()) == 3
 

@@ -20,6 +20,8 @@ from libero_ivra.spec import RunSpec, build_spec
 
 #: The most grid points a sweep runs without ``--yes`` (each is a run over every episode key).
 MAX_GRID_POINTS = 1000
+#: The most episodes (baselines and grid points together) a sweep runs without asking, or ``--yes``.
+MAX_EPISODES = 1000
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,19 @@ def sweep_specs(suites: list[str], model: str, grid: SweepGrid, *, tasks: tuple[
     if not plans:
         raise UserError("name at least one suite to sweep")
     return plans
+
+
+def check_episodes(plans: list[SuiteSweepPlan], yes: bool, ask: Callable[[str], bool] | None) -> None:
+    """Go on with a sweep over ``MAX_EPISODES`` episodes only with ``yes``, or when ``ask`` (a terminal's
+    question; None when there is no one to ask) says so; else a UserError naming ``--yes``."""
+    total = sum(plan.episodes for plan in plans)
+    if total <= MAX_EPISODES or yes:
+        return
+    question = f"the sweep runs {total} episodes, over {MAX_EPISODES}"
+    if ask is None:
+        raise UserError(f"{question}; narrow it (--tasks, --trials, an axis), or pass --yes to run it")
+    if not ask(f"{question}: run them?"):
+        raise UserError(f"{question}; not run (--yes runs it without asking)")
 
 
 def run_sweep(plans: list[SuiteSweepPlan], out: Path,

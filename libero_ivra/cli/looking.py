@@ -20,10 +20,11 @@ def suites(
                                                     "task with its category, difficulty and whether it builds here."),
 ) -> None:
     """List the suites with their task ids, instructions and step limits."""
-    from libero_ivra.presets import STANDARD_SUITES, load_suite, suite_names
+    from libero_ivra.presets import STANDARD_SUITES, load_policy_preset, load_suite, policy_names, suite_names
     from libero_ivra.presets.plus import is_plus, plus_tasks
     from libero_ivra.sim.libero_env import task_infos
 
+    presets = [load_policy_preset(name) for name in policy_names()]
     listing = []
     for name in suite_names():
         s = load_suite(name)
@@ -34,6 +35,8 @@ def suites(
         listing.append({
             "name": s.name, "benchmark": s.benchmark, "base": s.base or None, "n_tasks": s.n_tasks,
             "max_steps": s.max_steps, "trials": s.trials, "tasks": tasks,
+            # Each protocol's limit: LeRobot's (SmolVLA, π0.5) differ from the suite file's (OpenVLA's).
+            "max_steps_by_preset": {p.name: p.protocol.max_steps_for(s) for p in presets},
         })
     if as_json:
         print(json.dumps(listing, indent=2))
@@ -41,7 +44,7 @@ def suites(
     from rich.table import Table
 
     for s in listing:
-        title = f"{s['name']} ({s['benchmark']}): {s['n_tasks']} tasks, max {s['max_steps']} steps, {s['trials']} trials"
+        title = f"{s['name']} ({s['benchmark']}): {s['n_tasks']} tasks, {s['trials']} trials"
         if plus:
             title += f", {sum(t['buildable'] for t in s['tasks'])} build here"
         table = Table(title=title)
@@ -56,6 +59,18 @@ def suites(
             for t in s["tasks"]:
                 table.add_row(str(t["task_id"]), t["instruction"])
         console.print(table)
+        console.print(f"{s['name']}: max steps {_limits(s['max_steps_by_preset'])}", highlight=False, markup=False,
+                      soft_wrap=True)
+
+
+def _limits(by_preset: dict[str, int]) -> str:
+    """E.g. ``220 (openvla, oft, ...), 280 (smolvla, pi05)``: each step limit with the presets that run it."""
+    groups: dict[int, list[str]] = {}
+    for name, steps in by_preset.items():
+        groups.setdefault(steps, []).append(name)
+    if len(groups) == 1:
+        return str(next(iter(groups)))
+    return ", ".join(f"{steps} ({', '.join(names)})" for steps, names in sorted(groups.items()))
 
 
 preset_app = typer.Typer(no_args_is_help=True, help="The policy presets (policies/*.toml).")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -146,16 +147,18 @@ def sweep(
     n_action_steps: NActionSteps = None,
     fresh: Fresh = False,
     wait: Wait = False,
-    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
-    yes: bool = typer.Option(False, "--yes", help="Run a grid over the cap of 1000 grid points."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
+                                                "OUT/reports/sweep_BASELINE/, listed in OUT/reports/index.html."),
+    yes: bool = typer.Option(False, "--yes", help="Run a sweep over 1000 episodes without asking (or over "
+                                                  "1000 grid points)."),
     dry_run: DryRun = False,
     options: Any = None,
 ) -> None:
     """Sweep IVRA settings: one baseline (IVRA off) and one paired run per grid point; a heatmap per suite."""
-    from libero_ivra.campaigns.sweep import SweepGrid, run_sweep, sweep_specs
+    from libero_ivra.campaigns.sweep import SweepGrid, check_episodes, run_sweep, sweep_specs
     from libero_ivra.report.sweep import sweep as sweep_report
     from libero_ivra.report.terminal import print_sweep
-    from libero_ivra.report.writer import write_sweep
+    from libero_ivra.report.writer import REPORTS_DIR, sweep_folder, write_index, write_sweep
     from libero_ivra.store import STORE_NAME, Store
 
     grid = SweepGrid(first_layers=parse_ints(ivra_layer, "--ivra-layer"),
@@ -175,10 +178,14 @@ def sweep(
                         ivra_clip=ivra_clip, server=server, n_action_steps=n_action_steps, on_suite=announce)
     if checked([s for p in plans for s in (p.baseline, *p.cells)], options, out, fresh, dry_run):
         return
+    check_episodes(plans, yes, typer.confirm if sys.stdin.isatty() and console.is_terminal else None)
     with Executor(options, fresh=fresh, wait=wait) as execute:
         runs = run_sweep(plans, out, execute)
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:
             result = sweep_report(store, runs)
-        print_sweep(console, result, write_sweep(out / "sweep", store_path, result))
+        reports = out / REPORTS_DIR
+        html = write_sweep(reports / sweep_folder([base for base, _ in runs]), store_path, result)
+        write_index(reports)
+        print_sweep(console, result, html)
     execute.exit_on_errors()

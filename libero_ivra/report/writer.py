@@ -78,6 +78,12 @@ def comparison_folder(pairs: list[tuple[str, str]]) -> str:
     return f"{a}_vs_{b}" + (f"_and_{more}_more" if more else "")
 
 
+def sweep_folder(baselines: list[str]) -> str:
+    """The folder of a sweep, named after its (first) baseline run: ``sweep_B``, ``sweep_B_and_1_more``."""
+    more = len(baselines) - 1
+    return f"sweep_{baselines[0]}" + (f"_and_{more}_more" if more else "")
+
+
 def write_index(reports_dir: Path) -> Path:
     """``index.html`` listing every report folder under ``reports_dir``, newest first."""
     rows = []
@@ -87,7 +93,8 @@ def write_index(reports_dir: Path) -> Path:
         except (OSError, ValueError, UnicodeDecodeError):
             continue  # a folder being written, or another tool's: the index lists the reports it can read
         source = doc.get("source", {})
-        pairs = source.get("pairs") or ([[source["run"]]] if source.get("run") else [])
+        pairs = (source.get("pairs") or ([[source["run"]]] if source.get("run") else [])
+                 or [[base, f"{len(cells)} grid points"] for base, cells in source.get("suites") or []])
         warnings = doc.get("warnings") or []
         rows.append((float(doc.get("generated_at") or 0), folder.name, doc.get("kind", "?"),
                      "; ".join(" vs ".join(p) for p in pairs), len(warnings)))
