@@ -243,3 +243,62 @@ def test_flags_show_no_metavar_and_typos_get_a_suggestion(capsys):
     assert code == 2 and "unknown model 'smolvl' (did you mean 'smolvla'?)" in err
     code, _, err = _cli(capsys, "compaer")
     assert code == 2 and "Did you mean 'compare'?" in err
+
+
+def test_the_policies_doc_lists_every_protocol_field_with_its_default():
+    from dataclasses import MISSING, fields
+
+    from libero_ivra.presets import PRESET_FIELDS, REQUIRED_FIELDS, Protocol
+
+    text = (Path(__file__).parent.parent / "docs" / "policies.md").read_text()
+    rows = dict(line.split(" | ")[:2] for line in text.splitlines() if line.startswith("| `"))
+    documented = {name.strip("|` "): default for name, default in rows.items()}
+    assert set(documented) == set(PRESET_FIELDS)
+    assert {n for n, d in documented.items() if d == "required"} == set(REQUIRED_FIELDS)
+    for f in fields(Protocol):
+        if f.name in PRESET_FIELDS and f.default is not MISSING and f.default not in (None, ()):
+            assert documented[f.name] == f"`{json.dumps(f.default)}`", f.name
+
+
+def test_a_long_episode_shows_its_step_in_a_terminal_and_the_bar_fits_80_columns():
+    import io
+
+    from rich.console import Console
+
+    from libero_ivra.run.progress import RunProgress
+    from libero_ivra.run.runner import RunPlan
+
+    screen = io.StringIO()
+    console = Console(file=screen, force_terminal=True, width=80, color_system=None)
+    run = "long-pi05-ivra-0123abcd-456789"
+    with RunProgress(console) as progress:
+        progress.start(run, RunPlan(run, [object()] * 500, 500))
+        progress.step(123, 520)
+    last = [ln for ln in screen.getvalue().replace("\r", "\n").splitlines() if "ETA" in ln][-1]
+    assert "step 123/520" in last and "0:00:00 ETA" in last and len(last.rstrip()) <= 80, last
+
+
+def test_the_scheduler_reports_the_furthest_step_in_flight():
+    import numpy as np
+
+    from libero_ivra.policies.plumbing import ZeroPolicy
+    from libero_ivra.presets import load_policy_preset
+    from libero_ivra.run.pool import StartResult, StepResult
+    from libero_ivra.run.scheduler import evaluate
+    from libero_ivra.spec import EpisodeKey
+
+    frame = {"agentview": np.zeros((8, 8, 3), np.uint8)}
+
+    class NeverDone:  # one slot whose episodes never succeed
+        n_slots = 1
+
+        def start(self, assignments, observe):
+            return {0: StartResult(frame, "task", "h")}
+
+        def step(self, actions, observe):
+            return {0: StepResult(frame, False)}
+
+    heard = []
+    evaluate(NeverDone(), ZeroPolicy(load_policy_preset("zero").protocol), [EpisodeKey("libero_goal", 0, 0)],
+             max_steps=3, base_seed=7, on_episode=lambda rec: None, on_step=lambda n, limit: heard.append((n, limit)))
+    assert heard == [(1, 3), (2, 3)]  # after the third step the episode has ended: none in flight

@@ -114,7 +114,7 @@ def test_unknown_names_are_user_errors(loader, name, message):
 def test_invalid_preset_is_a_user_error(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('kind = "zero"\n[protocol]\nimage_size = 128\n')
-    with pytest.raises(UserError, match="lacks the field 'cameras'"):
+    with pytest.raises(UserError, match=r"\[protocol\] lacks cameras, rotate_180, wait_steps, wait_action \(required"):
         load_policy_preset(str(bad))
 
 

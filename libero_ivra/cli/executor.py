@@ -56,7 +56,8 @@ class Executor:
 
         with RunProgress(console, log_dir=out / "logs") as progress:
             name, _ = execute(spec, out, self._options, fresh=self._fresh, wait=self._wait, on_wait=note,
-                              on_start=progress.start, on_episode=progress.advance)
+                              on_start=progress.start, on_episode=progress.advance,
+                              on_step=progress.step)
         if self._options.video and (out / video_folder(name)).is_dir():
             console.print(f"videos: {out / video_folder(name)}/ (the first {self._options.video} trial(s) of each "
                           "task)", highlight=False, markup=False, soft_wrap=True)

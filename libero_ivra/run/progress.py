@@ -1,7 +1,8 @@
 """A run's progress: a rich bar in a terminal; plain lines in a log (cron, CI, ``> log``); a log file always.
 
-In a terminal the bar shows episodes done out of total, success so far, elapsed time and ETA, and
-episodes per Ray node; its run name gives way first when the line is narrow, so the times stay whole
+In a terminal the bar shows the run's episodes done out of its total (a resumed run's stored ones
+included), success so far, elapsed time and ETA, the step of the furthest episode in flight (local
+runs), and episodes per Ray node; its run name gives way first when the line is narrow, so the times stay whole
 at 80 columns. When stdout is no terminal, every finished episode is one line (run, episode, outcome,
 steps, seconds), as OpenVLA's eval logs do, and a summary line follows every ``LIBERO_IVRA_SUMMARY_S``
 seconds (default 300). The same episode lines always go to ``OUT/logs/<run>.log`` (appended to when a
@@ -26,8 +27,9 @@ from libero_ivra.store import EpisodeRecord
 
 SUMMARY_ENV = "LIBERO_IVRA_SUMMARY_S"
 DEFAULT_SUMMARY_S = 300.0
-#: Room the bar keeps for everything but the run name: a 10-cell bar, done/total, success (with errors), times.
-NUMBERS_WIDTH = 66
+#: Room the bar keeps for everything but the run name: a 10-cell bar, done/total, success (with errors), times,
+#: the step of the furthest episode in flight.
+NUMBERS_WIDTH = 80
 
 
 def summary_interval_s() -> float:
@@ -62,6 +64,7 @@ class RunProgress:
             TimeElapsedColumn(table_column=Column(no_wrap=True)),
             TextColumn("ETA", table_column=Column(no_wrap=True)),
             TimeRemainingColumn(table_column=Column(no_wrap=True)),
+            TextColumn("{task.fields[step]}", table_column=Column(no_wrap=True)),
             TextColumn("{task.fields[nodes]}", table_column=Column(no_wrap=True)),
             console=console,
             transient=False,
@@ -106,7 +109,8 @@ class RunProgress:
         self._open_log(run)
         self._write_log(first)
         self._progress.start()
-        self._task = self._progress.add_task(run, total=plan.total, completed=already, success="-", nodes="")
+        self._task = self._progress.add_task(run, total=plan.total, completed=already, success="-", step="",
+                                             nodes="")
 
     def _open_log(self, run: str) -> None:
         if self._log_dir is None:
@@ -135,6 +139,11 @@ class RunProgress:
     def _node_counts(self) -> str:
         """``label: n`` per Ray node, most episodes first; empty for local runs."""
         return "  ".join(f"{label}: {n}" for label, n in self._nodes.most_common())
+
+    def step(self, steps: int, limit: int) -> None:
+        """In a terminal, the step of the furthest episode in flight (a long episode shows it moving)."""
+        if self._task is not None and not self._lines:
+            self._progress.update(self._task, step=f"step {steps}/{limit}")
 
     def advance(self, rec: EpisodeRecord) -> None:
         self._done += 1

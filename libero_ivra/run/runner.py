@@ -154,13 +154,15 @@ def execute(
     on_wait: Callable[[str], None] | None = None,
     on_start: Callable[[str, RunPlan], None] | None = None,
     on_episode: Callable[[EpisodeRecord], None] | None = None,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> tuple[str, RunPlan]:
     """Run the episodes of ``spec`` that ``out/results.sqlite`` does not hold yet (or holds as errors).
 
     ``options`` decide how (device, simulator processes, env slots per policy call, backend,
     video, rendering every step), never what: the episodes are the same under any of them. Another
     process writing the same store is a UserError naming it, or with ``wait`` is waited for
-    (``on_wait`` hears whom for). An interrupt raises ``Stopped`` saying what the run has stored.
+    (``on_wait`` hears whom for). ``on_step`` hears the steps of the furthest episode in flight
+    (local backend). An interrupt raises ``Stopped`` saying what the run has stored.
     """
     started = time.time()  # the run's own start, recorded with its first episode
     options = options or ExecutionOptions()
@@ -188,7 +190,8 @@ def _execute_in(spec: RunSpec, out: Path, options: ExecutionOptions, fresh: bool
                 on_start(run, todo)
             return run, todo
         try:
-            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content, served), started)
+            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content, served), started,
+                     on_step)
         except (KeyboardInterrupt, Stopped) as e:
             signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
             held = stored_text(out / STORE_NAME, [run])
@@ -206,6 +209,7 @@ def _execute(
     on_episode: Callable[[EpisodeRecord], None] | None,
     fingerprint: dict,
     started: float,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> None:
     if options.backend == "ray":
         from libero_ivra.run import ray_backend
@@ -229,7 +233,7 @@ def _execute(
             def local(commit: Callable[[EpisodeRecord], None]) -> None:
                 recorder = VideoRecorder.for_run(out, video_folder(run), options.video, spec.preset.protocol)
                 evaluate(pool, policy, todo.todo, max_steps=spec.max_steps, base_seed=spec.seed,
-                         on_episode=commit, recorder=recorder)
+                         on_episode=commit, recorder=recorder, on_step=on_step)
 
             _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, started, local)
         finally:

@@ -136,6 +136,7 @@ def evaluate(
     base_seed: int,
     on_episode: Callable[[EpisodeRecord], None],
     recorder: VideoRecorder | None = None,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> LoopStats:
     """Run every key to completion and hand each finished episode to ``on_episode``.
 
@@ -145,6 +146,7 @@ def evaluate(
 
     ``keys`` from a ``KeyFeed`` are asked for as slots free up, never more than the free slots;
     the loop ends when the feed says no key will come again and every episode has ended.
+    ``on_step`` hears, after every policy step, the steps of the furthest episode in flight and the limit.
     """
     stats = LoopStats()
     seconds = policy_deadline_s()
@@ -274,5 +276,7 @@ def evaluate(
                 finish(slot, False)
             else:
                 ep.frames = res.frames
+        if on_step is not None and active:
+            on_step(max(len(ep.actions) for ep in active.values()), max_steps)
     stats.wall_s = time.monotonic() - loop_started
     return stats
