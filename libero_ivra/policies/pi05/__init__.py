@@ -41,8 +41,7 @@ def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
     _check_settings(preset)
     folder = checkpoint.folder
     config = read_config(folder)
-    chosen = config.with_settings({k: v for k, v in preset.model.items() if k == "n_action_steps"},
-                                  f"model preset {preset.name!r}")
+    chosen = _with_settings(preset, config)
     processors = read_processors(folder)
     settings = processors.tokenizer
     if settings is not None and (settings.padding, settings.padding_side) != ("max_length", "right"):
@@ -71,6 +70,12 @@ def _check_settings(preset: PolicyPreset) -> None:
         raise UserError(f"model preset {preset.name!r}: unknown π0.5 settings {', '.join(unknown)}")
 
 
+def _with_settings(preset: PolicyPreset, config):
+    """The checkpoint's config with the preset's ``n_action_steps``, checked as the file's own field."""
+    return config.with_settings({k: v for k, v in preset.model.items() if k == "n_action_steps"},
+                                f"model preset {preset.name!r}")
+
+
 def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
     """What ``build_policy`` refuses in the settings, the config and IVRA against the VLM's depth, read
     from ``config.json`` alone (no weights): every arm of a campaign is checked before its first episode."""
@@ -79,7 +84,7 @@ def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, 
     from libero_ivra.policies.pi05.policy import check_ivra
 
     _check_settings(preset)
-    config = read_config(checkpoint.folder)
+    config = _with_settings(preset, read_config(checkpoint.folder))
     check_ivra(ivra)
     if ivra.enabled:
         try:

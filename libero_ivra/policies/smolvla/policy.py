@@ -27,7 +27,7 @@ from libero_ivra.policies.lerobot.config import ACTION_KEY, STATE_KEY
 from libero_ivra.policies.lerobot.policy import LeRobotChunkingPolicy, check_model_settings
 from libero_ivra.policies.smolvla import ivra as smolvla_ivra
 from libero_ivra.policies.smolvla.config import CAMERA_KEYS
-from libero_ivra.policies.smolvla.loading import Loaded, load_smolvla, vlm_layer_count
+from libero_ivra.policies.smolvla.loading import Loaded, load_smolvla, policy_config, vlm_layer_count
 
 #: Model settings of the preset (``[model]``) this package reads.
 MODEL_SETTINGS = ("numerics", "n_action_steps", "num_steps")
@@ -123,18 +123,24 @@ class SmolVLAPolicy(LeRobotChunkingPolicy):
 def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig,
                  device: torch.device) -> SmolVLAPolicy:
     """SmolVLA for a suite from a resolved checkpoint folder."""
-    model = check_model_settings(preset, MODEL_SETTINGS, "SmolVLA")
+    check_model_settings(preset, MODEL_SETTINGS, "SmolVLA")
     loaded = load_smolvla(checkpoint.folder, device=device)
-    steps = {k: v for k, v in model.items() if k in ("n_action_steps", "num_steps")}
-    settings = loaded.model.config.with_settings(steps, f"model preset {preset.name!r}")
+    settings = _with_settings(preset, loaded.model.config)
     return SmolVLAPolicy(loaded, preset.protocol, numerics=preset.numerics, ivra=ivra,
                          n_action_steps=settings.n_action_steps, num_steps=settings.num_steps)
+
+
+def _with_settings(preset: PolicyPreset, config):
+    """The checkpoint's config with the preset's ``n_action_steps`` / ``num_steps``, checked as its own fields."""
+    steps = {k: v for k, v in preset.model.items() if k in ("n_action_steps", "num_steps")}
+    return config.with_settings(steps, f"model preset {preset.name!r}")
 
 
 def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
     """What ``build_policy`` refuses in the settings, the configs and IVRA against the VLM's layer count,
     read from the checkpoint's and the base VLM's config files (no weights)."""
     check_model_settings(preset, MODEL_SETTINGS, "SmolVLA")
+    _with_settings(preset, policy_config(checkpoint.folder))
     if ivra.enabled:
         try:
             smolvla_ivra.resolve_layers(ivra, vlm_layer_count(checkpoint.folder))
