@@ -180,13 +180,13 @@ def _check(store: Store, run: str, baseline: str | None, thresholds: Thresholds)
     tonight = dict(tonight=RunInfo.of(row, episodes), successes=sum(e.success and not e.error for e in episodes))
     if baseline is None:
         hint = f"libero-ivra baseline accept {run} --store {store.path.parent}"
-        return ConfigCheck(label, run, None, None, Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`"),
-                           **tonight)
+        verdict = Verdict(NO_BASELINE, f"no accepted baseline; accept one with `{hint}`")
+        return ConfigCheck(label, run, None, None, verdict, **tonight)
     try:
         pair = compare_runs(store, baseline, run, exclude_errors=False)  # errors count as failures
     except UserError as e:
-        return ConfigCheck(label, run, baseline, None, Verdict(NOT_COMPARABLE, f"not comparable with its baseline: {e}"),
-                           **tonight)
+        verdict = Verdict(NOT_COMPARABLE, f"not comparable with its baseline: {e}")
+        return ConfigCheck(label, run, baseline, None, verdict, **tonight)
     return ConfigCheck(label, run, baseline, pair, judge(pair.pooled, thresholds), **tonight)
 
 

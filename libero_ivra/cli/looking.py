@@ -10,7 +10,8 @@ from typing import Optional
 import typer
 
 from libero_ivra.cli.console import console
-from libero_ivra.cli.options import IVRA_OVERRIDES, KINDS, PRESETS, Checkpoint, Device, listed, whole_run_names, with_options
+from libero_ivra.cli.options import (IVRA_OVERRIDES, KINDS, PRESETS, Checkpoint, Device, listed, whole_run_names,
+                                     with_options)
 from libero_ivra.errors import UserError
 
 def suites(

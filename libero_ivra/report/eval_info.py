@@ -1,6 +1,7 @@
 """A stored run in LeRobot's ``eval_info.json`` layout, so scripts written for ``lerobot-eval`` read our runs.
 
-The layout is lerobot@v0.4.4's ``eval_policy_all`` (src/lerobot/scripts/lerobot_eval.py:680-803; eval_main writes it, 576-577):
+The layout is lerobot@v0.4.4's ``eval_policy_all`` (src/lerobot/scripts/lerobot_eval.py:680-803; ``eval_main``
+writes it, 576-577):
 ``per_task`` (one entry per task: ``task_group``, ``task_id``, ``metrics`` with the per-episode lists
 ``sum_rewards``, ``max_rewards``, ``successes``, ``video_paths``), ``per_group`` (per suite:
 ``avg_sum_reward``, ``avg_max_reward``, ``pc_success``, ``n_episodes``, ``video_paths``) and
