@@ -316,10 +316,11 @@ def _with_sources_located(spec: RunSpec, steps_source: str) -> RunSpec:
     error), then the ``n_action_steps`` in effect (``steps_source`` names who set one), then the
     ``<Flow>`` embedding source, named by the table it locates."""
     located = locate_checkpoint(spec.preset, spec.suite, spec.checkpoint)
-    if spec.preset.kind in ACTION_STEPS_KINDS:
-        steps = spec.preset.model.get("n_action_steps")
-        spec = replace(spec, action_steps=ActionSteps(int(steps), steps_source) if steps is not None
-                       else ActionSteps(_checkpoint_action_steps(located.folder), "checkpoint config.json"))
+    steps = spec.preset.model.get("n_action_steps")
+    if spec.preset.kind in ACTION_STEPS_KINDS and steps is None:
+        spec = replace(spec, action_steps=ActionSteps(_checkpoint_action_steps(located.folder), "checkpoint config.json"))
+    elif spec.preset.kind in ACTION_STEPS_KINDS and isinstance(steps, int) and not isinstance(steps, bool):
+        spec = replace(spec, action_steps=ActionSteps(steps, steps_source))  # another type: the policy refuses it
     settings = spec.preset.model
     if FLOW_EMBEDDING_SETTING not in settings:
         return spec
