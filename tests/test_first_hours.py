@@ -28,43 +28,32 @@ def _cli(capsys, *args):
     return exc.value.code, captured.out, captured.err.strip()
 
 
-@pytest.fixture(scope="module")
-def tiny_lerobot(tmp_path_factory):
-    """Tiny random π0.5 (a 10-layer VLM) and SmolVLA checkpoints."""
-    from libero_ivra.policies import pi05, smolvla
-
-    root = tmp_path_factory.mktemp("tiny")
-    pi05.make_tiny_checkpoint(root / "pi05", seed=0)
-    smolvla.make_tiny_checkpoint(root / "smolvla", seed=0)
-    return root
-
-
 # 1. Every arm is checked before the first episode; --dry-run prints the plan.
 
 @pytest.mark.parametrize("model, layer, message", [
     ("pi05", "12", "π0.5 IVRA settings: IVRA layer 12 is out of range for a model with 10 layers"),
     ("smolvla", "40", "SmolVLA IVRA settings: layer 40 is out of range for a VLM with"),
 ])
-def test_compare_refuses_arm_b_before_arm_a_spends_an_episode(tiny_lerobot, tmp_path, capsys, model, layer, message):
+def test_compare_refuses_arm_b_before_arm_a_spends_an_episode(tiny_checkpoints, tmp_path, capsys, model, layer, message):
     out = tmp_path / "out"
     code, _, err = _cli(capsys, "compare", "--suite", "long", "--model", model, "--checkpoint",
-                        str(tiny_lerobot / model), "--ivra-layer", layer, *SMALL, "--out", str(out))
+                        str(tiny_checkpoints / model), "--ivra-layer", layer, *SMALL, "--out", str(out))
     assert code == 2 and message in err and len(err.splitlines()) == 1, err
     assert not (out / STORE_NAME).exists()  # arm A (IVRA off) did not run
 
 
-def test_nightly_and_sweep_check_every_arm_first(tiny_lerobot, tmp_path, capsys):
+def test_nightly_and_sweep_check_every_arm_first(tiny_checkpoints, tmp_path, capsys):
     preset = tmp_path / "deep.toml"  # the π0.5 preset with IVRA past the tiny model's 10 layers
     shipped = (Path(__file__).parent.parent / "libero_ivra" / "presets" / "policies" / "pi05.toml").read_text()
     assert "\nlayers = [9]\n" in shipped
     preset.write_text(shipped.replace("\nlayers = [9]\n", "\nlayers = [12]\n"))
     config = tmp_path / "nightly.toml"
     config.write_text(f'suites = ["long"]\nmodels = ["{preset}"]\ntasks = [0]\ntrials = 1\nmax_steps = 2\n'
-                      f'[checkpoints]\n"{preset}" = "{tiny_lerobot / "pi05"}"\n')
+                      f'[checkpoints]\n"{preset}" = "{tiny_checkpoints / "pi05"}"\n')
     code, _, err = _cli(capsys, "nightly", "--config", str(config), "--store", str(tmp_path / "night"))
     assert code == 2 and "IVRA layer 12 is out of range for a model with 10 layers" in err, err
     assert not (tmp_path / "night" / STORE_NAME).exists()
-    code, _, err = _cli(capsys, "sweep", "--suite", "long", "--model", "pi05", "--checkpoint", str(tiny_lerobot / "pi05"),
+    code, _, err = _cli(capsys, "sweep", "--suite", "long", "--model", "pi05", "--checkpoint", str(tiny_checkpoints / "pi05"),
                         "--ivra-layer", "3,12", *SMALL, "--out", str(tmp_path / "sweep"))
     assert code == 2 and "IVRA layer 12 is out of range" in err and not (tmp_path / "sweep" / STORE_NAME).exists()
 
@@ -94,20 +83,20 @@ def test_dry_run_prints_the_plan_with_an_estimate_and_runs_nothing(tmp_path, cap
 
 # 4. lerobot-eval's counterparts: --n-action-steps, and eval_info.json.
 
-def test_n_action_steps_is_a_policy_setting_shown_with_its_source(tiny_lerobot, tmp_path, capsys):
+def test_n_action_steps_is_a_policy_setting_shown_with_its_source(tiny_checkpoints, tmp_path, capsys):
     from libero_ivra.spec import build_spec
 
     common = dict(suite="long", tasks=(0,), trials=1, max_steps=2)
-    set_here = build_spec(model="pi05", checkpoint=str(tiny_lerobot / "pi05"), n_action_steps=4, **common)
-    preset = build_spec(model="pi05", checkpoint=str(tiny_lerobot / "pi05"), **common)
-    from_checkpoint = build_spec(model="smolvla", checkpoint=str(tiny_lerobot / "smolvla"), **common)
+    set_here = build_spec(model="pi05", checkpoint=str(tiny_checkpoints / "pi05"), n_action_steps=4, **common)
+    preset = build_spec(model="pi05", checkpoint=str(tiny_checkpoints / "pi05"), **common)
+    from_checkpoint = build_spec(model="smolvla", checkpoint=str(tiny_checkpoints / "smolvla"), **common)
     assert set_here.policy_hash != preset.policy_hash  # another configuration: never resumes the other's run
     out = tmp_path / "out"
     with open_store(out) as store:
         runs = [add_run(store, s, lambda k: False) for s in (set_here, preset, from_checkpoint)]
     main(["results", str(out), "--json"])
     shown = {r["run"]: r["n_action_steps"] for r in json.loads(capsys.readouterr().out)}
-    checkpoint_value = json.loads((tiny_lerobot / "smolvla" / "config.json").read_text())["n_action_steps"]
+    checkpoint_value = json.loads((tiny_checkpoints / "smolvla" / "config.json").read_text())["n_action_steps"]
     assert [shown[r] for r in runs] == [{"value": 4, "source": "--n-action-steps"}, {"value": 10, "source": "preset pi05"},
                                         {"value": checkpoint_value, "source": "checkpoint config.json"}]
     main(["results", str(out)])
