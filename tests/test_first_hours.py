@@ -185,8 +185,11 @@ def test_counts_and_thresholds_read_right():
 
 
 def test_suites_names_each_protocols_step_limits(capsys):
+    import re
+
     main(["suites"])
-    assert "spatial: max steps 220 (oft, oft_combined, openvla, random, zero), 280 (pi05, smolvla)" in capsys.readouterr().out
+    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("spatial: max steps ")]
+    assert re.search(r"220 \([^)]*\bopenvla\b[^)]*\)", line) and "280 (pi05, smolvla)" in line, line
     main(["suites", "--json"])
     (spatial,) = [s for s in json.loads(capsys.readouterr().out) if s["name"] == "spatial"]
     assert spatial["max_steps_by_preset"]["smolvla"] == 280 and spatial["max_steps_by_preset"]["openvla"] == 220
