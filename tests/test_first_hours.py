@@ -294,3 +294,12 @@ def test_the_scheduler_reports_the_furthest_step_in_flight():
     evaluate(NeverDone(), ZeroPolicy(load_policy_preset("zero").protocol), [EpisodeKey("libero_goal", 0, 0)],
              max_steps=3, base_seed=7, on_episode=lambda rec: None, on_step=lambda n, limit: heard.append((n, limit)))
     assert heard == [(1, 3), (2, 3)]  # after the third step the episode has ended: none in flight
+
+
+def test_every_model_kind_checks_its_arms_without_weights():
+    import importlib
+
+    from libero_ivra.kinds import MODEL_KINDS
+
+    assert all(callable(getattr(importlib.import_module(f"libero_ivra.policies.{k}"), "check_policy", None))
+               for k in MODEL_KINDS)

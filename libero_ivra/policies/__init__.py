@@ -81,8 +81,11 @@ def _own_class(spec: RunSpec) -> type[Policy]:
 def check_policy(spec: RunSpec, options: ExecutionOptions | None = None) -> None:
     """Everything ``build_policy`` would refuse that is known without loading weights: the device, the
     checkpoint, the model's config files and IVRA against the model's layer count (the model package's
-    ``check_policy``), one's own class. A campaign calls it on every arm before its first episode."""
+    ``check_policy``), one's own class. A campaign calls it on every arm before its first episode. A served
+    arm (``--server``) is the server's to load and check."""
     preset = spec.preset
+    if spec.server:
+        return
     _device(preset, (options or ExecutionOptions()).device)
     if preset.kind in PLUMBING_KINDS:
         return

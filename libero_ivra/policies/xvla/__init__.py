@@ -9,7 +9,7 @@ checkpoint in LeRobot's layout.
 
 from libero_ivra.policies.xvla.loading import load_xvla, loaded_sources
 from libero_ivra.policies.xvla.modeling import XVLA
-from libero_ivra.policies.xvla.policy import XVLAPolicy, build_policy
+from libero_ivra.policies.xvla.policy import XVLAPolicy, build_policy, check_policy
 from libero_ivra.policies.xvla.tiny import make_tiny_checkpoint
 
-__all__ = ["XVLA", "XVLAPolicy", "build_policy", "load_xvla", "make_tiny_checkpoint"]
+__all__ = ["XVLA", "XVLAPolicy", "build_policy", "check_policy", "load_xvla", "make_tiny_checkpoint"]

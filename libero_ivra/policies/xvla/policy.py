@@ -91,6 +91,12 @@ class XVLAPolicy(LeRobotChunkingPolicy):
         return np.stack([env_actions(c) for c in queued.numpy()]).astype(np.float64)
 
 
+def check_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig) -> None:
+    """What ``build_policy`` refuses before loading: unknown settings (X-VLA's config and IVRA settings are
+    checked when it loads)."""
+    check_model_settings(preset, MODEL_SETTINGS, "X-VLA")
+
+
 def build_policy(preset: PolicyPreset, *, suite: Suite, checkpoint: Checkpoint, ivra: IVRAConfig,
                  device: torch.device) -> XVLAPolicy:
     """X-VLA for a suite from a resolved checkpoint folder."""
