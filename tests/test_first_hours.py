@@ -243,7 +243,8 @@ def test_the_policies_doc_lists_every_protocol_field_with_its_default():
     from libero_ivra.presets import PRESET_FIELDS, REQUIRED_FIELDS, Protocol
 
     text = (Path(__file__).parent.parent / "docs" / "policies.md").read_text()
-    rows = dict(line.split(" | ")[:2] for line in text.splitlines() if line.startswith("| `"))
+    table = text.split("`[protocol]` fields and what a preset gets")[1].split("\n\n")[1]
+    rows = dict(line.split(" | ")[:2] for line in table.splitlines() if line.startswith("| `"))
     documented = {name.strip("|` "): default for name, default in rows.items()}
     assert set(documented) == set(PRESET_FIELDS)
     assert {n for n, d in documented.items() if d == "required"} == set(REQUIRED_FIELDS)

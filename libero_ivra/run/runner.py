@@ -171,7 +171,7 @@ def execute(
     created = not out.exists()
     check_out_dir(out)
     try:
-        return _execute_in(spec, out, options, fresh, wait, on_wait, on_start, on_episode)
+        return _execute_in(spec, out, options, fresh, wait, on_wait, on_start, on_episode, on_step, started)
     finally:
         if created and out.is_dir() and not (out / STORE_NAME).exists():
             shutil.rmtree(out, ignore_errors=True)  # made by this call, no episode stored: nothing is left behind
@@ -179,7 +179,8 @@ def execute(
 
 def _execute_in(spec: RunSpec, out: Path, options: ExecutionOptions, fresh: bool, wait: bool,
                 on_wait: Callable[[str], None] | None, on_start: Callable[[str, RunPlan], None] | None,
-                on_episode: Callable[[EpisodeRecord], None] | None) -> tuple[str, RunPlan]:
+                on_episode: Callable[[EpisodeRecord], None] | None, on_step: Callable[[int, int], None] | None,
+                started: float) -> tuple[str, RunPlan]:
     with writer_lock(out / STORE_NAME, wait=wait, on_wait=on_wait):
         served = served_identity(spec) if spec.server else None
         content = served.get("checkpoint") if served else checkpoint_content(spec)
