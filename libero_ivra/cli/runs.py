@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import typer
 
+from libero_ivra.cli.arms import DryRun, checked
 from libero_ivra.cli.console import console
 from libero_ivra.cli.executor import Executor
 from libero_ivra.cli.options import (EXECUTION, IVRA_OVERRIDES, PRESETS, Checkpoint, Fresh, InstructionSource,
-                                     IvraClip, IvraSource, MaxSteps, Numerics, Server, Tasks, Trials, Wait,
+                                     IvraClip, IvraSource, MaxSteps, NActionSteps, Numerics, Server, Tasks, Trials, Wait,
                                      FlowEmbeddingSource, listed,
                                      parse_floats, parse_ints, parse_names, whole_run_names, with_options)
 from libero_ivra.errors import UserError
@@ -39,24 +41,29 @@ def run(
     numerics: Numerics = None,
     server: Server = None,
     instruction_source: InstructionSource = None,
+    n_action_steps: NActionSteps = None,
     fresh: Fresh = False,
     wait: Wait = False,
     ivra_overrides: dict = None,
     options: Any = None,
 ) -> None:
     """Evaluate a policy on a suite; resumes the matching run in OUT/results.sqlite."""
+    from libero_ivra.report.eval_info import write_eval_info
     from libero_ivra.report.tables import print_run_table
     from libero_ivra.spec import build_spec
     from libero_ivra.store import STORE_NAME
 
     spec = build_spec(suite=suite, model=model, tasks=parse_ints(tasks, "--tasks"), trials=trials,
                       max_steps=max_steps, checkpoint=checkpoint, ivra=ivra, numerics=numerics,
-                      flow_embedding_source=flow_embedding_source, server=server,
+                      n_action_steps=n_action_steps, flow_embedding_source=flow_embedding_source, server=server,
                       instruction_source=instruction_source, **ivra_overrides)
     print_coverage(spec)
     with Executor(options, fresh=fresh, wait=wait) as execute:
         run_name = execute(spec, out)
         print_run_table(console, out / STORE_NAME, run_name, spec)
+        if (out / STORE_NAME).exists():
+            info = write_eval_info(out / STORE_NAME, run_name)
+            console.print(f"eval_info: {info} (lerobot-eval's layout)", highlight=False, markup=False, soft_wrap=True)
     execute.exit_on_errors()
 
 
@@ -74,10 +81,12 @@ def compare(
     numerics: Numerics = None,
     server: Server = None,
     instruction_source: InstructionSource = None,
+    n_action_steps: NActionSteps = None,
     fresh: Fresh = False,
     wait: Wait = False,
     out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
                                                          "OUT/reports/A_vs_B/, listed in OUT/reports/index.html."),
+    dry_run: DryRun = False,
     ivra_overrides: dict = None,
     options: Any = None,
 ) -> None:
@@ -92,16 +101,19 @@ def compare(
         raise UserError("give either --runs A B or --suite and --model, not both")
     if not runs and not (suite and model):
         raise UserError("compare needs --suite and --model (to run the A/B) or --runs A B (stored runs)")
+    if runs and dry_run:
+        raise UserError("--dry-run plans the A/B runs of --suite and --model; --runs compares stored runs")
+    specs = None if runs else ab_specs(list(parse_names(suite, "--suite")), model, tasks=parse_ints(tasks, "--tasks"),
+                                        trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
+                                        server=server, instruction_source=instruction_source,
+                                        n_action_steps=n_action_steps, **ivra_overrides)
+    if specs and checked([s for pair in specs for s in pair], options, out, fresh, dry_run):
+        return
     with Executor(options, fresh=fresh, wait=wait) as execute:
-        if runs:
-            pairs = [whole_run_names(out / STORE_NAME, runs)]
-        else:
-            specs = ab_specs(list(parse_names(suite, "--suite")), model, tasks=parse_ints(tasks, "--tasks"),
-                             trials=trials, max_steps=max_steps, checkpoint=checkpoint, numerics=numerics,
-                             server=server, instruction_source=instruction_source, **ivra_overrides)
+        if not runs:
             for a, _ in specs:
                 print_coverage(a)
-            pairs = run_ab(specs, out, execute)
+        pairs = [whole_run_names(out / STORE_NAME, runs)] if runs else run_ab(specs, out, execute)
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:
             comparison = compare_pairs(store, pairs)
@@ -132,17 +144,21 @@ def sweep(
     max_steps: MaxSteps = None,
     checkpoint: Checkpoint = None,
     server: Server = None,
+    n_action_steps: NActionSteps = None,
     fresh: Fresh = False,
     wait: Wait = False,
-    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to OUT/sweep/."),
-    yes: bool = typer.Option(False, "--yes", help="Run a grid over the cap of 1000 grid points."),
+    out: Path = typer.Option(Path("runs"), help="Folder holding results.sqlite; the report goes to "
+                                                "OUT/reports/sweep_BASELINE/, listed in OUT/reports/index.html."),
+    yes: bool = typer.Option(False, "--yes", help="Run a sweep over 1000 episodes without asking (or over "
+                                                  "1000 grid points)."),
+    dry_run: DryRun = False,
     options: Any = None,
 ) -> None:
     """Sweep IVRA settings: one baseline (IVRA off) and one paired run per grid point; a heatmap per suite."""
-    from libero_ivra.campaigns.sweep import SweepGrid, run_sweep, sweep_specs
+    from libero_ivra.campaigns.sweep import SweepGrid, check_episodes, run_sweep, sweep_specs
     from libero_ivra.report.sweep import sweep as sweep_report
     from libero_ivra.report.terminal import print_sweep
-    from libero_ivra.report.writer import write_sweep
+    from libero_ivra.report.writer import REPORTS_DIR, sweep_folder, write_index, write_sweep
     from libero_ivra.store import STORE_NAME, Store
 
     grid = SweepGrid(first_layers=parse_ints(ivra_layer, "--ivra-layer"),
@@ -159,11 +175,17 @@ def sweep(
 
     plans = sweep_specs(list(parse_names(suite, "--suite")), model, grid, tasks=parse_ints(tasks, "--tasks"),
                         trials=trials, max_steps=max_steps, checkpoint=checkpoint, ivra_source=ivra_source,
-                        ivra_clip=ivra_clip, server=server, on_suite=announce)
+                        ivra_clip=ivra_clip, server=server, n_action_steps=n_action_steps, on_suite=announce)
+    if checked([s for p in plans for s in (p.baseline, *p.cells)], options, out, fresh, dry_run):
+        return
+    check_episodes(plans, yes, typer.confirm if sys.stdin.isatty() and console.is_terminal else None)
     with Executor(options, fresh=fresh, wait=wait) as execute:
         runs = run_sweep(plans, out, execute)
         store_path = out / STORE_NAME
         with Store.open(store_path) as store:
             result = sweep_report(store, runs)
-        print_sweep(console, result, write_sweep(out / "sweep", store_path, result))
+        reports = out / REPORTS_DIR
+        html = write_sweep(reports / sweep_folder([base for base, _ in runs]), store_path, result)
+        write_index(reports)
+        print_sweep(console, result, html)
     execute.exit_on_errors()

@@ -1,7 +1,8 @@
 """A run's progress: a rich bar in a terminal; plain lines in a log (cron, CI, ``> log``); a log file always.
 
-In a terminal the bar shows episodes done out of total, success so far, elapsed time and ETA, and
-episodes per Ray node; its run name gives way first when the line is narrow, so the times stay whole
+In a terminal the bar shows the run's episodes done out of its total (a resumed run's stored ones
+included), success so far, elapsed time and ETA, the step of the furthest episode in flight (local
+runs), and episodes per Ray node; its run name gives way first when the line is narrow, so the times stay whole
 at 80 columns. When stdout is no terminal, every finished episode is one line (run, episode, outcome,
 steps, seconds), as OpenVLA's eval logs do, and a summary line follows every ``LIBERO_IVRA_SUMMARY_S``
 seconds (default 300). The same episode lines always go to ``OUT/logs/<run>.log`` (appended to when a
@@ -26,8 +27,9 @@ from libero_ivra.store import EpisodeRecord
 
 SUMMARY_ENV = "LIBERO_IVRA_SUMMARY_S"
 DEFAULT_SUMMARY_S = 300.0
-#: Room the bar keeps for everything but the run name: a 10-cell bar, done/total, success (with errors), times.
-NUMBERS_WIDTH = 66
+#: Room the bar keeps for everything but the run name: a 10-cell bar, done/total, success (with errors), times,
+#: the step of the furthest episode in flight.
+NUMBERS_WIDTH = 80
 
 
 def summary_interval_s() -> float:
@@ -42,7 +44,8 @@ def episode_line(run: str, rec: EpisodeRecord) -> str:
             f"{rec.steps} steps, {rec.wall_s:.1f} s" + (f" ({shorten(' '.join(rec.error.split()), 160)})" if rec.error else ""))
 
 
-def _clock(seconds: float) -> str:
+def clock(seconds: float) -> str:
+    """E.g. ``0:02:05``."""
     s = int(round(seconds))
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
@@ -61,6 +64,7 @@ class RunProgress:
             TimeElapsedColumn(table_column=Column(no_wrap=True)),
             TextColumn("ETA", table_column=Column(no_wrap=True)),
             TimeRemainingColumn(table_column=Column(no_wrap=True)),
+            TextColumn("{task.fields[step]}", table_column=Column(no_wrap=True)),
             TextColumn("{task.fields[nodes]}", table_column=Column(no_wrap=True)),
             console=console,
             transient=False,
@@ -73,6 +77,7 @@ class RunProgress:
         self._task = None
         self._run = ""
         self._total = 0
+        self._already = 0  # episodes the run held before this command: counted in done/total, not in the rates
         self._started = self._last_summary = time.monotonic()
         self._done = self._successes = self._errors = 0
         self._nodes: Counter[str] = Counter()  # episodes per Ray node label (Ray backend only)
@@ -99,12 +104,13 @@ class RunProgress:
         else:
             first = f"run {run}: {plan.total} episodes"
         self._console.print(first, highlight=False, markup=False)
-        self._run, self._total = run, len(plan.todo)
+        self._run, self._total, self._already = run, plan.total, already
         self._started = self._last_summary = time.monotonic()
         self._open_log(run)
         self._write_log(first)
         self._progress.start()
-        self._task = self._progress.add_task(run, total=len(plan.todo), success="-", nodes="")
+        self._task = self._progress.add_task(run, total=plan.total, completed=already, success="-", step="",
+                                             nodes="")
 
     def _open_log(self, run: str) -> None:
         if self._log_dir is None:
@@ -123,14 +129,21 @@ class RunProgress:
     def _summary(self) -> str:
         elapsed = time.monotonic() - self._started
         rate = f"{self._successes / self._done:.1%}" if self._done else "-"
-        eta = _clock(elapsed / self._done * (self._total - self._done)) if self._done else "-"
-        return (f"{self._run}: {self._done}/{self._total} episodes, success {self._successes}/{self._done} ({rate})"
-                + (f", {self._errors} errors" if self._errors else "") + f", elapsed {_clock(elapsed)}, ETA {eta}"
+        eta = clock(elapsed / self._done * (self._total - self._already - self._done)) if self._done else "-"
+        new = f" ({self._done} new)" if self._already else ""
+        return (f"{self._run}: {self._already + self._done}/{self._total} episodes{new}, "
+                f"success {self._successes}/{self._done}{' new' if self._already else ''} ({rate})"
+                + (f", {self._errors} errors" if self._errors else "") + f", elapsed {clock(elapsed)}, ETA {eta}"
                 + (f", nodes {nodes}" if (nodes := self._node_counts()) else ""))
 
     def _node_counts(self) -> str:
         """``label: n`` per Ray node, most episodes first; empty for local runs."""
         return "  ".join(f"{label}: {n}" for label, n in self._nodes.most_common())
+
+    def step(self, steps: int, limit: int) -> None:
+        """In a terminal, the step of the furthest episode in flight (a long episode shows it moving)."""
+        if self._task is not None and not self._lines:
+            self._progress.update(self._task, step=f"step {steps}/{limit}")
 
     def advance(self, rec: EpisodeRecord) -> None:
         self._done += 1
@@ -143,11 +156,12 @@ class RunProgress:
         if self._lines:
             self._console.print(line, highlight=False, markup=False, soft_wrap=True)
             now = time.monotonic()
-            if now - self._last_summary >= self._every_s or self._done == self._total:
+            if now - self._last_summary >= self._every_s or self._already + self._done == self._total:
                 self._last_summary = now
                 self._console.print(self._summary(), highlight=False, markup=False, soft_wrap=True)
             return
-        text = f"{self._successes}/{self._done}" + (f" ({self._errors} errors)" if self._errors else "")
+        text = (f"{self._successes}/{self._done}" + (" new" if self._already else "")
+                + (f" ({self._errors} errors)" if self._errors else ""))
         nodes = self._node_counts()
         self._progress.update(self._task, advance=1, success=text, nodes=f"nodes {nodes}" if nodes else "")
         if rec.error:

@@ -24,6 +24,7 @@ import os
 import shutil
 import signal
 import sqlite3
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -153,21 +154,24 @@ def execute(
     on_wait: Callable[[str], None] | None = None,
     on_start: Callable[[str, RunPlan], None] | None = None,
     on_episode: Callable[[EpisodeRecord], None] | None = None,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> tuple[str, RunPlan]:
     """Run the episodes of ``spec`` that ``out/results.sqlite`` does not hold yet (or holds as errors).
 
     ``options`` decide how (device, simulator processes, env slots per policy call, backend,
     video, rendering every step), never what: the episodes are the same under any of them. Another
     process writing the same store is a UserError naming it, or with ``wait`` is waited for
-    (``on_wait`` hears whom for). An interrupt raises ``Stopped`` saying what the run has stored.
+    (``on_wait`` hears whom for). ``on_step`` hears the steps of the furthest episode in flight
+    (local backend). An interrupt raises ``Stopped`` saying what the run has stored.
     """
+    started = time.time()  # the run's own start, recorded with its first episode
     options = options or ExecutionOptions()
     step_deadline_s()  # a bad $LIBERO_IVRA_WORKER_TIMEOUT_S is refused before anything starts
     policy_deadline_s()  # and so is a bad $LIBERO_IVRA_POLICY_TIMEOUT_S
     created = not out.exists()
     check_out_dir(out)
     try:
-        return _execute_in(spec, out, options, fresh, wait, on_wait, on_start, on_episode)
+        return _execute_in(spec, out, options, fresh, wait, on_wait, on_start, on_episode, on_step, started)
     finally:
         if created and out.is_dir() and not (out / STORE_NAME).exists():
             shutil.rmtree(out, ignore_errors=True)  # made by this call, no episode stored: nothing is left behind
@@ -175,7 +179,8 @@ def execute(
 
 def _execute_in(spec: RunSpec, out: Path, options: ExecutionOptions, fresh: bool, wait: bool,
                 on_wait: Callable[[str], None] | None, on_start: Callable[[str, RunPlan], None] | None,
-                on_episode: Callable[[EpisodeRecord], None] | None) -> tuple[str, RunPlan]:
+                on_episode: Callable[[EpisodeRecord], None] | None, on_step: Callable[[int, int], None] | None,
+                started: float) -> tuple[str, RunPlan]:
     with writer_lock(out / STORE_NAME, wait=wait, on_wait=on_wait):
         served = served_identity(spec) if spec.server else None
         content = served.get("checkpoint") if served else checkpoint_content(spec)
@@ -186,7 +191,8 @@ def _execute_in(spec: RunSpec, out: Path, options: ExecutionOptions, fresh: bool
                 on_start(run, todo)
             return run, todo
         try:
-            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content, served))
+            _execute(spec, out, options, run, todo, on_start, on_episode, run_fingerprint(spec, content, served), started,
+                     on_step)
         except (KeyboardInterrupt, Stopped) as e:
             signum = e.signum if isinstance(e, Stopped) else signal.SIGINT
             held = stored_text(out / STORE_NAME, [run])
@@ -203,14 +209,18 @@ def _execute(
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
     fingerprint: dict,
+    started: float,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> None:
     if options.backend == "ray":
         from libero_ivra.run import ray_backend
 
         cluster = ray_backend.connect(options.ray_address)
         try:
-            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, lambda commit: ray_backend.run_pulled(
-                cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run)))
+            def pulled(commit: Callable[[EpisodeRecord], None]) -> None:
+                ray_backend.run_pulled(cluster, spec, options, todo.todo, commit, out=out, video_folder=video_folder(run))
+
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, started, pulled)
         finally:
             cluster.shutdown()
         return
@@ -224,9 +234,9 @@ def _execute(
             def local(commit: Callable[[EpisodeRecord], None]) -> None:
                 recorder = VideoRecorder.for_run(out, video_folder(run), options.video, spec.preset.protocol)
                 evaluate(pool, policy, todo.todo, max_steps=spec.max_steps, base_seed=spec.seed,
-                         on_episode=commit, recorder=recorder)
+                         on_episode=commit, recorder=recorder, on_step=on_step)
 
-            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, local)
+            _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, started, local)
         finally:
             policy.close()
     finally:
@@ -241,6 +251,7 @@ def _run_and_commit(
     on_start: Callable[[str, RunPlan], None] | None,
     on_episode: Callable[[EpisodeRecord], None] | None,
     fingerprint: dict,
+    started: float,
     body: Callable[[Callable[[EpisodeRecord], None]], None],
 ) -> None:
     """Open (or create) the store and let ``body`` feed it finished episodes; a new run's row comes with its first.
@@ -257,7 +268,7 @@ def _run_and_commit(
             store.add_episode(run, rec)
         else:
             store.create_run(run, spec.to_dict(), spec.spec_hash, spec.policy_hash, spec.protocol_hash,
-                             fingerprint, first=rec)
+                             fingerprint, first=rec, started_at=started)
             exists = True
         if on_episode:
             on_episode(rec)
