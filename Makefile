@@ -55,9 +55,10 @@ imagemagick:
 		echo "installing Debian's imagemagick for LIBERO-Plus's motion-blur noise (apt-get, needs root)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq imagemagick >/dev/null; }
 
-# Two pytest-xdist workers, each file whole on one of them (tests/conftest.py); TEST_WORKERS=0 runs
-# the suite in one process. The 25 slowest tests are listed at the end.
-TEST_WORKERS ?= 2
+# pytest-xdist workers, each file whole on one of them (tests/conftest.py): three on two cores, so that
+# a worker waiting on a deadline or a subprocess leaves its core to the others; TEST_WORKERS=0 runs the
+# suite in one process. The 25 slowest tests are listed at the end.
+TEST_WORKERS ?= 3
 test: $(STAMP) chromium imagemagick $(OPENPI_STAMP)
 	$(BIN)/python -m pytest -q --durations=25 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 

@@ -316,7 +316,7 @@ class PolicyServer:
 
     # In a thread (tests, benchmarks, crosscheck).
 
-    def start(self, timeout_s: float = 30.0) -> int:
+    def start(self, wait_s: float = 30.0) -> int:
         """Serve from a background thread; returns the port once listening."""
         started = threading.Event()
         failure: list[BaseException] = []
@@ -334,7 +334,7 @@ class PolicyServer:
 
         self._thread = threading.Thread(target=main, name="policy-server", daemon=True)
         self._thread.start()
-        if not started.wait(timeout_s) or failure:
+        if not started.wait(wait_s) or failure:
             raise failure[0] if failure else RuntimeError("the policy server did not start")
         return self.port
 
