@@ -55,10 +55,10 @@ imagemagick:
 		echo "installing Debian's imagemagick for LIBERO-Plus's motion-blur noise (apt-get, needs root)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq imagemagick >/dev/null; }
 
-# pytest-xdist workers, each file whole on one of them (tests/conftest.py): three on two cores, so that
-# a worker waiting on a deadline or a subprocess leaves its core to the others; TEST_WORKERS=0 runs the
-# suite in one process. The 25 slowest tests are listed at the end.
-TEST_WORKERS ?= 3
+# pytest-xdist workers, each file whole on one of them (tests/conftest.py): on 2 idle cores two workers
+# took 12 min 45 s, three 15 min 0 s (benchmarks: docs/development.md); TEST_WORKERS=0 runs the suite in
+# one process. The 25 slowest tests are listed at the end.
+TEST_WORKERS ?= 2
 test: $(STAMP) chromium imagemagick $(OPENPI_STAMP)
 	$(BIN)/python -m pytest -q --durations=25 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 
