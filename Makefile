@@ -56,8 +56,8 @@ imagemagick:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq imagemagick >/dev/null; }
 
 # pytest-xdist workers, each file whole on one of them (tests/conftest.py): on 2 idle cores two workers
-# took 12 min 45 s, three 15 min 0 s (benchmarks: docs/development.md); TEST_WORKERS=0 runs the suite in
-# one process. The 25 slowest tests are listed at the end.
+# took 13 min, three 15 (docs/development.md); TEST_WORKERS=0 runs the suite in one process.
+# The 25 slowest tests are listed at the end.
 TEST_WORKERS ?= 2
 test: $(STAMP) chromium imagemagick $(OPENPI_STAMP)
 	$(BIN)/python -m pytest -q --durations=25 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
