@@ -232,3 +232,20 @@ def test_a_sweep_report_with_a_nan_alpha_is_refused(tmp_path, capsys):
         main(["report", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and "alpha must lie strictly between 0 and 1, got nan" in err, err
+
+
+def test_a_protocols_own_step_limits_decide_the_departure_note():
+    """LeRobot's protocols stop spatial at 280 steps (OpenVLA's at 220), X-VLA's every suite at 800."""
+    from types import SimpleNamespace
+
+    from libero_ivra.presets import load_policy_preset
+    from libero_ivra.report.compare import protocol_departures
+
+    def steps(model: str, max_steps: int) -> list[str]:
+        spec = SimpleNamespace(tasks=tuple(range(10)), trials=50, max_steps=max_steps, suite_name="spatial",
+                               protocol=load_policy_preset(model).protocol)
+        return protocol_departures({"suite_file": {"n_tasks": 10, "trials": 50}}, spec)
+
+    assert steps("openvla", 20) == ["20 of 220 steps"] and steps("openvla", 220) == []
+    assert steps("smolvla", 20) == ["20 of 280 steps"] and steps("smolvla", 250) == ["250 of 280 steps"]
+    assert steps("xvla", 300) == ["300 of 800 steps"]

@@ -109,7 +109,7 @@ def protocol_departures(spec_dict: dict[str, Any], spec: Any) -> list[str]:
         out.append(f"{len(spec.tasks)} of {n_tasks} tasks")
     if trials and spec.trials < trials:
         out.append(f"{spec.trials} of {trials} trials")
-    full_steps = spec.protocol.max_steps or _suite_steps(spec.suite_name)
+    full_steps = _full_steps(spec.suite_name, spec.protocol)
     if full_steps and spec.max_steps < full_steps:
         out.append(f"{spec.max_steps} of {full_steps} steps")
     return out
@@ -121,13 +121,15 @@ def departure_note(label: str, departures: tuple[str, ...] | list[str]) -> str:
             "protocol, are not comparable")
 
 
-def _suite_steps(name: str) -> int | None:
+def _full_steps(name: str, protocol: Any) -> int | None:
+    """The protocol's own step limit for the suite: its ``max_steps``, else its per-suite table (LeRobot's
+    protocols), else the suite's."""
     from libero_ivra.presets import load_suite
 
     try:
-        return load_suite(name).max_steps
+        return protocol.max_steps_for(load_suite(name))
     except UserError:  # a suite file that is not there any more: its step limit is unknown
-        return None
+        return protocol.max_steps or None
 
 
 
