@@ -25,7 +25,8 @@ from libero_ivra.policies.base import ChunkingPolicy, Policy, answer_chunks
 from libero_ivra.report.crosscheck import Crosscheck, TaskCheck
 from libero_ivra.run.pool import SetupFailure
 from libero_ivra.run.scheduler import evaluate
-from libero_ivra.run.workers import ProcessPool, layout
+from libero_ivra.run.warm import warm_pool
+from libero_ivra.run.workers import layout
 from libero_ivra.spec import RunSpec
 from libero_ivra.store import EpisodeRecord
 
@@ -109,24 +110,22 @@ def crosscheck(spec: RunSpec, other: RunSpec, options: ExecutionOptions | None =
                         f"{list(theirs.state)}, which {spec.preset.name}'s protocol does not render")
     keys = spec.episode_keys()
     processes, slots = layout(options.n_workers, options.batch_size, len(keys))
-    pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes,
-                       render_every_step=options.render_every_step, hard_reset=options.hard_reset)
     done: dict[int, list[tuple[EpisodeRecord, _Episode]]] = defaultdict(list)
     try:
-        policy = Shadowed(build_policy(spec, options), build_policy(other, options))
-        try:
-            def finished(rec: EpisodeRecord) -> None:
-                done[rec.key.task_id].append((rec, policy.episodes.pop(rec.seed)))
-                if on_episode:
-                    on_episode(rec)
+        with warm_pool(spec.preset.protocol, slots, processes, render_every_step=options.render_every_step,
+                       hard_reset=options.hard_reset) as pool:
+            policy = Shadowed(build_policy(spec, options), build_policy(other, options))
+            try:
+                def finished(rec: EpisodeRecord) -> None:
+                    done[rec.key.task_id].append((rec, policy.episodes.pop(rec.seed)))
+                    if on_episode:
+                        on_episode(rec)
 
-            evaluate(pool, policy, keys, max_steps=spec.max_steps, base_seed=spec.seed, on_episode=finished)
-        finally:
-            policy.close()
+                evaluate(pool, policy, keys, max_steps=spec.max_steps, base_seed=spec.seed, on_episode=finished)
+            finally:
+                policy.close()
     except SetupFailure as e:
         raise UserError(str(e)) from None
-    finally:
-        pool.close()
     named = other.server or f"{other.label} ({other.checkpoint or 'the preset checkpoint'})"
     return Crosscheck(driver=f"{spec.label} ({spec.checkpoint or 'the preset checkpoint'})", other=named,
                       suite=spec.suite.name, tolerance=tolerance,

@@ -37,7 +37,8 @@ from libero_ivra.options import ExecutionOptions
 from libero_ivra.policies import build_policy, loaded_sources, locate_checkpoint
 from libero_ivra.run.policy_deadline import policy_deadline_s
 from libero_ivra.run.scheduler import evaluate
-from libero_ivra.run.workers import ProcessPool, layout, step_deadline_s
+from libero_ivra.run.warm import warm_pool
+from libero_ivra.run.workers import layout, step_deadline_s
 from libero_ivra.spec import EpisodeKey, RunSpec
 from libero_ivra.store import STORE_NAME, EpisodeRecord, Store, no_space, store_error, stored_text, writer_lock
 from libero_ivra.video import VideoRecorder
@@ -226,9 +227,8 @@ def _execute(
         return
 
     processes, slots = layout(options.n_workers, options.batch_size, len(todo.todo))
-    pool = ProcessPool(spec.preset.protocol, n_slots=slots, n_workers=processes,
-                       render_every_step=options.render_every_step, hard_reset=options.hard_reset)
-    try:
+    with warm_pool(spec.preset.protocol, slots, processes, render_every_step=options.render_every_step,
+                   hard_reset=options.hard_reset) as pool:
         policy = build_policy(spec, options)
         try:
             def local(commit: Callable[[EpisodeRecord], None]) -> None:
@@ -239,8 +239,6 @@ def _execute(
             _run_and_commit(spec, out, run, todo, on_start, on_episode, fingerprint, started, local)
         finally:
             policy.close()
-    finally:
-        pool.close()
 
 
 def _run_and_commit(

@@ -24,7 +24,7 @@ from libero_ivra.sim.layouts import place_rng
 from libero_ivra.sim.liberoplus import plus_scene
 from libero_ivra.sim.noise import add_noise, check_noise_tools, noise_rng
 from libero_ivra.sim.rendering import configure_headless
-from libero_ivra.sim.resets import SceneResets
+from libero_ivra.sim.resets import SceneResets, recording_compiled_fields
 from libero_ivra.sim.simulator import simulator_models
 
 
@@ -185,7 +185,7 @@ class LiberoTaskEnv:
             bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
             self.instruction = instruction_for(benchmark, task, bddl)
             self.init_states = suite.get_task_init_states(task_id)
-        with simulator_models(protocol.simulator), building:
+        with simulator_models(protocol.simulator), building, recording_compiled_fields() as compiled:
             self._env = OffScreenRenderEnv(
                 bddl_file_name=bddl,
                 camera_heights=protocol.render_shape[0],
@@ -193,7 +193,7 @@ class LiberoTaskEnv:
                 camera_names=list(protocol.cameras),
                 **robots,
             )
-        self._resets = SceneResets(self._env, protocol.simulator)
+        self._resets = SceneResets(self._env, protocol.simulator, compiled[-1])
         self.hard_reset = hard_reset
         self._cameras = CameraGate(self._env.env, protocol)
 

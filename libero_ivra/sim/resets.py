@@ -10,9 +10,10 @@ of robosuite's reset that follow the rebuild (``sim.reset()``, the forward passe
 render context, ``_reset_internal``, observables reset, first observations), what they would
 otherwise leave from the previous episode:
 
-- the compiled model's written fields (``WRITTEN_MODEL_FIELDS``): the placement writes the
-  sampled fixture poses into ``model.body_pos``/``body_quat``, and the samplers of objects placed
-  on fixture sites read those sites before the new fixture poses are written; site colours;
+- the compiled model's written fields (``WRITTEN_MODEL_FIELDS``, recorded as the env's scene was
+  compiled, before its first placement wrote them): the placement writes the sampled fixture poses
+  into ``model.body_pos``/``body_quat``, and the samplers of objects placed on fixture sites read
+  those sites before the new fixture poses are written; site colours;
 - the number of scene loads: every ``_load_model`` appends one more set of open/close and
   turn-on/off samplers to ``object_property_initializers`` (LIBERO never clears the list), each
   of which draws once per reset, so the k-th reset of a freshly built env draws ``k + 1`` sets,
@@ -43,7 +44,8 @@ of a task run in order cost one reset each rather than replaying every earlier o
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable
+import contextlib
+from collections.abc import Callable, Hashable, Iterator
 
 import numpy as np
 
@@ -56,17 +58,39 @@ from libero_ivra.sim.simulator import simulator_models
 WRITTEN_MODEL_FIELDS = ("body_pos", "body_quat", "site_rgba")
 
 
-class SceneResets:
-    """The resets of one task env (a LIBERO ``OffScreenRenderEnv``, just built)."""
+@contextlib.contextmanager
+def recording_compiled_fields() -> Iterator[list[dict[str, np.ndarray]]]:
+    """While active, each scene robosuite compiles (``MjSim.from_xml_string``) leaves its
+    ``WRITTEN_MODEL_FIELDS``, as compiled, in the list this yields (an env's constructor compiles its scene once)."""
+    from robosuite.utils.binding_utils import MjSim
 
-    def __init__(self, env, simulator: str) -> None:
+    original = MjSim.__dict__["from_xml_string"]
+    recorded: list[dict[str, np.ndarray]] = []
+
+    def from_xml_string(cls, xml):
+        sim = original.__func__(cls, xml)
+        recorded.append({name: getattr(sim.model, name).copy() for name in WRITTEN_MODEL_FIELDS})
+        return sim
+
+    MjSim.from_xml_string = classmethod(from_xml_string)
+    try:
+        yield recorded
+    finally:
+        MjSim.from_xml_string = original
+
+
+class SceneResets:
+    """The resets of one task env (a LIBERO ``OffScreenRenderEnv``, just built from a scene whose
+    ``WRITTEN_MODEL_FIELDS`` were ``compiled``, see :func:`recording_compiled_fields`)."""
+
+    def __init__(self, env, simulator: str, compiled: dict[str, np.ndarray]) -> None:
         self.env = env
         self._inner = env.env  # the robosuite environment inside LIBERO's wrapper
         self._simulator = simulator
+        self._compiled = compiled  # every hard reset of a task env compiles the same XML
         # One scene load's property samplers: the env was just built, which loaded the scene once.
         self._property_samplers = tuple(self._inner.object_property_initializers)
         self._loads = 1  # scene loads of the reference env before the next reset
-        self._compiled: dict[str, np.ndarray] | None = None
         self._stream: Hashable = None
         self._before: dict[int, tuple[tuple, int]] = {}  # reset index -> (RNG state, loads) before it
         self._next = 0  # the index of the next reset on the stream
@@ -129,7 +153,7 @@ class SceneResets:
     def _restore_scene(self) -> None:
         """What a scene load renews: the compiled model's written fields, and one more set of property samplers."""
         model = self._inner.sim.model
-        for name, value in self._compiled_fields().items():
+        for name, value in self._compiled.items():
             getattr(model, name)[:] = value
         self._restore_property_samplers()
 
@@ -176,12 +200,3 @@ class SceneResets:
             self.env.reset()  # ControlEnv.reset: retries the whole hard reset after a RandomizationError
         if self._property_samplers:  # each attempt appended one set; without samplers the count decides nothing
             self._loads = len(inner.object_property_initializers) // len(self._property_samplers)
-
-    def _compiled_fields(self) -> dict[str, np.ndarray]:
-        """``WRITTEN_MODEL_FIELDS`` as a hard reset compiles them (every hard reset of a task env compiles the same XML)."""
-        if self._compiled is None:
-            import mujoco
-
-            compiled = mujoco.MjModel.from_xml_string(self._inner.model.get_xml())
-            self._compiled = {name: getattr(compiled, name).copy() for name in WRITTEN_MODEL_FIELDS}
-        return self._compiled
