@@ -38,8 +38,12 @@ def test_a_kept_worker_gives_the_episodes_of_a_new_one(quick_random_spec, tmp_pa
     assert sim_workers() == {kept}
     assert records(quick_random_spec, tmp_path / "again") == fresh
     assert sim_workers() == {kept}
+    # Rendering every step and LIBERO's hard reset are the run's own settings, in the same worker.
+    both = ExecutionOptions(workers=1, batch_size=1, render_every_step=True, hard_reset=True)
+    assert records(quick_random_spec, tmp_path / "every-step-hard", both) == fresh
+    assert sim_workers() == {kept}
 
-    # Another environment, which a new worker would inherit: a new worker (another layout is test_workers.py's).
+    # Another environment, which a new worker would inherit: a new worker.
     monkeypatch.setenv("LIBERO_IVRA_UNRELATED", "1")
     assert records(quick_random_spec, tmp_path / "env") == fresh
     assert len(sim_workers()) == 1 and kept not in sim_workers()

@@ -52,6 +52,7 @@ class EnvSlot:
     """One env slot: keeps the current task's env and reuses it across that task's trials.
 
     ``hard_reset``: its env starts each trial with LIBERO's hard reset instead of the fast one.
+    Both settings may change between episodes (the next ``start`` takes them).
     """
 
     def __init__(self, protocol: Protocol, render_every_step: bool = False, hard_reset: bool = False) -> None:
@@ -79,6 +80,7 @@ class EnvSlot:
             self.close()
             return StartResult(None, "", None, describe(e), setup=True)
         try:
+            env.hard_reset = self.hard_reset
             frames = env.start(key.trial)
             first = frame_digest(frames, self.protocol.cameras)
             # Settle phase: the protocol's wait action; ``done`` is not checked (run_libero_eval.py).

@@ -5,10 +5,11 @@ compiles the task's scene (meshes and textures) and a render context is made for
 command (``compare``'s arms, a ``sweep``'s cells, ``nightly``'s arms, ``crosscheck``) and the runs of
 one Python session mostly use the same protocol on the same tasks, so the pool of a run that ended
 cleanly is kept, idle, and handed to the next run that would have started an identical one: the
-same protocol, slots, workers, rendering and reset, started under the same environment variables
+same protocol, slots and workers, started under the same environment variables
 (a spawned worker inherits them; ``MUJOCO_EGL_DEVICE_ID``, ``CUDA_VISIBLE_DEVICES`` and the like
 decide how it renders), all but ``PYTEST_CURRENT_TEST``, which pytest rewrites for every test and
-no worker reads.
+no worker reads. Rendering every step and the hard reset are the run's own settings, taken by each
+episode's start.
 
 No result depends on it. Every episode starts from its own key: the fast reset restores the scene
 and the global RNG is placed from the key alone, as between the trials of one run
@@ -36,8 +37,8 @@ _UNREAD_VARIABLES = frozenset({"PYTEST_CURRENT_TEST"})
 _kept: tuple[tuple, ProcessPool] | None = None
 
 
-def _identity(protocol: Protocol, n_slots: int, n_workers: int, render_every_step: bool, hard_reset: bool) -> tuple:
-    return protocol, n_slots, n_workers, render_every_step, hard_reset, tuple(sorted(item for item in os.environ.items() if item[0] not in _UNREAD_VARIABLES))
+def _identity(protocol: Protocol, n_slots: int, n_workers: int) -> tuple:
+    return protocol, n_slots, n_workers, tuple(sorted(item for item in os.environ.items() if item[0] not in _UNREAD_VARIABLES))
 
 
 @contextlib.contextmanager
@@ -45,9 +46,10 @@ def warm_pool(protocol: Protocol, n_slots: int, n_workers: int, *, render_every_
               hard_reset: bool = False) -> Iterator[ProcessPool]:
     """A :class:`ProcessPool` for one run: the kept one where it is the same, else a new one; kept again after a clean run."""
     global _kept
-    identity = _identity(protocol, n_slots, n_workers, render_every_step, hard_reset)
+    identity = _identity(protocol, n_slots, n_workers)
     if _kept is not None and _kept[0] == identity:
         pool, _kept = _kept[1], None
+        pool.render_every_step, pool.hard_reset = render_every_step, hard_reset
     else:
         close_warm_pool()
         pool = ProcessPool(protocol, n_slots=n_slots, n_workers=n_workers, render_every_step=render_every_step,

@@ -129,8 +129,7 @@ def _frame_shape(protocol: Protocol, n_slots: int) -> tuple[int, ...]:
     return (n_slots, len(protocol.cameras), *protocol.render_shape, 3)
 
 
-def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, egl_device: int,
-           render_every_step: bool, hard_reset: bool) -> None:
+def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, egl_device: int) -> None:
     """Worker main: set up EGL for this process, then answer start/step/close messages."""
     # Ctrl-C reaches the whole process group; the parent alone decides, and closes the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -149,7 +148,7 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
 
     shm = SharedMemory(name=shm_name)
     frames_out = np.ndarray(_frame_shape(protocol, n_slots), dtype=np.uint8, buffer=shm.buf)
-    slots = [EnvSlot(protocol, render_every_step, hard_reset) for _ in range(n_slots)]
+    slots = [EnvSlot(protocol) for _ in range(n_slots)]
 
     def put(local: int, frames) -> dict[str, np.ndarray] | None:
         """Images into the shared block; the robot state (a few floats) goes with the reply. None: not rendered."""
@@ -166,7 +165,8 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
             op, payload = conn.recv()
             if op == "start":
                 reply = {}
-                for local, (key, observe) in payload.items():
+                for local, (key, observe, render_every_step, hard_reset) in payload.items():
+                    slots[local].render_every_step, slots[local].hard_reset = render_every_step, hard_reset
                     res = slots[local].start(key, observe)
                     reply[local] = (res.instruction, res.first_frame_hash, res.error, put(local, res.frames), res.setup)
             elif op == "step":
@@ -196,15 +196,12 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
 class _Worker:
     """Parent-side handle of one worker process and its shared frame block."""
 
-    def __init__(self, ctx, protocol: Protocol, index: int, n_slots: int, egl_device: int,
-                 render_every_step: bool, hard_reset: bool) -> None:
+    def __init__(self, ctx, protocol: Protocol, index: int, n_slots: int, egl_device: int) -> None:
         self.index = index
         self.n_slots = n_slots
         self.egl_device = egl_device
         self._ctx = ctx
         self._protocol = protocol
-        self._render_every_step = render_every_step
-        self._hard_reset = hard_reset
         shape = _frame_shape(protocol, n_slots)
         self.shm = SharedMemory(create=True, size=int(np.prod(shape)))
         self.frames: np.ndarray | None = np.ndarray(shape, dtype=np.uint8, buffer=self.shm.buf)
@@ -218,8 +215,7 @@ class _Worker:
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=_serve,
-            args=(child, self._protocol, self.shm.name, self.n_slots, self.egl_device, self._render_every_step,
-                  self._hard_reset),
+            args=(child, self._protocol, self.shm.name, self.n_slots, self.egl_device),
             name=f"libero-sim-{self.index}", daemon=True,
         )
         try:
@@ -304,6 +300,7 @@ class ProcessPool:
             raise ValueError(f"need 1 <= workers <= slots, got {n_workers} workers for {n_slots} slots")
         self.n_slots = n_slots
         self.protocol = protocol
+        self.render_every_step, self.hard_reset = render_every_step, hard_reset  # read by each start: settable between runs
         self._generation: dict[int, int] = {}  # slot -> worker generation its episode started in
         devices = egl_device_ids or egl_devices()
         ctx = mp.get_context(start_method)
@@ -311,7 +308,7 @@ class ProcessPool:
         try:
             for i in range(n_workers):
                 self._workers.append(_Worker(ctx, protocol, i, len(range(i, n_slots, n_workers)),
-                                             devices[i % len(devices)], render_every_step, hard_reset))
+                                             devices[i % len(devices)]))
             for w in self._workers:
                 w.launch()
             for w in self._workers:
@@ -380,7 +377,8 @@ class ProcessPool:
             if not w.alive:
                 w.launch()
                 w.await_ready()
-        replies, dead = self._exchange("start", {s: (key, s in observe) for s, key in assignments.items()})
+        replies, dead = self._exchange("start", {s: (key, s in observe, self.render_every_step, self.hard_reset)
+                                                 for s, key in assignments.items()})
         out = {}
         for slot in assignments:
             w, local = self._place(slot)
