@@ -83,9 +83,9 @@ def quick_random_reference(quick_random_spec, tmp_path_factory):
 SHARED_WORKER = {"test_ray": "ray", "test_ray_driver": "ray"}
 #: The files whose tests take longest, started first so that no long file is left for the end of a
 #: parallel run (measured with --durations; the order of the other files stays as collected).
-LONGEST_FIRST = ("test_models_e2e", "test_liberoplus", "test_ray", "test_render_on_demand", "test_workers",
-                 "test_smolvla_sim", "test_serving_run", "test_simulator", "test_faults", "test_reliability",
-                 "test_new_user", "test_layouts", "test_serving", "test_resets")
+LONGEST_FIRST = ("test_ray", "test_faults", "test_liberoplus", "test_render_on_demand", "test_workers",
+                 "test_models_e2e", "test_smolvla_sim", "test_layouts", "test_sim_real", "test_resets",
+                 "test_serving_run", "test_simulator", "test_new_user", "test_reliability", "test_checkpoint_first")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -27,6 +27,8 @@ def test_plumbing_policies_run_with_the_defaults(tmp_path, model):
 # Chunking models run past their first chunk (FLOWER 10 actions, OpenVLA-OFT 8, the tiny SmolVLA 10, π0.5 10,
 # the tiny X-VLA 6).
 # OpenVLA takes this path in test_new_user.py, as the README's first commands: make-tiny, then compare (IVRA off and on).
+# OpenVLA-OFT's IVRA-off episode is also run rendering every step: the same record (render on demand,
+# test_render_on_demand.py; OFT's two cameras and state are read only when it replans, before steps 1 and 9).
 @pytest.mark.parametrize("model, steps", [("oft", 9), ("flower", 12), ("smolvla", 11), ("pi05", 12),
                                           ("xvla", 8)])
 def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, steps):
@@ -50,3 +52,13 @@ def test_tiny_checkpoint_runs_with_and_without_ivra(tmp_path, capsys, model, ste
         for r in (off, on):
             (ep,) = store.episodes(r.run)
             assert (ep.error, ep.steps, ep.task_id, ep.trial) == (None, steps, 0, 0)
+        if model == "oft":
+            every = tmp_path / "every-step"
+            main(run_args(model, every, "--checkpoint", str(ckpt), "--max-steps", str(steps), "--render-every-step"))
+            with Store.open(every / STORE_NAME) as rendered:
+                (run,) = rendered.runs()
+                assert [record(e) for e in rendered.episodes(run.run)] == [record(e) for e in store.episodes(off.run)]
+
+
+def record(ep) -> tuple:
+    return ep.success, ep.steps, ep.action_digest, ep.first_frame_hash, ep.error

@@ -147,10 +147,9 @@ def stored(out: Path, run: str) -> dict[EpisodeKey, tuple]:
 # in one batch. Each case compares runs of one layout: a tiny FLOWER's batched forward is not
 # bit-identical between batch 1 and batch 2 on CPU.
 # Workers 1 and 2 across the kinds: OpenVLA on one worker, random and FLOWER (chunk boundary crossed) on two.
-# OpenVLA-OFT: 9 steps cross its 8-action chunk (replans before steps 1 and 9), both cameras and
-# the robot state read only then.
+# OpenVLA-OFT (both cameras and the robot state read only when it replans) is test_models_e2e.py's.
 @pytest.mark.parametrize("model, workers, max_steps", [
-    ("random", 2, 6), ("openvla", 1, 3), ("oft", 1, 9), ("flower", 2, 12),
+    ("random", 2, 6), ("openvla", 1, 3), ("flower", 2, 12),
 ])
 def test_episodes_are_the_same_as_when_every_step_renders(model, workers, max_steps, tiny_checkpoints, tmp_path,
                                                           torch_one_thread):
