@@ -79,8 +79,10 @@ def quick_random_reference(quick_random_spec, tmp_path_factory):
     return episode_records(out, run)
 
 
-#: Test files that share one pytest-xdist worker: both start Ray clusters on this machine.
-SHARED_WORKER = {"test_ray": "ray", "test_ray_driver": "ray"}
+#: Test files that share one pytest-xdist worker: the Ray files start clusters on this machine, and they
+#: and the worker files compare runs with the session's ``quick_random_reference`` (made once per worker).
+SHARED_WORKER = {"test_ray": "quick-random", "test_ray_driver": "quick-random", "test_workers": "quick-random",
+                 "test_warm_pools": "quick-random"}
 #: The files whose tests take longest, started first so that no long file is left for the end of a
 #: parallel run (measured with --durations; the order of the other files stays as collected).
 LONGEST_FIRST = ("test_ray", "test_faults", "test_liberoplus", "test_render_on_demand", "test_workers",
