@@ -56,11 +56,11 @@ imagemagick:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq imagemagick >/dev/null; }
 
 # pytest-xdist workers, each file whole on one of them (tests/conftest.py): on 2 idle cores two workers
-# took 13 min, three 15 (docs/development.md); TEST_WORKERS=0 runs the suite in one process.
-# The 25 slowest tests are listed at the end.
+# took 10 min, three were slower (docs/development.md); TEST_WORKERS=0 runs the suite in one process.
+# The 40 slowest tests are listed at the end.
 TEST_WORKERS ?= 2
 test: $(STAMP) chromium imagemagick $(OPENPI_STAMP)
-	$(BIN)/python -m pytest -q --durations=25 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
+	$(BIN)/python -m pytest -q --durations=40 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 
 # The golden parity tests once per ATen CPU kernel family this CPU runs (default, AVX2, AVX-512):
 # a tolerance that holds on one family only fails here, on any machine.
