@@ -9,9 +9,12 @@ import pytest
 
 os.environ["HF_HUB_OFFLINE"] = "1"
 if os.environ.get("PYTEST_XDIST_WORKER"):
-    # One of several parallel workers: one math thread each (read when torch is imported), so that the
-    # workers share the cores instead of each spinning threads on all of them.
+    # One of several parallel workers: one math thread each (read when torch is imported) and one Mesa
+    # llvmpipe rendering thread for each of its simulator workers (which inherit the variable), so that
+    # the workers share the cores instead of each spinning threads on all of them. llvmpipe's frames do
+    # not depend on its thread count (OpenVLA-OFT's and FLOWER's cameras compared bit for bit at 1, 2, 3).
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("LP_NUM_THREADS", "1")
 
 from libero_ivra.sim.rendering import configure_headless
 
