@@ -55,12 +55,13 @@ imagemagick:
 		echo "installing Debian's imagemagick for LIBERO-Plus's motion-blur noise (apt-get, needs root)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq imagemagick >/dev/null; }
 
-# pytest-xdist workers, each file whole on one of them (tests/conftest.py): on 2 idle cores two workers
-# took 10 min, three were slower (docs/development.md); TEST_WORKERS=0 runs the suite in one process.
+# pytest-xdist workers, each file whole on one of them, the longest files first (tests/conftest.py; xdist
+# would otherwise start the files with the most tests first): on 2 idle cores two workers took 10 min,
+# three were slower (docs/development.md); TEST_WORKERS=0 runs the suite in one process.
 # The 40 slowest tests are listed at the end.
 TEST_WORKERS ?= 2
 test: $(STAMP) chromium imagemagick $(OPENPI_STAMP)
-	$(BIN)/python -m pytest -q --durations=40 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
+	$(BIN)/python -m pytest -q --durations=40 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
 
 # The golden parity tests once per ATen CPU kernel family this CPU runs (default, AVX2, AVX-512):
 # a tolerance that holds on one family only fails here, on any machine.

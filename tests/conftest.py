@@ -87,7 +87,8 @@ def quick_random_reference(quick_random_spec, tmp_path_factory):
 SHARED_WORKER = {"test_ray": "quick-random", "test_ray_driver": "quick-random", "test_workers": "quick-random",
                  "test_warm_pools": "quick-random"}
 #: The files whose tests take longest, started first so that no long file is left for the end of a
-#: parallel run (measured with --durations; the order of the other files stays as collected).
+#: parallel run (measured with --durations; the order of the other files stays as collected). ``make test``
+#: passes ``--no-loadscope-reorder``: xdist would otherwise order the files by their number of tests.
 LONGEST_FIRST = ("test_ray", "test_faults", "test_liberoplus", "test_render_on_demand", "test_workers",
                  "test_models_e2e", "test_smolvla_sim", "test_layouts", "test_sim_real", "test_resets",
                  "test_serving_run", "test_simulator", "test_new_user", "test_reliability", "test_checkpoint_first")

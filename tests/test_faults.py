@@ -178,7 +178,9 @@ def test_concurrent_creation_never_sees_a_half_made_store(tmp_path):
     folders = [tmp_path / f"s{i}" for i in range(40)]
     for f in folders:
         f.mkdir()
-    with mp.get_context("fork").Pool(4) as pool:
+    # Fresh interpreters: a fork of this process, which has run threads (torch's, Ray's, the tests'), can
+    # deadlock in a lock another thread held at the fork.
+    with mp.get_context("spawn").Pool(4) as pool:
         failures = [f for f in pool.map(_create_and_open, [str(f) for f in folders for _ in range(4)]) if f]
     assert failures == []
     assert all(sorted(p.name for p in f.iterdir()) == [STORE_NAME] for f in folders)
