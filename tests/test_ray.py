@@ -21,6 +21,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from frame_blocks import left_in_dev_shm, mapped_frame_blocks
 from planted_stores import episode_records, stored_episode_count
 
 from libero_ivra.cli import main
@@ -108,9 +109,11 @@ class Listeners(threading.Thread):
 LOOPBACK = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
 
 
-def _kill_actors() -> list[int]:
+def _kill_actors(blocks: dict[str, bool]) -> list[int]:
+    """SIGKILL the actors (Ray kills their simulator workers with them); ``blocks`` gets their frame blocks."""
     pids = [p for p in _descendants() if _comm(p).startswith("ray::PullActor")]
     for pid in pids:
+        blocks.update(mapped_frame_blocks(pid))
         os.kill(pid, signal.SIGKILL)
     return pids
 
@@ -129,12 +132,12 @@ def test_a_private_loopback_cluster_absorbs_lost_actors_and_gives_the_records_of
     out = tmp_path / "ray"
     args = ["run", "--suite", "goal", "--model", str(QUICK_RANDOM), "--tasks", "0", "--trials", "3", "--max-steps",
             "6", "--workers", "1", "--backend", "ray", "--ray-actors", "2", "--out", str(out)]  # quick_random_spec
-    real_insert, killed = Store._insert_episode, []
+    real_insert, killed, blocks = Store._insert_episode, [], {}
 
     def insert_then_kill_the_actors(store, run, rec):
         real_insert(store, run, rec)
         if not killed:
-            killed.extend(_kill_actors())
+            killed.extend(_kill_actors(blocks))
 
     monkeypatch.setattr(Store, "_insert_episode", insert_then_kill_the_actors)
     listeners = Listeners()
@@ -144,6 +147,8 @@ def test_a_private_loopback_cluster_absorbs_lost_actors_and_gives_the_records_of
     finally:
         listeners.stop()
     assert len(killed) == 2
+    assert len(blocks) == 2 and not any(blocks.values()), f"frame blocks still named when their actors died: {blocks}"
+    assert left_in_dev_shm(blocks) == []  # nothing left behind by the lost actors and their workers
     with Store.open(out / STORE_NAME) as store:
         (run,) = store.run_names()
     assert episode_records(out, run) == quick_random_reference  # nothing missing, nothing twice

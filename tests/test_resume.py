@@ -1,4 +1,5 @@
-"""A run killed with SIGKILL resumes without losing or duplicating an episode; its orphaned workers go quietly."""
+"""A run killed with SIGKILL resumes without losing or duplicating an episode; its orphaned workers go quietly
+and leave no frame block in /dev/shm."""
 
 import os
 import signal
@@ -6,6 +7,7 @@ import subprocess
 import sys
 import time
 
+from frame_blocks import left_in_dev_shm, mapped_frame_blocks
 from planted_stores import stored_episode_count
 
 from libero_ivra.store import Store
@@ -24,11 +26,14 @@ def test_sigkill_then_resume(tmp_path):
     deadline = time.monotonic() + 240
     while stored_episode_count(store_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.2)
+    blocks = mapped_frame_blocks(proc.pid)
     os.kill(proc.pid, signal.SIGKILL)  # the main process alone: its simulator workers are orphaned
     # The pipe ends once the workers (and the resource tracker) are gone: they end by themselves, in silence
-    # (no BrokenPipeError, no "leaked shared_memory objects": an orphan frees the frame block itself).
+    # (no BrokenPipeError, no "leaked shared_memory objects": a ready worker's frame block has no name).
     _, orphans_said = proc.communicate(timeout=120)
     assert orphans_said == "", orphans_said
+    assert blocks and not any(blocks.values()), f"frame blocks still named in /dev/shm mid-run: {blocks}"
+    assert left_in_dev_shm(blocks) == []
     killed_at = stored_episode_count(store_path)
     assert 1 <= killed_at < 3, f"expected the kill mid-run, found {killed_at} episodes"
     with Store.open(store_path) as store:

@@ -17,8 +17,10 @@ process sentinel; its slots' results come back ``lost`` with the cause, and the 
 replaced on the next start in one of its slots. A worker that does not answer a call within
 its deadline (frozen in the driver, stopped) is killed and treated the same way.
 
-A worker whose parent is gone (killed with SIGKILL) notices it on its pipe, closes its envs,
-frees the shared frame block the parent can no longer free, and exits without a word.
+A worker whose parent is gone (killed with SIGKILL) notices it on its pipe, closes its envs and
+exits without a word. Each launch of a worker gets a new frame block, whose name is removed as soon
+as the worker has mapped it: the memory lives as long as a process maps it, and no kill of the
+parent, the worker or both (a lost Ray actor takes its worker with it) leaves a block in /dev/shm.
 """
 
 from __future__ import annotations
@@ -158,7 +160,6 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
             frames_out[local, c] = frames[cam]
         return {name: frames[name] for name in protocol.state}
 
-    orphaned = False
     try:
         conn.send(("ready", os.getpid()))
         while True:
@@ -178,19 +179,12 @@ def _serve(conn: Connection, protocol: Protocol, shm_name: str, n_slots: int, eg
                 break
             conn.send(reply)
     except (BrokenPipeError, ConnectionResetError, EOFError):
-        # The parent stopped listening without a "close": it is gone (killed), and nobody else will
-        # free the frame block (its resource tracker would, warning of a leak).
-        orphaned = True
+        pass  # the parent stopped listening without a "close": it is gone (killed)
     finally:
         for slot in slots:
             slot.close()
         del frames_out
-        shm.close()
-        if orphaned:
-            try:
-                shm.unlink()
-            except FileNotFoundError:  # the parent freed it before it went
-                pass
+        shm.close()  # the block's name went when this worker was ready; the memory goes with the last map
 
 
 class _Worker:
@@ -202,15 +196,19 @@ class _Worker:
         self.egl_device = egl_device
         self._ctx = ctx
         self._protocol = protocol
-        shape = _frame_shape(protocol, n_slots)
-        self.shm = SharedMemory(create=True, size=int(np.prod(shape)))
-        self.frames: np.ndarray | None = np.ndarray(shape, dtype=np.uint8, buffer=self.shm.buf)
+        self._shape = _frame_shape(protocol, n_slots)
+        self.shm: SharedMemory | None = None  # this generation's frame block
+        self.frames: np.ndarray | None = None
         self.proc: mp.process.BaseProcess | None = None
         self.conn: Connection | None = None
         self.generation = 0  # which launch of this worker; an episode lives in one generation
         self.last_death = ""
 
     def launch(self) -> None:
+        """Start the next generation, in a frame block of its own (a dead generation's block goes with it)."""
+        self.free()
+        self.shm = SharedMemory(create=True, size=int(np.prod(self._shape)))
+        self.frames = np.ndarray(self._shape, dtype=np.uint8, buffer=self.shm.buf)
         self.generation += 1
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
@@ -235,6 +233,7 @@ class _Worker:
         except EOFError:
             self.proc.join(5)
             raise RuntimeError(f"simulator worker {self.index} died while starting: {_death_cause(self.proc)}") from None
+        self._remove_name()  # a ready worker has mapped the block (a failed one never will): no name is needed
         if status == "failed":
             self.stop()
             raise UserError(detail)
@@ -272,14 +271,20 @@ class _Worker:
             self.proc = None
 
     def free(self) -> None:
-        """Free the shared frame block (at once: an interrupted ``stop`` must not leak it)."""
-        if self.frames is None:
+        """Unmap the frame block, removing its name if it still has one (at once: an interrupted ``stop``
+        must not leak it)."""
+        if self.shm is None:
             return
         self.frames = None
         self.shm.close()
+        self._remove_name()
+        self.shm = None
+
+    def _remove_name(self) -> None:
+        """Remove the block's name from /dev/shm (and from the resource tracker); its memory stays mapped."""
         try:
             self.shm.unlink()
-        except FileNotFoundError:  # a worker that lost its pipe freed it
+        except FileNotFoundError:  # removed already
             pass
 
 
